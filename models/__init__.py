@@ -1,0 +1,1 @@
+"""Neural information-map networks: definitions, data generation, training, shipped weights."""

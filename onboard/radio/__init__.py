@@ -1,0 +1,1 @@
+"""Radio measurement sources and their wire formats."""

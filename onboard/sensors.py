@@ -1,0 +1,255 @@
+"""Sensor models (SPEC.md section 2): one object per modality for filtering, maps and simulation.
+
+Every consumer (filter, exact maps, training data, simulated payload) reads the sensor
+parameters from these objects, never from copies.
+
+- ``BearingSensor``: a beam-steered antenna reporting ``z = beta + w``, ``w ~ N(0, sigma^2)``.
+  The filter uses the wrapped-Gaussian density; mutual information uses ``bins`` bins of
+  Gaussian mass.
+- ``FovSensor``: forward and aft directional antennas; ``z = 1`` when the forward strength
+  exceeds the aft one. ``P(z = 1)`` is ``p_front`` within ``front_deg`` of the nose,
+  ``p_back`` beyond ``back_deg``, ``p_side`` in between.
+
+At zero offset (sensor on the target) the bearing is undefined: the bearing model is uniform and
+the FOV model gives ``p_side``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+from scipy.special import ndtr
+
+from onboard.geometry import Grid, bearing_deg, wrap_deg
+
+# Offsets closer than this (metres) count as co-located.
+COLOCATED_M = 1e-9
+
+
+@dataclass(frozen=True)
+class Pose:
+    """Sensor pose in the local NED frame: metres and degrees (yaw clockwise from north)."""
+
+    north_m: float
+    east_m: float
+    yaw_deg: float = 0.0
+
+
+def _bearings_to_cells(pose: Pose, grid: Grid) -> tuple[np.ndarray, np.ndarray]:
+    """Bearing (deg) from the pose to every cell centre and a co-location mask, shape (n, n)."""
+    north, east = grid.centres_ne_m
+    beta = bearing_deg(pose.north_m, pose.east_m, north, east)
+    colocated = np.hypot(north - pose.north_m, east - pose.east_m) < COLOCATED_M
+    return beta, colocated
+
+
+def _offset_bearings(grid: Grid) -> tuple[np.ndarray, np.ndarray]:
+    """Bearing (deg) of every target-minus-sensor offset and the zero-offset mask, (2n-1, 2n-1)."""
+    di, dj = grid.offsets_cells
+    beta = bearing_deg(0.0, 0.0, di.astype(float), dj.astype(float))
+    return beta, (di == 0) & (dj == 0)
+
+
+@dataclass(frozen=True)
+class BearingSensor:
+    """Beam-steered bearing sensor; ``sigma_deg`` is the noise standard deviation in degrees."""
+
+    sigma_deg: float = 10.0
+    bins: int = 36
+    modality: Literal["bearing"] = "bearing"
+
+    def __post_init__(self):
+        if not (math.isfinite(self.sigma_deg) and 0.0 < self.sigma_deg <= 90.0):
+            raise ValueError(f"bearing sigma_deg must be in (0, 90], got {self.sigma_deg!r}")
+        if int(self.bins) != self.bins or self.bins < 4:
+            raise ValueError(f"bearing bins must be an integer >= 4, got {self.bins!r}")
+
+    @property
+    def sigma_rad(self) -> float:
+        return math.radians(self.sigma_deg)
+
+    @property
+    def bin_width_deg(self) -> float:
+        return 360.0 / self.bins
+
+    # -- continuous likelihood (filter) -------------------------------------------------------
+
+    def density(self, z_deg: float, beta_deg, colocated=None) -> np.ndarray:
+        """Wrapped-Gaussian density of ``z`` given true bearing(s) ``beta``, per degree.
+
+        The wrap sum runs over enough periods to be exact to double precision for sigma <= 90.
+        Co-located entries get the uniform density ``1 / 360``.
+        """
+        d = wrap_deg(np.asarray(z_deg, dtype=float) - np.asarray(beta_deg, dtype=float))
+        periods = np.arange(-3, 4)[(slice(None),) + (None,) * np.ndim(d)] * 360.0
+        s = self.sigma_deg
+        dens = np.exp(-0.5 * ((d + periods) / s) ** 2).sum(axis=0) / (s * math.sqrt(2 * math.pi))
+        if colocated is not None:
+            dens = np.where(colocated, 1.0 / 360.0, dens)
+        return dens
+
+    def log_likelihood(self, z_deg: float, pose: Pose, grid: Grid) -> np.ndarray:
+        """``log p(z | pose, target cell)`` for every target cell, shape ``(n, n)``."""
+        z = self.validate(z_deg)
+        beta, colocated = _bearings_to_cells(pose, grid)
+        return np.log(self.density(z, beta, colocated))
+
+    # -- discretised measurement (mutual information) -----------------------------------------
+
+    def bin_probabilities(self, beta_deg) -> np.ndarray:
+        """``P(bin m | beta)`` for bins centred on ``m * 360 / bins``; shape ``beta.shape + (bins,)``.
+
+        Gaussian mass of each bin, ``Phi((d + w/2)/sigma) - Phi((d - w/2)/sigma)`` with
+        ``d = wrap(beta - m w)``, each row renormalised to sum to 1 (SPEC.md 2).
+        """
+        beta = np.asarray(beta_deg, dtype=float)[..., None]
+        centres = np.arange(self.bins) * self.bin_width_deg
+        d = wrap_deg(beta - centres)
+        half = 0.5 * self.bin_width_deg
+        p = ndtr((d + half) / self.sigma_deg) - ndtr((d - half) / self.sigma_deg)
+        return p / p.sum(axis=-1, keepdims=True)
+
+    def offset_kernels(self, grid: Grid) -> np.ndarray:
+        """``P(bin m | offset)`` over target-minus-sensor offsets, shape ``(bins, 2n-1, 2n-1)``."""
+        beta, zero = _offset_bearings(grid)
+        p = self.bin_probabilities(beta)
+        p[zero] = 1.0 / self.bins
+        return np.moveaxis(p, -1, 0)
+
+    def bin_of(self, z_deg: float) -> int:
+        """Index of the bin containing a bearing in degrees."""
+        return int(round(float(np.mod(z_deg, 360.0)) / self.bin_width_deg)) % self.bins
+
+    # -- simulation ---------------------------------------------------------------------------
+
+    def sample(self, pose: Pose, target_ne_m: tuple[float, float], rng: np.random.Generator):
+        """Draw a bearing measurement in [0, 360) degrees from the pose to the target."""
+        if math.hypot(target_ne_m[0] - pose.north_m, target_ne_m[1] - pose.east_m) < COLOCATED_M:
+            return float(rng.uniform(0.0, 360.0))
+        beta = bearing_deg(pose.north_m, pose.east_m, *target_ne_m)
+        return float(np.mod(beta + rng.normal(0.0, self.sigma_deg), 360.0))
+
+    @staticmethod
+    def validate(z_deg) -> float:
+        """A bearing reading must be a finite number in [0, 360) degrees."""
+        try:
+            z = float(z_deg)
+        except (TypeError, ValueError):
+            raise ValueError(f"bearing must be a number, got {z_deg!r}") from None
+        if not math.isfinite(z) or not 0.0 <= z < 360.0:
+            raise ValueError(f"bearing must be finite and in [0, 360) deg, got {z_deg!r}")
+        return z
+
+    def params(self) -> dict:
+        return {"modality": self.modality, "sigma_deg": self.sigma_deg, "bins": self.bins}
+
+
+@dataclass(frozen=True)
+class FovSensor:
+    """Forward/aft antenna pair; probabilities of ``z = 1`` by sector (paper eq. 6)."""
+
+    p_front: float = 0.9
+    p_side: float = 0.5
+    p_back: float = 0.1
+    front_deg: float = 60.0
+    back_deg: float = 120.0
+    modality: Literal["fov"] = "fov"
+
+    def __post_init__(self):
+        for name in ("p_front", "p_side", "p_back"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and 0.0 < v < 1.0):
+                raise ValueError(f"fov {name} must be in (0, 1), got {v!r}")
+        if not (0.0 < self.front_deg <= self.back_deg < 180.0):
+            raise ValueError(
+                f"fov limits need 0 < front_deg <= back_deg < 180, got "
+                f"{self.front_deg!r} and {self.back_deg!r}"
+            )
+
+    @property
+    def symmetric(self) -> bool:
+        """True when the back sector of heading h is the front sector of heading h + 180."""
+        return self.back_deg == 180.0 - self.front_deg
+
+    def p_one(self, beta_deg, heading_deg, colocated=None) -> np.ndarray:
+        """``P(z = 1)`` for bearing(s) ``beta`` and heading(s) ``heading``, broadcast."""
+        rel = np.abs(wrap_deg(np.asarray(beta_deg, dtype=float) - heading_deg))
+        p = np.where(
+            rel <= self.front_deg, self.p_front, np.where(rel >= self.back_deg, self.p_back, self.p_side)
+        )
+        if colocated is not None:
+            p = np.where(colocated, self.p_side, p)
+        return p
+
+    def log_likelihood(self, z: int, pose: Pose, grid: Grid) -> np.ndarray:
+        """``log P(z | pose, target cell)`` for every target cell, shape ``(n, n)``."""
+        z = self.validate(z)
+        beta, colocated = _bearings_to_cells(pose, grid)
+        p1 = self.p_one(beta, pose.yaw_deg, colocated)
+        return np.log(p1 if z == 1 else 1.0 - p1)
+
+    def sector_kernels(self, grid: Grid) -> tuple[np.ndarray, np.ndarray]:
+        """Indicator kernels of the front and back sectors per heading, each ``(H, 2n-1, 2n-1)``.
+
+        The zero offset is in neither sector (it takes ``p_side``).
+        """
+        beta, zero = _offset_bearings(grid)
+        rel = np.abs(wrap_deg(beta[None] - grid.headings_deg[:, None, None]))
+        front = (rel <= self.front_deg) & ~zero
+        back = (rel >= self.back_deg) & ~zero
+        return front.astype(float), back.astype(float)
+
+    @staticmethod
+    def measurement_from_strengths(forward_dbm, aft_dbm) -> int:
+        """Binary measurement from the two raw strengths: 1 when forward exceeds aft."""
+        for name, v in (("forward_dbm", forward_dbm), ("aft_dbm", aft_dbm)):
+            if not isinstance(v, (int, float, np.floating, np.integer)) or not math.isfinite(v):
+                raise ValueError(f"{name} must be a finite number, got {v!r}")
+            if not -200.0 <= v <= 30.0:
+                raise ValueError(f"{name} must be in [-200, 30] dBm, got {v!r}")
+        return int(forward_dbm > aft_dbm)
+
+    def sample(self, pose: Pose, target_ne_m: tuple[float, float], rng: np.random.Generator) -> int:
+        """Draw a binary measurement from the pose to the target."""
+        colocated = (
+            math.hypot(target_ne_m[0] - pose.north_m, target_ne_m[1] - pose.east_m) < COLOCATED_M
+        )
+        beta = bearing_deg(pose.north_m, pose.east_m, *target_ne_m)
+        return int(rng.random() < float(self.p_one(beta, pose.yaw_deg, colocated)))
+
+    @staticmethod
+    def validate(z) -> int:
+        if isinstance(z, (bool, np.bool_)):
+            return int(z)
+        if isinstance(z, (int, np.integer)) and z in (0, 1):
+            return int(z)
+        if isinstance(z, (float, np.floating)) and z in (0.0, 1.0):
+            return int(z)
+        raise ValueError(f"fov measurement must be 0 or 1, got {z!r}")
+
+    def params(self) -> dict:
+        return {
+            "modality": self.modality,
+            "p_front": self.p_front,
+            "p_side": self.p_side,
+            "p_back": self.p_back,
+            "front_deg": self.front_deg,
+            "back_deg": self.back_deg,
+        }
+
+
+Sensor = BearingSensor | FovSensor
+
+
+def sensor_from_params(params: dict) -> Sensor:
+    """Rebuild a sensor from ``params()`` output (checkpoints, configs)."""
+    p = dict(params)
+    modality = p.pop("modality", None)
+    if modality == "bearing":
+        return BearingSensor(**p)
+    if modality == "fov":
+        return FovSensor(**p)
+    raise ValueError(f"unknown sensor modality {modality!r}; expected 'bearing' or 'fov'")

@@ -1,0 +1,1 @@
+"""Simulated autopilot, vehicle, emitter and radio payload speaking MAVLink 2."""
