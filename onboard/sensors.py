@@ -100,7 +100,7 @@ class BearingSensor:
     # -- discretised measurement (mutual information) -----------------------------------------
 
     def bin_probabilities(self, beta_deg) -> np.ndarray:
-        """``P(bin m | beta)`` for bins centred on ``m * 360 / bins``; shape ``beta.shape + (bins,)``.
+        """``P(bin m | beta)``, bins centred on ``m * 360 / bins``; shape ``beta.shape + (bins,)``.
 
         Gaussian mass of each bin, ``Phi((d + w/2)/sigma) - Phi((d - w/2)/sigma)`` with
         ``d = wrap(beta - m w)``, each row renormalised to sum to 1 (SPEC.md 2).
@@ -178,7 +178,9 @@ class FovSensor:
         """``P(z = 1)`` for bearing(s) ``beta`` and heading(s) ``heading``, broadcast."""
         rel = np.abs(wrap_deg(np.asarray(beta_deg, dtype=float) - heading_deg))
         p = np.where(
-            rel <= self.front_deg, self.p_front, np.where(rel >= self.back_deg, self.p_back, self.p_side)
+            rel <= self.front_deg,
+            self.p_front,
+            np.where(rel >= self.back_deg, self.p_back, self.p_side),
         )
         if colocated is not None:
             p = np.where(colocated, self.p_side, p)
