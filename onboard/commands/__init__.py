@@ -1,0 +1,1 @@
+"""Subcommands of the ``onboard`` command line (see ``onboard.cli``)."""

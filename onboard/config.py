@@ -1,0 +1,161 @@
+"""Configuration: YAML -> frozen dataclasses. Unknown keys and bad values raise ``ConfigError``
+naming the key path (``sensor.fov.p_front: must be in (0, 1), got 1.5``).
+
+Every section has built-in defaults, so an empty file (or none) is a valid configuration.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+import yaml
+
+from onboard.geometry import GeoOrigin, Grid
+from onboard.sensors import BearingSensor, FovSensor, Sensor
+
+
+class ConfigError(ValueError):
+    """A configuration problem; the message starts with the key path."""
+
+
+@dataclass(frozen=True)
+class FieldConfig:
+    """The search field: its south-west corner on the globe and its side in metres."""
+
+    origin: GeoOrigin = field(default_factory=lambda: GeoOrigin(47.3977, 8.5456, 488.0))
+    size_m: float = 200.0
+
+
+@dataclass(frozen=True)
+class GridConfig:
+    n: int = 28
+    headings: int = 36
+
+
+@dataclass(frozen=True)
+class SensorConfig:
+    """Which payload is flown and the parameters of both models."""
+
+    modality: Literal["bearing", "fov"] = "fov"
+    bearing: BearingSensor = field(default_factory=BearingSensor)
+    fov: FovSensor = field(default_factory=FovSensor)
+
+
+@dataclass(frozen=True)
+class FilterConfig:
+    floor: float = 1e-6
+    diffusion: float = 0.0
+
+
+@dataclass(frozen=True)
+class FourierConfig:
+    r2_order: int = 5
+    se2_order: int = 17
+
+
+@dataclass(frozen=True)
+class Config:
+    field: FieldConfig = dataclasses.field(default_factory=FieldConfig)
+    grid: GridConfig = dataclasses.field(default_factory=GridConfig)
+    sensor: SensorConfig = dataclasses.field(default_factory=SensorConfig)
+    filter: FilterConfig = dataclasses.field(default_factory=FilterConfig)
+    fourier: FourierConfig = dataclasses.field(default_factory=FourierConfig)
+
+    @property
+    def grid_geometry(self) -> Grid:
+        return Grid(size_m=self.field.size_m, n=self.grid.n, headings=self.grid.headings)
+
+    def sensor_for(self, modality: str | None = None) -> Sensor:
+        modality = modality or self.sensor.modality
+        if modality == "bearing":
+            return self.sensor.bearing
+        if modality == "fov":
+            return self.sensor.fov
+        raise ConfigError(f"sensor.modality: must be 'bearing' or 'fov', got {modality!r}")
+
+
+def _check_scalar(value, typ, path: str):
+    origin = typing.get_origin(typ)
+    if origin is Literal:
+        if value not in typing.get_args(typ):
+            raise ConfigError(f"{path}: must be one of {list(typing.get_args(typ))}, got {value!r}")
+        return value
+    if origin in (typing.Union, types.UnionType):
+        args = [a for a in typing.get_args(typ) if a is not type(None)]
+        if value is None and len(args) < len(typing.get_args(typ)):
+            return None
+        for a in args:
+            try:
+                return _check_scalar(value, a, path)
+            except ConfigError:
+                continue
+        raise ConfigError(f"{path}: {value!r} does not fit {typ}")
+    if typ is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{path}: must be true or false, got {value!r}")
+        return value
+    if typ is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{path}: must be an integer, got {value!r}")
+        return value
+    if typ is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{path}: must be a number, got {value!r}")
+        return float(value)
+    if typ is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{path}: must be a string, got {value!r}")
+        return value
+    if origin in (list, tuple):
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"{path}: must be a list, got {value!r}")
+        (item,) = typing.get_args(typ)[:1]
+        return tuple(_check_scalar(v, item, f"{path}[{i}]") for i, v in enumerate(value))
+    return value
+
+
+def build(cls, data, path: str = ""):
+    """Build dataclass ``cls`` from a mapping, recursively; reject unknown keys by path."""
+    if data is None:
+        data = {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path or '<root>'}: must be a mapping, got {type(data).__name__}")
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls) if f.init}
+    unknown = sorted(set(data) - set(fields))
+    if unknown:
+        where = f"{path}." if path else ""
+        raise ConfigError(f"{where}{unknown[0]}: unknown key (allowed: {', '.join(sorted(fields))})")
+    kwargs = {}
+    for name, value in data.items():
+        key = f"{path}.{name}" if path else name
+        typ = hints[name]
+        if dataclasses.is_dataclass(typ):
+            kwargs[name] = build(typ, value, key)
+        else:
+            kwargs[name] = _check_scalar(value, typ, key)
+    try:
+        return cls(**kwargs)
+    except ConfigError:
+        raise
+    except (ValueError, TypeError) as e:
+        raise ConfigError(f"{path or '<root>'}: {e}") from None
+
+
+def load_config(path: str | Path | None = None) -> Config:
+    """Read a YAML file (or the built-in defaults when ``path`` is None)."""
+    if path is None:
+        return Config()
+    p = Path(path)
+    if not p.is_file():
+        raise ConfigError(f"config file {str(p)!r} does not exist")
+    try:
+        data = yaml.safe_load(p.read_text())
+    except yaml.YAMLError as e:
+        raise ConfigError(f"config file {str(p)!r} is not valid YAML: {e}") from None
+    return build(Config, data)

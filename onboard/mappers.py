@@ -1,0 +1,60 @@
+"""Map providers: one interface, exact or network maps, so planners do not know which they get.
+
+A provider turns a belief (n, n) into the information map as a distribution over sensor
+states ((n, n) for bearing, (n, n, H) for FOV) and the Fourier coefficients of that map
+(R^2 cosine ``(K+1, K+1)`` for bearing, SE(2) complex ``(2K+1, 2K+1, K)`` for FOV).
+"""
+
+from __future__ import annotations
+
+from typing import Protocol
+
+import numpy as np
+
+from onboard.fourier import CosineBasis, Se2Basis
+from onboard.geometry import Grid
+from onboard.infomaps import ExactMaps
+from onboard.sensors import Sensor
+
+
+def basis_for(grid: Grid, sensor: Sensor, r2_order: int = 5, se2_order: int = 17):
+    """The Fourier basis of a modality: cosine on R^2 for bearing, SE(2) for FOV."""
+    if sensor.modality == "bearing":
+        return CosineBasis(grid, r2_order)
+    return Se2Basis(grid, se2_order)
+
+
+class MapProvider(Protocol):
+    name: str
+    grid: Grid
+    sensor: Sensor
+    metric: str
+    basis: CosineBasis | Se2Basis
+
+    def map(self, belief: np.ndarray) -> np.ndarray: ...
+
+    def coefficients(self, belief: np.ndarray) -> np.ndarray: ...
+
+
+class ExactMapper:
+    """Exact maps (FFT offset correlation) and the exact coefficients of those maps."""
+
+    name = "exact"
+
+    def __init__(self, grid: Grid, sensor: Sensor, metric: str, basis=None):
+        self.grid = grid
+        self.sensor = sensor
+        self.metric = metric
+        self._maps = ExactMaps(grid, sensor)
+        if not self._maps.supports(metric):
+            raise ValueError(
+                f"metric {metric!r} is not defined for the {sensor.modality} sensor "
+                "(Fisher information needs the bearing sensor)"
+            )
+        self.basis = basis if basis is not None else basis_for(grid, sensor)
+
+    def map(self, belief: np.ndarray) -> np.ndarray:
+        return self._maps.distribution(belief, self.metric)
+
+    def coefficients(self, belief: np.ndarray) -> np.ndarray:
+        return self.basis.coefficients(self.map(belief))

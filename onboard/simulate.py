@@ -1,0 +1,107 @@
+"""Offline search simulator (no MAVLink): planner in the loop, sampled measurements, filter.
+
+One step of ``dt_s`` seconds: the vehicle moves toward the current waypoint within its speed
+and yaw-rate limits (and stays inside the field), measures from its true pose with the sensor
+model, and the belief is updated. The planner is called every ``replan_every`` steps (and
+whenever its waypoints run out); waypoints are consumed one per step, so planners space them
+``dt_s`` apart.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from onboard.belief import Estimate, HistogramFilter
+from onboard.geometry import Grid, wrap_deg
+from onboard.planning.base import Planner, Waypoint
+from onboard.sensors import Pose, Sensor
+
+
+@dataclass(frozen=True)
+class Kinematics:
+    """Single-integrator vehicle limits for the offline simulation."""
+
+    dt_s: float = 1.0
+    speed_mps: float = 5.0
+    yaw_rate_dps: float = 45.0
+
+
+@dataclass
+class SearchResult:
+    target_ne_m: tuple[float, float]
+    poses: list[Pose] = field(default_factory=list)
+    measurements: list = field(default_factory=list)
+    estimates: list[Estimate] = field(default_factory=list)
+    beliefs: list[np.ndarray] = field(default_factory=list)
+    plan_ms: list[float] = field(default_factory=list)
+
+    def errors_m(self) -> np.ndarray:
+        t = self.target_ne_m
+        return np.array([math.hypot(e.mean_north_m - t[0], e.mean_east_m - t[1]) for e in self.estimates])
+
+
+def move_toward(pose: Pose, wp: Waypoint, grid: Grid, kin: Kinematics) -> Pose:
+    """One step toward a waypoint within the speed and yaw-rate limits, clipped to the field."""
+    dn, de = wp.north_m - pose.north_m, wp.east_m - pose.east_m
+    dist = math.hypot(dn, de)
+    reach = kin.speed_mps * kin.dt_s
+    if dist > reach:
+        dn, de = dn * reach / dist, de * reach / dist
+    dyaw = float(wrap_deg(wp.yaw_deg - pose.yaw_deg))
+    max_turn = kin.yaw_rate_dps * kin.dt_s
+    dyaw = max(-max_turn, min(max_turn, dyaw))
+    n = min(max(pose.north_m + dn, 0.0), grid.size_m)
+    e = min(max(pose.east_m + de, 0.0), grid.size_m)
+    return Pose(n, e, float(np.mod(pose.yaw_deg + dyaw, 360.0)))
+
+
+def random_start(grid: Grid, rng: np.random.Generator) -> Pose:
+    """Uniform position in the field and one of the grid's headings."""
+    n, e = rng.uniform(0.0, grid.size_m, 2)
+    return Pose(float(n), float(e), float(grid.headings_deg[rng.integers(grid.headings)]))
+
+
+def simulate_search(
+    grid: Grid,
+    sensor: Sensor,
+    planner: Planner,
+    target_ne_m: tuple[float, float],
+    start: Pose,
+    steps: int,
+    rng: np.random.Generator,
+    *,
+    kinematics: Kinematics = Kinematics(),
+    replan_every: int = 1,
+    filter_floor: float = 1e-6,
+    record_beliefs: bool = False,
+    on_step: Callable[[int, HistogramFilter, Pose], None] | None = None,
+) -> SearchResult:
+    """Fly ``steps`` measurement steps; ``on_step(k, filter, pose)`` sees each updated belief."""
+    filt = HistogramFilter(grid, sensor, floor=filter_floor)
+    result = SearchResult(target_ne_m=(float(target_ne_m[0]), float(target_ne_m[1])))
+    pose = start
+    queue: list[Waypoint] = []
+    since_plan = replan_every
+    for k in range(steps):
+        if since_plan >= replan_every or not queue:
+            t0 = time.perf_counter()
+            queue = list(planner.plan(filt.belief, pose))
+            result.plan_ms.append((time.perf_counter() - t0) * 1e3)
+            since_plan = 0
+        pose = move_toward(pose, queue.pop(0), grid, kinematics)
+        since_plan += 1
+        z = sensor.sample(pose, result.target_ne_m, rng)
+        filt.update(z, pose)
+        result.poses.append(pose)
+        result.measurements.append(z)
+        result.estimates.append(filt.estimate())
+        if record_beliefs:
+            result.beliefs.append(filt.belief)
+        if on_step is not None:
+            on_step(k, filt, pose)
+    return result

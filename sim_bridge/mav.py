@@ -1,0 +1,53 @@
+"""The one place sim_bridge imports pymavlink: MAVLink 2, the ardupilotmega dialect.
+
+``MAVLINK20`` must be set before pymavlink is imported anywhere in the process (SPEC.md 8).
+Encoders here are per component and never share state with a pymavlink connection.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ["MAVLINK20"] = "1"
+
+from pymavlink.dialects.v20 import ardupilotmega as mavlink  # noqa: E402
+
+__all__ = ["mavlink", "Encoder", "new_parser"]
+
+
+class _Capture:
+    """File-like sink that keeps the last packet ``MAVLink.send`` wrote."""
+
+    def __init__(self):
+        self.buf = b""
+
+    def write(self, data: bytes) -> None:
+        self.buf = bytes(data)
+
+
+class Encoder:
+    """Packs messages as one (system, component), with its own sequence counter."""
+
+    def __init__(self, system_id: int, component_id: int):
+        self._sink = _Capture()
+        self.mav = mavlink.MAVLink(self._sink, srcSystem=system_id, srcComponent=component_id)
+
+    @property
+    def system_id(self) -> int:
+        return self.mav.srcSystem
+
+    @property
+    def component_id(self) -> int:
+        return self.mav.srcComponent
+
+    def pack(self, msg) -> bytes:
+        """Serialise one message (MAVLink 2 framing), advancing the sequence number."""
+        self.mav.send(msg)
+        return self._sink.buf
+
+
+def new_parser() -> mavlink.MAVLink:
+    """A receive-side parser that skips garbage instead of raising."""
+    p = mavlink.MAVLink(None)
+    p.robust_parsing = True
+    return p
