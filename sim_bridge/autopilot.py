@@ -87,7 +87,8 @@ class AutopilotConfig:
                 raise ValueError(f"{name} must be an integer in [1, 255], got {v!r}")
         if not (0 <= self.ahrs_ready_s <= self.gps_fix_s):
             raise ValueError(
-                f"need 0 <= ahrs_ready_s <= gps_fix_s, got {self.ahrs_ready_s!r}, {self.gps_fix_s!r}"
+                f"need 0 <= ahrs_ready_s <= gps_fix_s, got {self.ahrs_ready_s!r}, "
+                f"{self.gps_fix_s!r}"
             )
 
 
@@ -368,7 +369,9 @@ class Autopilot:
             self._target_vel_t = self.t_s
             if self.flavour.setpoint_stream_min_hz == 0:
                 self._takeoff_alt_m = None if not self.vehicle.landed else self._takeoff_alt_m
-        self._target_yaw_deg = math.degrees(yaw_rad) if yaw_used and math.isfinite(yaw_rad) else None
+        self._target_yaw_deg = (
+            math.degrees(yaw_rad) if yaw_used and math.isfinite(yaw_rad) else None
+        )
         self._target_yaw_rate_dps = (
             math.degrees(yaw_rate_rad)
             if not yaw_used and rate_used and math.isfinite(yaw_rate_rad)

@@ -1,0 +1,245 @@
+"""The whole simulated vehicle: clock, autopilot, links, radio payload and faults, in one loop.
+
+One thread owns every socket (pymavlink objects are not thread-safe, SPEC.md 8). Each
+iteration runs the physics steps that are due, then waits for input until the next step is
+due. Everything that happens in simulated time (telemetry, radio readings, fault schedule)
+is decided inside ``_step``, so the physics and the fault/radio random draws are a function
+of the seed and of *when* (in simulated time) commands arrive.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import threading
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from onboard.geometry import GeoOrigin
+from onboard.sensors import BearingSensor, FovSensor
+from sim_bridge.autopilot import DEFAULT_INTERVALS_S, Autopilot, AutopilotConfig
+from sim_bridge.clock import ClockConfig, SimClock
+from sim_bridge.commands import CommandHandler
+from sim_bridge.faults import FaultConfig, LinkImpairment, RadioImpairment
+from sim_bridge.links import LinkHub, LinkSpec
+from sim_bridge.mav import Encoder
+from sim_bridge.radio import (
+    Emitter,
+    FovStrengthModel,
+    MavlinkRadioOutput,
+    RadioPayload,
+    UdpRadioOutput,
+)
+from sim_bridge.telemetry import TelemetryScheduler
+from sim_bridge.vehicle import VehicleConfig
+
+DEFAULT_LISTEN = ("tcp:127.0.0.1:5760",)
+DEFAULT_CONNECT = ("udpout:127.0.0.1:14550",)
+DEFAULT_RADIO_UDP = ("127.0.0.1", 14580)
+
+
+@dataclass(frozen=True)
+class FieldConfig:
+    """The search field: south-west corner (latitude/longitude deg) and side, m."""
+
+    origin_lat_deg: float | None = None
+    origin_lon_deg: float | None = None
+    size_m: float = 200.0
+
+
+@dataclass(frozen=True)
+class EmitterConfig:
+    """Exactly one of ``field_ne_m`` (north, east from the field corner, m) or ``latlon``
+    (deg); neither gives a uniform random position in the field (from the seed)."""
+
+    field_ne_m: tuple[float, float] | None = None
+    latlon: tuple[float, float] | None = None
+
+    def __post_init__(self):
+        if self.field_ne_m is not None and self.latlon is not None:
+            raise ValueError("emitter: give field_ne_m or latlon, not both")
+
+
+@dataclass(frozen=True)
+class RadioConfig:
+    """Payload: ``sensor`` (None = no payload), reading rate (Hz), output ``udp``/``mavlink``."""
+
+    sensor: BearingSensor | FovSensor | None = field(default_factory=FovSensor)
+    rate_hz: float = 1.0
+    output: str = "udp"
+    udp_target: tuple[str, int] = DEFAULT_RADIO_UDP
+    strength: FovStrengthModel = field(default_factory=FovStrengthModel)
+
+    def __post_init__(self):
+        if self.output not in ("udp", "mavlink"):
+            raise ValueError(f"radio output must be 'udp' or 'mavlink', got {self.output!r}")
+        if not (0 < self.rate_hz <= 100):
+            raise ValueError(f"radio rate_hz must be in (0, 100], got {self.rate_hz!r}")
+
+
+@dataclass(frozen=True)
+class BridgeConfig:
+    autopilot: AutopilotConfig = field(default_factory=AutopilotConfig)
+    vehicle: VehicleConfig = field(default_factory=VehicleConfig)
+    clock: ClockConfig = field(default_factory=ClockConfig)
+    listen: tuple[str, ...] = DEFAULT_LISTEN
+    connect: tuple[str, ...] = DEFAULT_CONNECT
+    search_field: FieldConfig = field(default_factory=FieldConfig)
+    emitter: EmitterConfig = field(default_factory=EmitterConfig)
+    radio: RadioConfig = field(default_factory=RadioConfig)
+    faults: FaultConfig = field(default_factory=FaultConfig)
+    seed: int = 0
+    echo_statustext: bool = False
+
+
+class Bridge:
+    """Builds every part from a BridgeConfig and runs the loop (``run`` or ``start``)."""
+
+    def __init__(self, config: BridgeConfig):
+        self.config = config
+        seeds = np.random.SeedSequence(config.seed).spawn(4)
+        rng_emitter, rng_radio, rng_link, rng_radio_faults = (np.random.default_rng(s)
+                                                               for s in seeds)
+        ap_cfg = config.autopilot
+        self.clock = SimClock(config.clock)
+        self.encoder = Encoder(ap_cfg.system_id, ap_cfg.component_id)
+        specs = [LinkSpec.parse(s, listen=True) for s in config.listen]
+        specs += [LinkSpec.parse(s, listen=False) for s in config.connect]
+        self.hub = LinkHub(specs, LinkImpairment(config.faults.link, rng_link))
+        self.autopilot = Autopilot(ap_cfg, config.vehicle, self.encoder.mav, self._broadcast)
+        for mc in config.faults.pilot.mode_changes:
+            self.autopilot.flavour.mode(mc.mode)  # unknown names fail now, not mid-flight
+        self.telemetry = TelemetryScheduler(
+            {k: v for k, v in DEFAULT_INTERVALS_S.items() if self.autopilot.supported(k)})
+        self.commands = CommandHandler(self.autopilot, self.telemetry, self.encoder.mav)
+        home = ap_cfg.home
+        f = config.search_field
+        field_origin = GeoOrigin(
+            home.lat_deg if f.origin_lat_deg is None else f.origin_lat_deg,
+            home.lon_deg if f.origin_lon_deg is None else f.origin_lon_deg, home.alt_m)
+        self.emitter = Emitter.place(field_origin, home, field_ne_m=config.emitter.field_ne_m,
+                                     latlon=config.emitter.latlon, field_size_m=f.size_m,
+                                     rng=rng_emitter)
+        self.payload: RadioPayload | None = None
+        self.radio_out = None
+        rc = config.radio
+        if rc.sensor is not None:
+            self.payload = RadioPayload(rc.sensor, self.emitter, rc.strength,
+                                        RadioImpairment(config.faults.radio, rng_radio_faults),
+                                        rng_radio)
+            if rc.output == "udp":
+                self.radio_out = UdpRadioOutput(*rc.udp_target)
+            else:
+                self.radio_out = MavlinkRadioOutput(ap_cfg.system_id, self._send_payload)
+        self._next_radio_s = 1.0 / rc.rate_hz
+        self._next_payload_hb_s = 0.0
+        self._self_ids = {(ap_cfg.system_id, ap_cfg.component_id)}
+        if isinstance(self.radio_out, MavlinkRadioOutput):
+            self._self_ids.add((ap_cfg.system_id, self.radio_out.encoder.component_id))
+        self._gps_lost = False
+        self._mode_changes = sorted(config.faults.pilot.mode_changes, key=lambda m: m.t_s)
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self.readings_sent = 0
+        self.error: BaseException | None = None
+
+    # -- output ---------------------------------------------------------------------------------
+
+    @property
+    def now_s(self) -> float:
+        return self.clock.now_s
+
+    def _broadcast(self, msg) -> None:
+        if msg is None:
+            return
+        if self.config.echo_statustext and msg.get_type() == "STATUSTEXT":
+            print(f"[{self.now_s:9.2f}] {msg.text}", file=sys.stderr, flush=True)
+        self.hub.send(self.encoder.pack(msg), self.now_s)
+
+    def _send_payload(self, data: bytes) -> None:
+        self.hub.send(data, self.now_s)
+
+    # -- simulation step ------------------------------------------------------------------------
+
+    def _faults_step(self, t: float) -> None:
+        lost = any(iv.contains(t) for iv in self.config.faults.gps.loss)
+        if lost != self._gps_lost:
+            self._gps_lost = lost
+            self.autopilot.set_gps_lost(lost)
+        while self._mode_changes and self._mode_changes[0].t_s <= t:
+            self.autopilot.pilot_mode_change(self._mode_changes.pop(0).mode)
+        self.hub.inject_garbage(t)
+
+    def _radio_step(self, t: float) -> None:
+        if self.payload is None:
+            return
+        out = self.radio_out
+        if isinstance(out, MavlinkRadioOutput) and t >= self._next_payload_hb_s:
+            self._next_payload_hb_s = t + 1.0
+            out.heartbeat()
+        if isinstance(out, UdpRadioOutput):
+            for _ in range(self.payload.impairment.garbage.count_due(t)):
+                out.send_raw(self.payload.garbage(self.clock.time_boot_ms))
+        if t + 1e-9 < self._next_radio_s:
+            return
+        self._next_radio_s += 1.0 / self.config.radio.rate_hz
+        n, e, yaw = self.autopilot.true_pose()
+        reading = self.payload.measure(self.clock.time_boot_ms, t, n, e, yaw)
+        if reading is not None:
+            out.send(reading)
+            self.readings_sent += 1
+
+    def _step(self) -> None:
+        t = self.clock.advance()
+        for msg, ch in self.hub.due(t):
+            src = (msg.get_srcSystem(), msg.get_srcComponent())
+            if src in self._self_ids:
+                continue  # our own packets echoed back by a router
+            try:
+                self.commands.handle(msg, lambda m, ch=ch: self._reply(m, ch))
+            except Exception as e:  # noqa: BLE001 - one bad message must not kill the vehicle
+                self.autopilot.status_text(f"handler error {type(e).__name__}")
+            self.hub.forward(msg, ch, t, self._self_ids)
+        self._faults_step(t)
+        self.autopilot.step(t, self.clock.config.step_s)
+        for name in self.telemetry.due(t):
+            self._broadcast(self.autopilot.build(name))
+        self._radio_step(t)
+
+    def _reply(self, msg, ch) -> None:
+        if msg is not None:
+            self.hub.send(self.encoder.pack(msg), self.now_s, to=ch)
+
+    # -- loop -----------------------------------------------------------------------------------
+
+    def run(self, duration_s: float = math.inf) -> None:
+        """Run until ``stop()`` or ``duration_s`` of simulated time."""
+        try:
+            while not self._stop.is_set() and self.now_s < duration_s:
+                n = min(self.clock.steps_due(), 200)
+                for _ in range(n):
+                    self._step()
+                wait = 0.0 if n else max(0.0, self.clock.wall_due_s() - self.clock.wall_s())
+                self.hub.poll(min(wait, 0.05), self.now_s)
+        except BaseException as e:
+            self.error = e
+            raise
+        finally:
+            self.close()
+
+    def start(self) -> Bridge:
+        """Run in a daemon thread (tests); ``stop()`` ends it."""
+        self._thread = threading.Thread(target=self.run, name="sim-bridge", daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self, timeout_s: float = 5.0) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout_s)
+
+    def close(self) -> None:
+        self.hub.close()
+        if self.radio_out is not None:
+            self.radio_out.close()
