@@ -28,7 +28,9 @@ def load_stages(config) -> dict[str, tuple[Callable, Callable]]:
         try:
             module = importlib.import_module(module_name)
         except ModuleNotFoundError as e:
-            if e.name != module_name:
+            if e.name is None or not (
+                module_name == e.name or module_name.startswith(e.name + ".")
+            ):
                 raise
             continue
         stages.update(getattr(module, func)(config))
@@ -42,7 +44,9 @@ def time_stage(setup: Callable, fn: Callable, min_repeats: int = 20, budget_s: f
         fn(inputs)
     times = []
     start = time.perf_counter()
-    while len(times) < 2000 and (len(times) < min_repeats or time.perf_counter() - start < budget_s):
+    while len(times) < 2000 and (
+        len(times) < min_repeats or time.perf_counter() - start < budget_s
+    ):
         t0 = time.perf_counter()
         fn(inputs)
         times.append((time.perf_counter() - t0) * 1e3)
@@ -55,4 +59,8 @@ def time_stage(setup: Callable, fn: Callable, min_repeats: int = 20, budget_s: f
 
 
 def machine_description() -> str:
-    return f"{platform.machine()} {platform.processor() or ''} {os.cpu_count()} cpus, {platform.python_implementation()} {platform.python_version()}".replace("  ", " ")
+    cpu = platform.processor() or platform.machine()
+    return (
+        f"{cpu}, {os.cpu_count()} cpus, "
+        f"{platform.python_implementation()} {platform.python_version()}"
+    )

@@ -31,7 +31,7 @@ def _available():
             yield name, importlib.import_module(module)
         except ModuleNotFoundError as e:
             # A subcommand whose module is not written yet is simply absent.
-            if e.name != module:
+            if e.name is None or not (module == e.name or module.startswith(e.name + ".")):
                 raise
 
 

@@ -36,6 +36,9 @@ class GridConfig:
     n: int = 28
     headings: int = 36
 
+    def __post_init__(self):
+        Grid(n=self.n, headings=self.headings)  # same checks as the geometry
+
 
 @dataclass(frozen=True)
 class SensorConfig:
@@ -51,11 +54,21 @@ class FilterConfig:
     floor: float = 1e-6
     diffusion: float = 0.0
 
+    def __post_init__(self):
+        if not 0.0 <= self.floor < 1.0:
+            raise ValueError(f"floor must be in [0, 1), got {self.floor!r}")
+        if not 0.0 <= self.diffusion < 1.0:
+            raise ValueError(f"diffusion must be in [0, 1), got {self.diffusion!r}")
+
 
 @dataclass(frozen=True)
 class FourierConfig:
     r2_order: int = 5
     se2_order: int = 17
+
+    def __post_init__(self):
+        if self.r2_order < 1 or self.se2_order < 1:
+            raise ValueError("orders must be >= 1")
 
 
 @dataclass(frozen=True)
@@ -130,7 +143,9 @@ def build(cls, data, path: str = ""):
     unknown = sorted(set(data) - set(fields))
     if unknown:
         where = f"{path}." if path else ""
-        raise ConfigError(f"{where}{unknown[0]}: unknown key (allowed: {', '.join(sorted(fields))})")
+        raise ConfigError(
+            f"{where}{unknown[0]}: unknown key (allowed: {', '.join(sorted(fields))})"
+        )
     kwargs = {}
     for name, value in data.items():
         key = f"{path}.{name}" if path else name

@@ -2,10 +2,9 @@ import numpy as np
 import pytest
 
 from onboard.geometry import Grid
-from onboard.infomaps import ExactMaps, as_distribution
+from onboard.infomaps import ExactMaps, as_distribution, reference
 from onboard.infomaps.correlate import OffsetCorrelator
 from onboard.sensors import BearingSensor, FovSensor
-from tests import reference
 from tests.conftest import random_belief
 
 KINDS = ["dirichlet", "peaked", "sparse"]

@@ -1,4 +1,8 @@
-"""Brute-force references written straight from the equations of SPEC.md (slow; tests only)."""
+"""Brute-force references written straight from the equations of SPEC.md.
+
+Slow on purpose: the tests check the fast maps against these loops, and ``onboard bench`` times
+them once as ``reference_ms``.
+"""
 
 from __future__ import annotations
 

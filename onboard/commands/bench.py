@@ -1,0 +1,191 @@
+"""``onboard bench``: time each pipeline stage on this machine.
+
+Each stage is timed single-threaded (the figure that ``stages.NAME.median_ms`` reports) and
+with the default thread count (``*_default_threads``), after warm-up, median and 90th
+percentile over at least 20 repeats or one second. The plain-loop references are timed once
+per map type (``reference_ms``).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+
+HELP = "time each stage (filter, maps, coefficients, networks, planning) on this machine"
+
+
+def add_arguments(p):
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--config", help="YAML configuration (grid size etc.)")
+    p.add_argument("--n", type=int, help="override the grid size n (to see how stages scale)")
+    p.add_argument("--stages", help="comma-separated name prefixes to run (default: all)")
+    p.add_argument("--budget-s", type=float, default=1.0, help="seconds of repeats per stage")
+    p.add_argument("--no-reference", action="store_true", help="skip the plain-loop references")
+
+
+def _config(args):
+    import dataclasses
+
+    from onboard.config import load_config
+
+    config = load_config(args.config)
+    if args.n:
+        config = dataclasses.replace(config, grid=dataclasses.replace(config.grid, n=args.n))
+    return config
+
+
+def _inputs(config, modality: str, metric: str):
+    """A realistic belief (after a few readings) and its exact map, for timing."""
+    import numpy as np
+
+    from onboard.examples import example_belief
+    from onboard.mappers import ExactMapper
+
+    grid = config.grid_geometry
+    belief = example_belief(grid)
+    mapper = ExactMapper(grid, config.sensor_for(modality), metric)
+    return {
+        "belief": belief,
+        "mapper": mapper,
+        "map": mapper.map(belief),
+        "rng": np.random.default_rng(0),
+    }
+
+
+def core_stages(config):
+    """Filter updates, exact maps and coefficients."""
+    from onboard.belief import HistogramFilter
+    from onboard.infomaps import ExactMaps
+    from onboard.mappers import basis_for
+    from onboard.sensors import Pose
+
+    grid = config.grid_geometry
+    bearing, fov = config.sensor_for("bearing"), config.sensor_for("fov")
+
+    def filter_setup(sensor, z):
+        def setup():
+            f = HistogramFilter(grid, sensor, floor=config.filter.floor)
+            return f, z, Pose(0.3 * grid.size_m, 0.6 * grid.size_m, 40.0)
+
+        return setup
+
+    def filter_step(inp):
+        f, z, pose = inp
+        f.update(z, pose)
+        if f.updates > 50:
+            f.reset()
+
+    def map_setup(sensor, metric):
+        def setup():
+            inp = _inputs(config, sensor.modality, metric)
+            maps = ExactMaps(grid, sensor)
+            maps.raw(inp["belief"], metric)  # build kernels outside the timing
+            return maps, inp["belief"], metric
+
+        return setup
+
+    def map_step(inp):
+        maps, belief, metric = inp
+        maps.distribution(belief, metric)
+
+    def coef_setup(sensor, metric):
+        def setup():
+            inp = _inputs(config, sensor.modality, metric)
+            return basis_for(grid, sensor, config.fourier.r2_order, config.fourier.se2_order), inp[
+                "map"
+            ]
+
+        return setup
+
+    return {
+        "filter.bearing": (filter_setup(bearing, 123.0), filter_step),
+        "filter.fov": (filter_setup(fov, 1), filter_step),
+        "map.bearing.mutual.exact": (map_setup(bearing, "mutual"), map_step),
+        "map.bearing.fisher.exact": (map_setup(bearing, "fisher"), map_step),
+        "map.fov.mutual.exact": (map_setup(fov, "mutual"), map_step),
+        "coef.r2": (coef_setup(bearing, "mutual"), lambda inp: inp[0].coefficients(inp[1])),
+        "coef.se2": (coef_setup(fov, "mutual"), lambda inp: inp[0].coefficients(inp[1])),
+    }
+
+
+def reference_stages(config):
+    """Plain-loop references, timed once each (see ``onboard.infomaps.reference``)."""
+    from onboard.infomaps import reference
+
+    grid = config.grid_geometry
+    bearing, fov = config.sensor_for("bearing"), config.sensor_for("fov")
+
+    def once(fn, sensor):
+        def call():
+            from onboard.examples import example_belief
+
+            b = example_belief(grid)
+            t0 = time.perf_counter()
+            fn(b, grid, sensor)
+            return (time.perf_counter() - t0) * 1e3
+
+        return call
+
+    return {
+        "_reference.map.bearing.mutual.exact": once(reference.bearing_mi, bearing),
+        "_reference.map.bearing.fisher.exact": once(reference.bearing_fisher, bearing),
+        "_reference.map.fov.mutual.exact": once(reference.fov_mi, fov),
+    }
+
+
+def run(args) -> int:
+
+    import torch
+    from threadpoolctl import threadpool_limits
+
+    from onboard.bench import load_stages, machine_description, time_stage
+
+    config = _config(args)
+    stages = load_stages(config)
+    prefixes = [s.strip() for s in args.stages.split(",")] if args.stages else None
+    default_threads = torch.get_num_threads()
+    out = {"stages": {}, "threads": default_threads, "machine": machine_description()}
+    out["grid_n"] = config.grid.n
+    references = {}
+    for name, spec in stages.items():
+        if name.startswith("_reference."):
+            real = name[len("_reference.") :]
+            if args.no_reference or (prefixes and not any(real.startswith(p) for p in prefixes)):
+                continue
+            with threadpool_limits(1):
+                references[real] = spec()
+            continue
+        if prefixes and not any(name.startswith(p) for p in prefixes):
+            continue
+        setup, fn = spec
+        torch.set_num_threads(1)
+        with threadpool_limits(1):
+            single = time_stage(setup, fn, budget_s=args.budget_s)
+        torch.set_num_threads(default_threads)
+        multi = time_stage(setup, fn, budget_s=args.budget_s)
+        out["stages"][name] = {
+            "median_ms": single["median_ms"],
+            "p90_ms": single["p90_ms"],
+            "median_ms_default_threads": multi["median_ms"],
+            "p90_ms_default_threads": multi["p90_ms"],
+            "repeats": single["repeats"],
+        }
+        if not args.json:
+            print(
+                f"{name:34s} median {single['median_ms']:9.3f} ms  p90 {single['p90_ms']:9.3f} ms"
+                f"   ({default_threads} threads: {multi['median_ms']:.3f} ms)",
+                flush=True,
+            )
+    for name, ms in references.items():
+        if name in out["stages"]:
+            out["stages"][name]["reference_ms"] = ms
+    out["reference_ms"] = references
+    if args.json:
+        print(json.dumps(out, indent=1))
+    else:
+        for name, ms in references.items():
+            fast = out["stages"].get(name, {}).get("median_ms")
+            ratio = f"  ({ms / fast:,.0f}x the fast path)" if fast else ""
+            print(f"reference {name:28s} {ms:12.1f} ms{ratio}")
+        print(f"machine: {out['machine']}; default threads {default_threads}; n = {config.grid.n}")
+    return 0

@@ -1,0 +1,52 @@
+"""Pictures of beliefs, maps and trajectories (matplotlib, no display needed)."""
+
+from __future__ import annotations
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from onboard.geometry import Grid  # noqa: E402
+
+
+def _show(ax, arr, grid: Grid, title: str, cmap="viridis"):
+    # Arrays are [north, east]; draw east to the right and north up.
+    im = ax.imshow(arr, origin="lower", extent=(0, grid.size_m, 0, grid.size_m), cmap=cmap)
+    ax.set_xlabel("east (m)")
+    ax.set_ylabel("north (m)")
+    ax.set_title(title)
+    return im
+
+
+def plot_belief_and_map(belief, phi, grid: Grid, path, title: str = "", headings=(0, 9, 18, 27)):
+    """Belief beside its map; an FOV map is shown at a few headings."""
+    panels = [("belief", belief)]
+    if phi.ndim == 3:
+        for k in headings:
+            panels.append((f"map, heading {grid.headings_deg[k]:.0f} deg", phi[:, :, k]))
+    else:
+        panels.append(("map", phi))
+    fig, axes = plt.subplots(1, len(panels), figsize=(4 * len(panels), 4), squeeze=False)
+    for ax, (name, arr) in zip(axes[0], panels, strict=True):
+        _show(ax, arr, grid, name)
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
+def plot_trajectory(belief, grid: Grid, north_m, east_m, path, target_ne=None, title: str = ""):
+    """A trajectory over the belief, with the true emitter if known."""
+    fig, ax = plt.subplots(figsize=(5, 5))
+    _show(ax, belief, grid, title or "trajectory over belief", cmap="magma")
+    ax.plot(np.asarray(east_m), np.asarray(north_m), "c-", lw=1.2, label="trajectory")
+    ax.plot(east_m[0], north_m[0], "go", label="start")
+    if target_ne is not None:
+        ax.plot(target_ne[1], target_ne[0], "w*", ms=12, label="emitter")
+    ax.legend(loc="upper right", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)

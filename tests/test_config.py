@@ -1,0 +1,42 @@
+import pytest
+
+from onboard.config import Config, ConfigError, build, load_config
+
+
+def test_defaults_and_empty_file(tmp_path):
+    p = tmp_path / "c.yaml"
+    p.write_text("")
+    assert load_config(p) == Config() == load_config(None)
+    c = Config()
+    assert c.grid_geometry.n == 28 and c.grid_geometry.size_m == 200.0
+    assert c.sensor_for("bearing").sigma_deg == 10.0
+
+
+@pytest.mark.parametrize(
+    "data,message",
+    [
+        ({"grid": {"m": 3}}, "grid.m: unknown key"),
+        ({"grid": {"n": "28"}}, "grid.n: must be an integer"),
+        ({"grid": {"n": 1}}, "grid: grid n must be an integer >= 2"),
+        ({"sensor": {"modality": "radar"}}, "sensor.modality: must be one of"),
+        ({"sensor": {"fov": {"p_front": 1.5}}}, "sensor.fov: fov p_front must be in (0, 1)"),
+        (
+            {"sensor": {"bearing": {"sigma_deg": True}}},
+            "sensor.bearing.sigma_deg: must be a number",
+        ),
+        ({"field": {"origin": {"lat_deg": 95}}}, "field.origin: origin lat_deg"),
+        ({"field": []}, "field: must be a mapping"),
+    ],
+)
+def test_bad_values_name_the_key(data, message):
+    with pytest.raises(ConfigError) as e:
+        build(Config, data)
+    assert message in str(e.value)
+
+
+def test_missing_and_invalid_files(tmp_path):
+    with pytest.raises(ConfigError, match="does not exist"):
+        load_config(tmp_path / "nope.yaml")
+    (tmp_path / "bad.yaml").write_text("grid: [unclosed")
+    with pytest.raises(ConfigError, match="not valid YAML"):
+        load_config(tmp_path / "bad.yaml")
