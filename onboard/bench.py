@@ -18,6 +18,7 @@ from collections.abc import Callable
 PROVIDERS = [
     "onboard.commands.bench:core_stages",
     "onboard.commands.bench:reference_stages",
+    "models.bench_stages:network_stages",
 ]
 
 

@@ -58,3 +58,52 @@ class ExactMapper:
 
     def coefficients(self, belief: np.ndarray) -> np.ndarray:
         return self.basis.coefficients(self.map(belief))
+
+
+class NetworkMapper:
+    """Network maps and coefficients from the shipped checkpoints (``models/*.pt``).
+
+    Loading refuses a checkpoint whose grid, sensor parameters, metric or Fourier order differ
+    from the ones given (``models.checkpoint.CheckpointMismatch``, a ``ValueError``); a missing
+    checkpoint raises ``FileNotFoundError``. Inference runs single-threaded without gradients.
+    """
+
+    name = "network"
+
+    def __init__(self, grid: Grid, sensor: Sensor, metric: str, basis=None,
+                 folder=None, threads: int | None = 1):
+        # models.checkpoint holds only network definitions and inference, never training code.
+        import torch
+
+        from models.checkpoint import Inference, checkpoint_path
+
+        if metric == "fisher" and sensor.modality != "bearing":
+            raise ValueError(
+                f"metric {metric!r} is not defined for the {sensor.modality} sensor "
+                "(Fisher information needs the bearing sensor)"
+            )
+        if threads is not None:
+            torch.set_num_threads(threads)
+        self.grid = grid
+        self.sensor = sensor
+        self.metric = metric
+        self.basis = basis if basis is not None else basis_for(grid, sensor)
+        order = self.basis.order
+        m, k = sensor.modality, metric
+        self._map = Inference.load(checkpoint_path(m, k, "map", folder), grid, sensor, k, order)
+        self._coef = Inference.load(checkpoint_path(m, k, "coef", folder), grid, sensor, k, order)
+
+    def map(self, belief: np.ndarray) -> np.ndarray:
+        return self._map.map(belief)
+
+    def coefficients(self, belief: np.ndarray) -> np.ndarray:
+        return self._coef.coefficients(belief)
+
+
+def make_mapper(method: str, grid: Grid, sensor: Sensor, metric: str, basis=None) -> MapProvider:
+    """``"exact"`` -> ``ExactMapper``; ``"network"`` -> ``NetworkMapper`` on the shipped weights."""
+    if method == "exact":
+        return ExactMapper(grid, sensor, metric, basis)
+    if method == "network":
+        return NetworkMapper(grid, sensor, metric, basis)
+    raise ValueError(f"map method must be 'exact' or 'network', got {method!r}")

@@ -1,0 +1,30 @@
+"""``onboard bench`` stages for the shipped networks (single-threaded inference, no gradients)."""
+
+from __future__ import annotations
+
+CASES = (("bearing", "fisher"), ("bearing", "mutual"), ("fov", "mutual"))
+
+
+def network_stages(config):
+    """``map.<modality>.<metric>.network`` and ``coef.<modality>.<metric>.network``."""
+    from onboard.examples import example_belief
+    from onboard.mappers import NetworkMapper, basis_for
+
+    grid = config.grid_geometry
+    stages = {}
+
+    def setup_for(modality, metric):
+        def setup():
+            sensor = config.sensor_for(modality)
+            basis = basis_for(grid, sensor, config.fourier.r2_order, config.fourier.se2_order)
+            return NetworkMapper(grid, sensor, metric, basis, threads=1), example_belief(grid)
+
+        return setup
+
+    for modality, metric in CASES:
+        setup = setup_for(modality, metric)
+        stages[f"map.{modality}.{metric}.network"] = (setup, lambda inp: inp[0].map(inp[1]))
+        stages[f"coef.{modality}.{metric}.network"] = (
+            setup, lambda inp: inp[0].coefficients(inp[1])
+        )
+    return stages

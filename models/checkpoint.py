@@ -1,0 +1,161 @@
+"""Checkpoints and inference: what the onboard service imports (never the training code).
+
+A checkpoint is a ``torch.save`` of a plain dict (loadable with ``weights_only=True``):
+
+``kind`` ("map" | "coef"), ``modality``, ``metric``, ``net_config``, ``state_dict``,
+``grid`` {size_m, n, headings}, ``sensor`` (``Sensor.params()``), ``features`` (input
+normalisation), ``fourier_order``, ``coef_mean`` / ``coef_scale`` (coefficient networks), and
+``meta`` (training facts for the model card).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from models.coefs import from_vector
+from models.nets import BeliefFeatures, build
+from onboard.geometry import Grid
+from onboard.sensors import Sensor
+
+MODELS_DIR = Path(__file__).resolve().parent
+
+
+class CheckpointMismatch(ValueError):
+    """A checkpoint was trained for another grid, sensor, metric or Fourier order."""
+
+
+def checkpoint_path(modality: str, metric: str, kind: str, folder: Path | None = None) -> Path:
+    return Path(folder or MODELS_DIR) / f"{modality}_{metric}_{kind}.pt"
+
+
+def grid_params(grid: Grid) -> dict:
+    return {"size_m": float(grid.size_m), "n": int(grid.n), "headings": int(grid.headings)}
+
+
+def _diff(name: str, stored: dict, wanted: dict) -> list[str]:
+    out = []
+    for k in sorted(set(stored) | set(wanted)):
+        a, b = stored.get(k), wanted.get(k)
+        if a != b:
+            out.append(f"{name}.{k}: checkpoint has {a!r}, configuration has {b!r}")
+    return out
+
+
+def check_compatible(ckpt: dict, grid: Grid, sensor: Sensor, metric: str | None = None,
+                     fourier_order: int | None = None, source: str = "checkpoint") -> None:
+    """Raise ``CheckpointMismatch`` naming every grid / sensor field that differs."""
+    problems = _diff("grid", ckpt["grid"], grid_params(grid))
+    problems += _diff("sensor", ckpt["sensor"], sensor.params())
+    if metric is not None and ckpt["metric"] != metric:
+        problems.append(f"metric: checkpoint has {ckpt['metric']!r}, wanted {metric!r}")
+    if (fourier_order is not None and ckpt["kind"] == "coef"
+            and ckpt["fourier_order"] != fourier_order):
+        problems.append(
+            f"fourier order: checkpoint has {ckpt['fourier_order']!r}, "
+            f"configuration has {fourier_order!r}"
+        )
+    if problems:
+        detail = "; ".join(problems)
+        raise CheckpointMismatch(f"{source} does not match the configuration: {detail}")
+
+
+def save_checkpoint(path: Path, net: torch.nn.Module, *, kind: str, modality: str, metric: str,
+                    grid: Grid, sensor: Sensor, features: BeliefFeatures, fourier_order: int,
+                    coef_mean: np.ndarray | None = None, coef_scale: float | None = None,
+                    meta: dict | None = None) -> None:
+    from dataclasses import asdict
+
+    ckpt = {
+        "format": 1,
+        "kind": kind,
+        "modality": modality,
+        "metric": metric,
+        "net_config": asdict(net.cfg),
+        "state_dict": {k: v.detach().cpu().clone() for k, v in net.state_dict().items()},
+        "grid": grid_params(grid),
+        "sensor": sensor.params(),
+        "features": asdict(features),
+        "fourier_order": int(fourier_order),
+        "coef_mean": None if coef_mean is None else torch.as_tensor(coef_mean, dtype=torch.float32),
+        "coef_scale": None if coef_scale is None else float(coef_scale),
+        "meta": meta or {},
+    }
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    torch.save(ckpt, path)
+
+
+def read_checkpoint(path: Path) -> dict:
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(
+            f"network checkpoint {str(path)!r} does not exist (train it with `onboard train`)"
+        )
+    return torch.load(path, map_location="cpu", weights_only=True)
+
+
+class Inference:
+    """A loaded network: numpy belief in, numpy map or coefficients out, no gradients.
+
+    Maps come back as float64 distributions ``(n, n)`` / ``(n, n, H)``; coefficients as the
+    basis' own array (cosine ``(K+1, K+1)`` real; SE(2) ``(2K+1, 2K+1, K)`` complex, rebuilt from
+    the predicted ``q >= 0`` half by conjugate symmetry).
+    """
+
+    def __init__(self, ckpt: dict, source: str = "checkpoint"):
+        self.ckpt = ckpt
+        self.source = source
+        self.kind = ckpt["kind"]
+        self.modality = ckpt["modality"]
+        self.metric = ckpt["metric"]
+        self.order = ckpt["fourier_order"]
+        self.net = build(self.kind, ckpt["net_config"]).eval()
+        self.net.load_state_dict(ckpt["state_dict"])
+        for p in self.net.parameters():
+            p.requires_grad_(False)
+        self.features = BeliefFeatures(**ckpt["features"])
+        self.n = ckpt["grid"]["n"]
+        self.headings = ckpt["grid"]["headings"]
+        if self.kind == "coef":
+            self._mean = ckpt["coef_mean"]
+            self._scale = ckpt["coef_scale"]
+
+    @classmethod
+    def load(cls, path: Path, grid: Grid, sensor: Sensor, metric: str | None = None,
+             fourier_order: int | None = None) -> Inference:
+        ckpt = read_checkpoint(path)
+        check_compatible(ckpt, grid, sensor, metric, fourier_order, source=str(path))
+        return cls(ckpt, source=str(path))
+
+    def _input(self, belief: np.ndarray) -> torch.Tensor:
+        b = np.asarray(belief, dtype=np.float32)
+        if b.shape != (self.n, self.n):
+            raise ValueError(f"belief must have shape ({self.n}, {self.n}), got {b.shape}")
+        return self.features(torch.from_numpy(b)[None])
+
+    def raw(self, beliefs: torch.Tensor) -> torch.Tensor:
+        """Batch forward on ``(B, n, n)`` float32 beliefs (log-map or normalised coefficients)."""
+        with torch.inference_mode():
+            return self.net(self.features(beliefs))
+
+    def map(self, belief: np.ndarray) -> np.ndarray:
+        if self.kind != "map":
+            raise ValueError(f"{self.source} is a coefficient network, not a map network")
+        with torch.inference_mode():
+            log_q = self.net(self._input(belief))[0]
+        q = np.exp(log_q.numpy().astype(np.float64))
+        return q / q.sum()
+
+    def coefficients(self, belief: np.ndarray) -> np.ndarray:
+        if self.kind != "coef":
+            raise ValueError(f"{self.source} is a map network, not a coefficient network")
+        with torch.inference_mode():
+            y = self.net(self._input(belief))[0] * self._scale + self._mean
+        return self.decode(y.numpy())
+
+    def decode(self, y: np.ndarray) -> np.ndarray:
+        """Denormalised flat network output -> the basis' coefficient array."""
+        return from_vector(y, self.modality, self.order)

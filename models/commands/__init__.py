@@ -1,0 +1,1 @@
+"""``onboard train`` and ``onboard evaluate`` (imported only when run)."""

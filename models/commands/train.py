@@ -1,0 +1,56 @@
+"""``onboard train``: generate or load search data and train map / coefficient networks."""
+
+from __future__ import annotations
+
+HELP = "train the neural information-map networks (map and/or coefficient) for one case"
+
+
+def add_arguments(parser) -> None:
+    parser.add_argument("--modality", required=True, choices=["bearing", "fov"])
+    parser.add_argument("--metric", required=True, choices=["fisher", "mutual"])
+    parser.add_argument("--kind", default="both", choices=["map", "coef", "both"])
+    parser.add_argument("--seed", type=int, default=0, help="data and initialisation seed")
+    parser.add_argument("--dry-run", action="store_true",
+                        help="tiny data, two epochs, nothing cached (writes to runs/dry-run)")
+    parser.add_argument("--config", default=None, help="YAML configuration (grid, sensor)")
+    parser.add_argument("--out", default=None, help="checkpoint folder (default: models/)")
+    parser.add_argument("--workers", type=int, default=2, help="processes for data generation")
+    parser.add_argument("--epochs", type=int, default=None)
+    parser.add_argument("--time-budget-s", type=float, default=None,
+                        help="stop training a network after this many seconds")
+    parser.add_argument("--coef-loss", default=None, choices=["l1", "mse"])
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+
+def run(args) -> int:
+    import logging
+    from dataclasses import replace
+    from pathlib import Path
+
+    from models.train import TrainSettings, train_case
+    from onboard.config import load_config
+
+    log = logging.getLogger("onboard.train")
+    cfg = load_config(args.config)
+    grid = cfg.grid_geometry
+    sensor = cfg.sensor_for(args.modality)
+    if args.metric == "fisher" and args.modality != "bearing":
+        log.error("metric 'fisher' is defined only for the bearing sensor")
+        return 2
+    settings = TrainSettings()
+    for field, value in (("epochs", args.epochs), ("time_budget_s", args.time_budget_s),
+                         ("coef_loss", args.coef_loss)):
+        if value is not None:
+            settings = replace(settings, **{field: value})
+    out = Path(args.out) if args.out else (Path("runs/dry-run") if args.dry_run else None)
+    kinds = ["map", "coef"] if args.kind == "both" else [args.kind]
+    for kind in kinds:
+        summary = train_case(
+            grid, sensor, args.metric, kind, seed=args.seed, dry_run=args.dry_run, out_dir=out,
+            workers=args.workers, settings=settings, r2_order=cfg.fourier.r2_order,
+            se2_order=cfg.fourier.se2_order, progress=not args.no_progress,
+        )
+        m = summary["metrics"]
+        log.info("%s: %s, %.0f s", summary["path"],
+                 ", ".join(f"{k} {v:.5g}" for k, v in m.items()), summary["train_time_s"])
+    return 0

@@ -1,0 +1,148 @@
+"""Network definitions: belief -> information map, and belief -> Fourier coefficients.
+
+Both read a belief ``(n, n)`` through the same input features (``BeliefFeatures``):
+``b n^2`` (mean 1) and ``clip(log(b n^2), -log_clip) / log_scale``; the log channel carries
+the low-mass structure that decides where information is, the linear channel the peak.
+
+- ``MapNet`` (paper section IV-A): strided convolutions down to ``n/4``, a fully connected
+  bottleneck, transposed convolutions back to ``n`` (with U-Net skips from the encoder, which
+  keep the sharp structure of Fisher maps), and a log-softmax over *all* sensor states, so the
+  output is a distribution: ``(n, n)`` for bearing, ``(n, n, H)`` for FOV (heading last).
+  Trained with ``D(phi || phi_nn)``.
+- ``CoefNet``: the same encoder, then fully connected layers to the coefficients: the cosine
+  array ``(K+1, K+1)`` for bearing, the ``q >= 0`` half of the SE(2) array as real and imaginary
+  parts for FOV (``2 x (K+1) x (2K+1) x K`` numbers). Outputs are in normalised units
+  (``(coef - mean) / scale``, both stored in the checkpoint).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+
+@dataclass(frozen=True)
+class BeliefFeatures:
+    """Input normalisation; stored in checkpoints."""
+
+    log_clip: float = 20.0
+    log_scale: float = 10.0
+
+    def __call__(self, belief: torch.Tensor) -> torch.Tensor:
+        """``(B, n, n)`` beliefs (any scale) -> ``(B, 2, n, n)`` features."""
+        b = belief / belief.sum(dim=(-2, -1), keepdim=True)
+        n2 = b.shape[-1] * b.shape[-2]
+        x = b * n2
+        lg = torch.log(torch.clamp(x, min=math.exp(-self.log_clip))) / self.log_scale
+        return torch.stack([x, lg], dim=1)
+
+
+@dataclass(frozen=True)
+class MapNetConfig:
+    n: int = 28
+    out_channels: int = 1  # 1 for bearing maps, H for FOV maps
+    c1: int = 16
+    c2: int = 32
+    c3: int = 32
+    hidden: int = 128
+
+
+@dataclass(frozen=True)
+class CoefNetConfig:
+    n: int = 28
+    out_dim: int = 36
+    c1: int = 16
+    c2: int = 32
+    c3: int = 32
+    hidden: int = 256
+    hidden2: int = 128
+
+
+class _Encoder(nn.Module):
+    """Convolutions ``n -> n/2 -> n/4`` (n divisible by 4)."""
+
+    def __init__(self, n: int, c1: int, c2: int, c3: int):
+        super().__init__()
+        if n % 4:
+            raise ValueError(f"networks need the grid n divisible by 4, got {n}")
+        self.conv1 = nn.Conv2d(2, c1, 5, padding=2)
+        self.conv2 = nn.Conv2d(c1, c2, 3, stride=2, padding=1)
+        self.conv3 = nn.Conv2d(c2, c3, 3, stride=2, padding=1)
+
+    def forward(self, x):
+        h1 = F.relu(self.conv1(x))
+        h2 = F.relu(self.conv2(h1))
+        h3 = F.relu(self.conv3(h2))
+        return h1, h2, h3
+
+
+class MapNet(nn.Module):
+    """Belief features ``(B, 2, n, n)`` -> log-probabilities ``(B, n, n[, H])`` summing to one."""
+
+    def __init__(self, cfg: MapNetConfig):
+        super().__init__()
+        self.cfg = cfg
+        m = cfg.n // 4
+        self.enc = _Encoder(cfg.n, cfg.c1, cfg.c2, cfg.c3)
+        self.fc1 = nn.Linear(cfg.c3 * m * m, cfg.hidden)
+        self.fc2 = nn.Linear(cfg.hidden, cfg.c3 * m * m)
+        self.up1 = nn.ConvTranspose2d(cfg.c3 * 2, cfg.c2, 4, stride=2, padding=1)
+        self.up2 = nn.ConvTranspose2d(cfg.c2 * 2, cfg.c1, 4, stride=2, padding=1)
+        self.out = nn.Conv2d(cfg.c1 * 2, cfg.out_channels, 3, padding=1)
+
+    def forward(self, x):
+        h1, h2, h3 = self.enc(x)
+        b = F.relu(self.fc1(h3.flatten(1)))
+        b = F.relu(self.fc2(b)).view_as(h3)
+        u = F.relu(self.up1(torch.cat([b, h3], 1)))
+        u = F.relu(self.up2(torch.cat([u, h2], 1)))
+        logits = self.out(torch.cat([u, h1], 1))  # (B, C, n, n)
+        if self.cfg.out_channels > 1:
+            logits = logits.permute(0, 2, 3, 1)  # heading last
+        else:
+            logits = logits[:, 0]
+        flat = F.log_softmax(logits.reshape(logits.shape[0], -1), dim=1)
+        return flat.view_as(logits)
+
+
+class CoefNet(nn.Module):
+    """Belief features ``(B, 2, n, n)`` -> normalised coefficients ``(B, out_dim)``."""
+
+    def __init__(self, cfg: CoefNetConfig):
+        super().__init__()
+        self.cfg = cfg
+        m = cfg.n // 4
+        self.enc = _Encoder(cfg.n, cfg.c1, cfg.c2, cfg.c3)
+        self.fc1 = nn.Linear(cfg.c3 * m * m, cfg.hidden)
+        self.fc2 = nn.Linear(cfg.hidden, cfg.hidden2)
+        self.fc3 = nn.Linear(cfg.hidden2, cfg.out_dim)
+
+    def forward(self, x):
+        h = self.enc(x)[-1].flatten(1)
+        h = F.relu(self.fc1(h))
+        h = F.relu(self.fc2(h))
+        return self.fc3(h)
+
+
+def build(kind: str, config: dict) -> nn.Module:
+    if kind == "map":
+        return MapNet(MapNetConfig(**config))
+    if kind == "coef":
+        return CoefNet(CoefNetConfig(**config))
+    raise ValueError(f"network kind must be 'map' or 'coef', got {kind!r}")
+
+
+def config_dict(net: nn.Module) -> dict:
+    return asdict(net.cfg)
+
+
+def kl_loss(log_q: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
+    """Mean over the batch of ``D(p || q) = sum_{p > 0} p (log p - log q)``."""
+    p = p.flatten(1)
+    log_q = log_q.flatten(1)
+    logp = torch.log(torch.where(p > 0, p, torch.ones_like(p)))
+    return (p * (logp - log_q)).sum(1).mean()

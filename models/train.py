@@ -1,0 +1,268 @@
+"""Training: data -> network -> checkpoint and model card (a trainer that knows no model).
+
+``train_case`` loads (or generates) the case's search data, splits it by search (10 % of the
+searches held out), fits one network with Adam, reports the validation loss every epoch, stops
+early when it has not improved for ``patience`` epochs or when the time budget is spent, keeps
+the best epoch's weights, and writes ``models/<modality>_<metric>_<kind>.pt`` plus a card
+``.md`` beside it.
+
+Losses: map networks minimise ``D(phi || phi_nn)`` (the evaluation metric itself; the
+log-softmax output keeps the very peaky Fisher maps representable). Coefficient networks
+minimise the mean absolute error of the normalised coefficients (``--coef-loss l1``, the
+paper's) or the squared error (``mse``); the card records which.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from models.checkpoint import MODELS_DIR, checkpoint_path, save_checkpoint
+from models.coefs import from_vector, reconstruction_kl, to_vectors, vector_size
+from models.data import DataSpec, load_or_generate
+from models.nets import BeliefFeatures, CoefNetConfig, MapNetConfig, build, kl_loss
+from onboard.geometry import Grid
+from onboard.mappers import basis_for
+from onboard.sensors import Sensor
+
+log = logging.getLogger(__name__)
+
+# Searches per controller (x 20 steps). Mixed controllers make the networks robust to beliefs
+# from planners other than the greedy one (see the evaluation's --controller).
+TRAIN_COUNTS = {
+    "bearing": {"greedy": 1200, "random": 400, "lawnmower": 400},
+    "fov": {"greedy": 700, "random": 250, "lawnmower": 250},
+}
+DRY_RUN_COUNTS = {"greedy": 2, "random": 1, "lawnmower": 1}
+
+
+def default_net(kind: str, modality: str, grid: Grid, order: int) -> MapNetConfig | CoefNetConfig:
+    if kind == "map":
+        out = 1 if modality == "bearing" else grid.headings
+        return MapNetConfig(n=grid.n, out_channels=out)
+    if modality == "bearing":
+        return CoefNetConfig(n=grid.n, out_dim=vector_size(modality, order))
+    return CoefNetConfig(n=grid.n, out_dim=vector_size(modality, order), hidden=256, hidden2=64)
+
+
+@dataclass(frozen=True)
+class TrainSettings:
+    epochs: int = 40
+    batch: int = 128
+    lr: float = 2e-3
+    weight_decay: float = 0.0
+    patience: int = 4
+    time_budget_s: float = 840.0
+    coef_loss: str = "l1"
+    threads: int = 2
+    val_fraction: float = 0.1
+
+
+def split_by_search(search_ids: np.ndarray, fraction: float, rng: np.random.Generator):
+    """Row indices of training and validation sets; whole searches go to one side."""
+    ids = np.unique(search_ids)
+    n_val = max(1, int(round(fraction * len(ids))))
+    val_ids = rng.choice(ids, size=n_val, replace=False)
+    is_val = np.isin(search_ids, val_ids)
+    return np.flatnonzero(~is_val), np.flatnonzero(is_val)
+
+
+def _batches(n: int, batch: int, gen: torch.Generator | None):
+    order = torch.randperm(n, generator=gen) if gen is not None else torch.arange(n)
+    for i in range(0, n, batch):
+        yield order[i : i + batch]
+
+
+def fit(net, loss_fn, x, y, x_val, y_val, settings: TrainSettings, gen: torch.Generator,
+        progress: bool = True, label: str = ""):
+    """Adam with a plateau schedule and early stopping; returns the history (best weights kept)."""
+    from tqdm import tqdm
+
+    opt = torch.optim.Adam(net.parameters(), lr=settings.lr, weight_decay=settings.weight_decay)
+    sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, factor=0.5, patience=1)
+    best, best_state, since_best = math.inf, None, 0
+    history = []
+    t0 = time.perf_counter()
+    for epoch in range(1, settings.epochs + 1):
+        net.train()
+        total, count = 0.0, 0
+        steps = math.ceil(len(x) / settings.batch)
+        bar = tqdm(_batches(len(x), settings.batch, gen), total=steps, leave=False,
+                   desc=f"{label} epoch {epoch}", disable=not progress)
+        for idx in bar:
+            loss = loss_fn(net(x[idx]), y[idx])
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            total += loss.item() * len(idx)
+            count += len(idx)
+        net.eval()
+        with torch.inference_mode():
+            val = sum(
+                float(loss_fn(net(x_val[i]), y_val[i])) * len(i)
+                for i in _batches(len(x_val), 512, None)
+            ) / len(x_val)
+        sched.step(val)
+        elapsed = time.perf_counter() - t0
+        improved = val < best
+        if improved:
+            best, since_best = val, 0
+            best_state = {k: v.detach().clone() for k, v in net.state_dict().items()}
+        else:
+            since_best += 1
+        history.append({"epoch": epoch, "train": total / count, "val": val, "time_s": elapsed})
+        msg = (f"{label} epoch {epoch:3d}  train {total / count:.5f}  val {val:.5f}"
+               f"{'  *' if improved else ''}  lr {opt.param_groups[0]['lr']:.1e}  {elapsed:.0f} s")
+        log.info(msg)
+        if since_best >= settings.patience:
+            log.info("%s early stop: no improvement for %d epochs", label, settings.patience)
+            break
+        if elapsed > settings.time_budget_s * (epoch + 1) / epoch:
+            log.info("%s time budget %.0f s reached", label, settings.time_budget_s)
+            break
+    net.load_state_dict(best_state)
+    return history
+
+
+def train_case(grid: Grid, sensor: Sensor, metric: str, kind: str, *, seed: int = 0,
+               dry_run: bool = False, out_dir: Path | None = None, workers: int = 2,
+               settings: TrainSettings = TrainSettings(), net_config=None,
+               r2_order: int = 5, se2_order: int = 17, progress: bool = True) -> dict:
+    """Train one network; returns the summary written to its card."""
+    modality = sensor.modality
+    order = r2_order if modality == "bearing" else se2_order
+    torch.set_num_threads(settings.threads)
+    counts = DRY_RUN_COUNTS if dry_run else TRAIN_COUNTS[modality]
+    steps = 5 if dry_run else 20
+    if dry_run:
+        settings = replace(settings, epochs=min(settings.epochs, 2))
+    spec = DataSpec.make(grid, sensor, seed=seed, counts=counts, steps=steps,
+                         r2_order=r2_order, se2_order=se2_order)
+    data = load_or_generate(spec, workers=1 if dry_run else workers, progress=progress,
+                            cache=not dry_run)
+    rng = np.random.default_rng(np.random.SeedSequence([seed, 7]))
+    train_idx, val_idx = split_by_search(np.asarray(data["search"]), settings.val_fraction, rng)
+    beliefs = torch.from_numpy(np.ascontiguousarray(data["belief"]))
+    features = BeliefFeatures()
+    with torch.inference_mode():
+        x_all = torch.cat([features(beliefs[i : i + 4096]) for i in range(0, len(beliefs), 4096)])
+
+    extras = {}
+    if kind == "map":
+        y_all = torch.from_numpy(np.ascontiguousarray(data[f"map_{metric}"]))
+        loss_fn = kl_loss
+    else:
+        vec = to_vectors(np.asarray(data[f"coef_{metric}"]), modality)
+        mean = vec[train_idx].mean(axis=0)
+        scale = float((vec[train_idx] - mean).std())
+        extras = {"coef_mean": mean, "coef_scale": scale}
+        y_all = torch.from_numpy((vec - mean) / scale)
+        if settings.coef_loss == "l1":
+            def loss_fn(pred, target):
+                return (pred - target).abs().mean()
+        elif settings.coef_loss == "mse":
+            def loss_fn(pred, target):
+                return ((pred - target) ** 2).mean()
+        else:
+            raise ValueError(f"coef_loss must be 'l1' or 'mse', got {settings.coef_loss!r}")
+
+    cfg = net_config or default_net(kind, modality, grid, order)
+    with torch.random.fork_rng():
+        torch.manual_seed(seed)
+        net = build(kind, asdict(cfg))
+    gen = torch.Generator().manual_seed(seed)
+    label = f"{modality}/{metric}/{kind}"
+    t0 = time.perf_counter()
+    history = fit(net, loss_fn, x_all[train_idx], y_all[train_idx], x_all[val_idx],
+                  y_all[val_idx], settings, gen, progress=progress, label=label)
+    train_s = time.perf_counter() - t0
+
+    best = min(history, key=lambda h: h["val"])
+    metrics = {"val_loss": best["val"], "best_epoch": best["epoch"]}
+    net.eval()
+    sub = val_idx[:: max(1, len(val_idx) // 400)]
+    with torch.inference_mode():
+        out = net(x_all[sub]).numpy()
+    if kind == "coef":
+        basis = basis_for(grid, sensor, r2_order, se2_order)
+        kls = []
+        for row, y in zip(sub, out, strict=True):
+            truth = from_vector(vec[row], modality, order)
+            pred = from_vector(y * extras["coef_scale"] + extras["coef_mean"], modality, order)
+            kls.append(reconstruction_kl(basis, truth, pred))
+        metrics["val_kl_coef"] = float(np.mean(kls))
+    else:
+        metrics["val_kl_map"] = best["val"]
+
+    n_params = sum(p.numel() for p in net.parameters())
+    meta = {
+        "seed": seed,
+        "data_key": spec.key(),
+        "searches": dict(spec.counts),
+        "steps": steps,
+        "samples_train": int(len(train_idx)),
+        "samples_val": int(len(val_idx)),
+        "settings": asdict(settings),
+        "history": history,
+        "metrics": metrics,
+        "train_time_s": train_s,
+        "parameters": int(n_params),
+        "torch": torch.__version__,
+    }
+    folder = Path(out_dir) if out_dir is not None else MODELS_DIR
+    path = checkpoint_path(modality, metric, kind, folder)
+    save_checkpoint(path, net, kind=kind, modality=modality, metric=metric, grid=grid,
+                    sensor=sensor, features=features, fourier_order=order, meta=meta, **extras)
+    write_card(path.with_suffix(".md"), path, kind, modality, metric, asdict(cfg), meta)
+    log.info("%s wrote %s (%d parameters, %.0f s)", label, path, n_params, train_s)
+    return {"path": str(path), **meta}
+
+
+ARCH_NOTES = {
+    "map": ("input 2 x n x n (b n^2, log) -> conv5 c1 -> conv3/2 c2 -> conv3/2 c3 -> FC hidden -> "
+            "FC c3 (n/4)^2 -> tconv4/2 c2 (skip) -> tconv4/2 c1 (skip) -> conv3 out -> "
+            "log-softmax over all states"),
+    "coef": ("input 2 x n x n (b n^2, log) -> conv5 c1 -> conv3/2 c2 -> conv3/2 c3 -> FC hidden -> "
+             "FC hidden2 -> FC out (normalised coefficients)"),
+}
+
+
+def write_card(path: Path, ckpt: Path, kind, modality, metric, cfg: dict, meta: dict,
+               tried: str | None = None) -> None:
+    m = meta["metrics"]
+    lines = [
+        f"# {modality} / {metric} {kind} network",
+        "",
+        f"Checkpoint `{ckpt.name}` ({ckpt.stat().st_size / 1e6:.2f} MB, "
+        f"{meta['parameters']:,} parameters).",
+        "",
+        "## Data",
+        f"- seed {meta['seed']}, cache key `{meta['data_key']}`",
+        f"- searches per controller: {meta['searches']}, {meta['steps']} steps each",
+        f"- {meta['samples_train']} training / {meta['samples_val']} validation beliefs "
+        "(10 % of searches held out)",
+        "",
+        "## Architecture",
+        f"- {ARCH_NOTES[kind]}",
+        f"- config: `{cfg}`",
+        "",
+        "## Training",
+        f"- settings: `{meta['settings']}`",
+        f"- time: {meta['train_time_s']:.0f} s on {meta['settings']['threads']} CPU threads, "
+        f"best epoch {m['best_epoch']} of {len(meta['history'])}",
+        "",
+        "## Validation",
+    ]
+    lines += [f"- {k}: {v:.6g}" for k, v in m.items() if isinstance(v, float)]
+    lines += ["", "| epoch | train | val | time s |", "|---|---|---|---|"]
+    lines += [f"| {h['epoch']} | {h['train']:.6g} | {h['val']:.6g} | {h['time_s']:.0f} |"
+              for h in meta["history"]]
+    if tried:
+        lines += ["", "## Sizes tried", tried]
+    path.write_text("\n".join(lines) + "\n")
