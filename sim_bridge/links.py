@@ -212,6 +212,9 @@ class UdpOutLink(_Link):
         self._sock.setblocking(False)
         self._target = (spec.host, spec.port)
 
+    def address(self):
+        return self._target
+
     def sockets(self):
         return [self._sock]
 
@@ -244,6 +247,9 @@ class TcpOutLink(_Link):
         self._connected = False
         self._next_try = 0.0
         self._buf = bytearray()
+
+    def address(self):
+        return (self.spec.host, self.spec.port)
 
     def _try_connect(self):
         now = time.monotonic()
