@@ -27,7 +27,7 @@ class ConfigError(ValueError):
 class FieldConfig:
     """The search field: its south-west corner on the globe and its side in metres."""
 
-    origin: GeoOrigin = field(default_factory=lambda: GeoOrigin(47.3977, 8.5456, 488.0))
+    origin: GeoOrigin = field(default_factory=lambda: GeoOrigin(-35.363261, 149.165230, 584.0))
     size_m: float = 200.0
 
 
@@ -71,6 +71,113 @@ class FourierConfig:
             raise ValueError("orders must be >= 1")
 
 
+def _positive(obj, *names):
+    for name in names:
+        v = getattr(obj, name)
+        if not v > 0:
+            raise ValueError(f"{name} must be > 0, got {v!r}")
+
+
+@dataclass(frozen=True)
+class MapsConfig:
+    """Map provider: trained networks by default (exact maps if they are missing)."""
+
+    provider: Literal["network", "exact"] = "network"
+    metric: Literal["mutual", "fisher"] = "mutual"
+
+
+@dataclass(frozen=True)
+class PlannerConfig:
+    """``name``: ``default`` (the best measured planner for the modality) or a planner name."""
+
+    name: str = "default"
+    replan_s: float = 3.0
+
+    def __post_init__(self):
+        _positive(self, "replan_s")
+
+
+@dataclass(frozen=True)
+class MavlinkConfig:
+    """``connection``: a pymavlink connection string (tcp:HOST:PORT, udpin:..., /dev/ttyX,...)."""
+
+    connection: str = "tcp:127.0.0.1:5760"
+    system_id: int = 1  # the vehicle's; our component id is 191 (onboard computer)
+    heartbeat_hz: float = 1.0
+    position_hz: float = 10.0
+    attitude_hz: float = 10.0
+    signing_key_file: str | None = None
+
+    def __post_init__(self):
+        _positive(self, "heartbeat_hz", "position_hz", "attitude_hz")
+        if not 1 <= self.system_id <= 255:
+            raise ValueError(f"system_id must be in [1, 255], got {self.system_id!r}")
+
+
+@dataclass(frozen=True)
+class RadioConfig:
+    """Radio inputs: a local UDP port (empty string: none) and/or the MAVLink payload."""
+
+    udp_listen: str = "127.0.0.1:14580"
+    mavlink_payload: bool = True
+    max_age_s: float = 5.0  # readings older than this behind the newest pose are rejected
+    future_s: float = 1.0  # readings newer than this ahead of the newest pose are rejected
+    pending_max: int = 64  # readings waiting for a later pose, at most
+
+    def __post_init__(self):
+        _positive(self, "max_age_s", "future_s", "pending_max")
+
+
+@dataclass(frozen=True)
+class RatesConfig:
+    """Rates in vehicle time."""
+
+    target_hz: float = 10.0
+    feedback_hz: float = 1.0
+    statustext_period_s: float = 10.0
+
+    def __post_init__(self):
+        _positive(self, "target_hz", "feedback_hz", "statustext_period_s")
+        if self.target_hz < 10.0:
+            raise ValueError(f"target_hz must be >= 10 (PX4 needs > 2 Hz), got {self.target_hz!r}")
+
+
+@dataclass(frozen=True)
+class SafetyConfig:
+    """Geofence (the field minus a margin), altitude band and staleness limits."""
+
+    geofence_margin_m: float = 5.0
+    altitude_m: float = 30.0  # search altitude above home
+    min_altitude_m: float = 10.0
+    max_altitude_m: float = 60.0
+    stale_position_s: float = 1.0
+    heartbeat_timeout_s: float = 3.0
+
+    def __post_init__(self):
+        _positive(self, "stale_position_s", "heartbeat_timeout_s", "min_altitude_m")
+        if self.geofence_margin_m < 0:
+            raise ValueError(f"geofence_margin_m must be >= 0, got {self.geofence_margin_m!r}")
+        if not self.min_altitude_m <= self.altitude_m <= self.max_altitude_m:
+            raise ValueError("need min_altitude_m <= altitude_m <= max_altitude_m")
+
+
+@dataclass(frozen=True)
+class AutonomyConfig:
+    """What the service may do by itself. All off: the operator arms, takes off and selects
+    the guided mode. The demo turns them on."""
+
+    set_mode: bool = False
+    arm: bool = False
+    takeoff: bool = False
+
+
+@dataclass(frozen=True)
+class LoggingConfig:
+    log_dir: str = "logs"
+    tlog: bool = True
+    level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = "INFO"
+
+
 @dataclass(frozen=True)
 class Config:
     field: FieldConfig = dataclasses.field(default_factory=FieldConfig)
@@ -78,6 +185,19 @@ class Config:
     sensor: SensorConfig = dataclasses.field(default_factory=SensorConfig)
     filter: FilterConfig = dataclasses.field(default_factory=FilterConfig)
     fourier: FourierConfig = dataclasses.field(default_factory=FourierConfig)
+    maps: MapsConfig = dataclasses.field(default_factory=MapsConfig)
+    planner: PlannerConfig = dataclasses.field(default_factory=PlannerConfig)
+    mavlink: MavlinkConfig = dataclasses.field(default_factory=MavlinkConfig)
+    radio: RadioConfig = dataclasses.field(default_factory=RadioConfig)
+    rates: RatesConfig = dataclasses.field(default_factory=RatesConfig)
+    safety: SafetyConfig = dataclasses.field(default_factory=SafetyConfig)
+    autonomy: AutonomyConfig = dataclasses.field(default_factory=AutonomyConfig)
+    logging: LoggingConfig = dataclasses.field(default_factory=LoggingConfig)
+    mission_id: str = "default"
+
+    def __post_init__(self):
+        if self.sensor.modality == "fov" and self.maps.metric == "fisher":
+            raise ValueError("maps.metric fisher needs sensor.modality bearing")
 
     @property
     def grid_geometry(self) -> Grid:

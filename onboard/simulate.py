@@ -42,7 +42,9 @@ class SearchResult:
 
     def errors_m(self) -> np.ndarray:
         t = self.target_ne_m
-        return np.array([math.hypot(e.mean_north_m - t[0], e.mean_east_m - t[1]) for e in self.estimates])
+        return np.array(
+            [math.hypot(e.mean_north_m - t[0], e.mean_east_m - t[1]) for e in self.estimates]
+        )
 
 
 def move_toward(pose: Pose, wp: Waypoint, grid: Grid, kin: Kinematics) -> Pose:

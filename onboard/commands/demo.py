@@ -1,0 +1,194 @@
+"""``onboard demo``: the simulated bridge and the service as separate processes on loopback.
+
+The demo draws an emitter and a start point from the seed, starts ``sim-bridge`` (the
+simulated autopilot, emitter and radio) and ``onboard run`` (the service, with autonomy on so
+that it arms, takes off and selects the guided mode itself), listens as a ground station for the
+service's NAMED_VALUE_FLOAT progress, stops the service after the search budget (vehicle time
+from engagement), and prints a summary and a PNG of the trajectory over the final belief.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+
+HELP = "fly a simulated search end to end (bridge + service on loopback) and summarise it"
+
+
+def add_arguments(p):
+    p.add_argument("--modality", choices=["fov", "bearing"], default="fov")
+    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--speedup", type=float, default=10.0, help="simulated seconds per second")
+    p.add_argument("--budget-s", type=float, default=150.0, help="search time after engagement")
+    p.add_argument("--flavour", choices=["ardupilot", "px4"], default="ardupilot")
+    p.add_argument("--maps", choices=["network", "exact"], default="network")
+    p.add_argument("--planner", default="default")
+    p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+    p.add_argument("--log-dir", help="keep the flight's logs (tlog, checkpoint) here")
+    p.add_argument("--png", default="demo.png", help="trajectory picture (default demo.png)")
+    p.add_argument("--quiet", action="store_true", help="no progress lines")
+
+
+def _free_port(kind) -> int:
+    import socket
+
+    with socket.socket(socket.AF_INET, kind) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def run(args) -> int:
+    import os
+    import socket
+    import subprocess
+    import tempfile
+    import time
+    from pathlib import Path
+
+    import numpy as np
+    import yaml
+
+    os.environ.setdefault("MAVLINK20", "1")
+    from pymavlink import mavutil
+
+    from onboard.config import Config
+    from onboard.geometry import Grid
+
+    say = (lambda *a: print(*a, file=sys.stderr, flush=True)) if args.json else print
+    if args.quiet:
+        say = lambda *a: None  # noqa: E731
+    rng = np.random.default_rng(args.seed)
+    config = Config()
+    grid = Grid(size_m=config.field.size_m)
+    origin = config.field.origin
+    margin = config.safety.geofence_margin_m
+    target = rng.uniform(0.0, grid.size_m, 2)
+    start = rng.uniform(margin, grid.size_m - margin, 2)
+    home_lat, home_lon, _ = origin.ned_to_geodetic(*start)
+    work = Path(args.log_dir) if args.log_dir else Path(tempfile.mkdtemp(prefix="onboard-demo-"))
+    work.mkdir(parents=True, exist_ok=True)
+    mav_port = _free_port(socket.SOCK_STREAM)
+    radio_port = _free_port(socket.SOCK_DGRAM)
+    gcs_port = _free_port(socket.SOCK_DGRAM)
+    service_config = {
+        "sensor": {"modality": args.modality},
+        "maps": {"provider": args.maps},
+        "planner": {"name": args.planner},
+        "mavlink": {"connection": f"tcp:127.0.0.1:{mav_port}"},
+        "radio": {"udp_listen": f"127.0.0.1:{radio_port}"},
+        "autonomy": {"set_mode": True, "arm": True, "takeoff": True},
+        "logging": {"log_dir": str(work)},
+        "mission_id": f"demo-{args.modality}-{args.seed}",
+    }
+    config_path = work / "service.yaml"
+    config_path.write_text(yaml.safe_dump(service_config))
+    bridge_cmd = [
+        sys.executable, "-m", "sim_bridge.cli", "--flavour", args.flavour,
+        "--listen", f"tcp:127.0.0.1:{mav_port}", "--connect", f"udpout:127.0.0.1:{gcs_port}",
+        f"--home={home_lat:.8f},{home_lon:.8f},{origin.alt_m}",
+        f"--field-origin={origin.lat_deg},{origin.lon_deg}",
+        "--radio", args.modality, "--radio-udp", f"127.0.0.1:{radio_port}",
+        "--emitter-ned", f"{target[0]:.3f},{target[1]:.3f}",
+        "--speedup", str(args.speedup), "--seed", str(args.seed), "--gps-fix-s", "2",
+    ]  # fmt: skip
+    service_cmd = [sys.executable, "-m", "onboard.cli", "run", "--config", str(config_path)]
+    gcs = mavutil.mavlink_connection(f"udpin:127.0.0.1:{gcs_port}", source_system=255)
+    bridge = subprocess.Popen(
+        bridge_cmd, stdout=subprocess.DEVNULL, stderr=open(work / "bridge.log", "w")
+    )
+    service = None
+    progress: dict[str, float] = {}
+    engaged_ms = None
+    now_ms = 0
+    wall_limit = time.monotonic() + 60.0 + 3.0 * (args.budget_s + 60.0) / args.speedup
+    try:
+        time.sleep(0.3)
+        service = subprocess.Popen(
+            service_cmd, stdout=subprocess.DEVNULL, stderr=open(work / "service.log", "w")
+        )
+        say(f"emitter at north {target[0]:.1f} m, east {target[1]:.1f} m; start at "
+            f"({start[0]:.1f}, {start[1]:.1f}) m; {args.modality} payload, {args.flavour}, "
+            f"speed-up {args.speedup:g}")  # fmt: skip
+        next_print = 0.0
+        while time.monotonic() < wall_limit:
+            if service.poll() is not None or bridge.poll() is not None:
+                break
+            msg = gcs.recv_match(blocking=True, timeout=0.2)
+            if msg is None:
+                continue
+            kind = msg.get_type()
+            t = getattr(msg, "time_boot_ms", None)
+            if msg.get_srcComponent() == 1 and isinstance(t, int):
+                now_ms = max(now_ms, t)
+            if kind == "STATUSTEXT" and msg.get_srcComponent() == 191:
+                text = msg.text if isinstance(msg.text, str) else msg.text.decode(errors="replace")
+                if "engaged:" in text and "disengaged" not in text and engaged_ms is None:
+                    engaged_ms = now_ms
+                    say(f"[{now_ms / 1000:6.1f} s] engaged: searching for {args.budget_s:g} s")
+            elif kind == "NAMED_VALUE_FLOAT" and msg.get_srcComponent() == 191:
+                name = msg.name if isinstance(msg.name, str) else msg.name.decode(errors="replace")
+                progress[name.rstrip("\x00")] = msg.value
+            if engaged_ms is not None:
+                flight_s = (now_ms - engaged_ms) / 1000.0
+                if flight_s >= next_print and "ENTROPY" in progress:
+                    next_print += 10.0
+                    err = math.hypot(
+                        progress.get("EST_N", 0) - target[0], progress.get("EST_E", 0) - target[1]
+                    )
+                    n, e = progress.get("EST_N", 0.0), progress.get("EST_E", 0.0)
+                    say(
+                        f"[{flight_s:6.1f} s] entropy {progress['ENTROPY']:5.2f} nats, "
+                        f"estimate ({n:6.1f}, {e:6.1f}) m, "
+                        f"90% radius {progress.get('R90', 0):5.1f} m, error {err:5.1f} m"
+                    )
+                if flight_s >= args.budget_s:
+                    break
+    finally:
+        if service is not None and service.poll() is None:
+            service.terminate()
+            try:
+                service.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                service.kill()
+        bridge.terminate()
+        try:
+            bridge.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            bridge.kill()
+        gcs.close()
+    summary_path = work / service_config["mission_id"] / "summary.json"
+    if engaged_ms is None or not summary_path.exists():
+        print(f"onboard demo: error: the search did not run (logs in {work})", file=sys.stderr)
+        return 1
+    s = json.loads(summary_path.read_text())
+    est = s["estimate_ned"]
+    result = {
+        "modality": args.modality,
+        "target_ned": [float(target[0]), float(target[1])],
+        "estimate_ned": est,
+        "error_m": math.hypot(est[0] - target[0], est[1] - target[1]),
+        "radius90_m": s["radius90_m"],
+        "flight_s": (now_ms - engaged_ms) / 1000.0,
+        "measurements": s["measurements"],
+        "targets_sent": s["targets_sent"],
+    }
+    belief_path = work / service_config["mission_id"] / "belief.npy"
+    if args.png and belief_path.exists():
+        from onboard.plots import plot_trajectory
+
+        traj = np.asarray(s["trajectory_ne"]).reshape(-1, 2)
+        plot_trajectory(np.load(belief_path), grid, traj[:, 0], traj[:, 1], args.png,
+                        target_ne=target, title=f"{args.modality} demo, seed {args.seed}: "
+                        f"error {result['error_m']:.1f} m")  # fmt: skip
+    if args.json:
+        print(json.dumps(result))
+    else:
+        print(
+            f"emitter ({target[0]:.1f}, {target[1]:.1f}) m, "
+            f"estimate ({est[0]:.1f}, {est[1]:.1f}) m: error {result['error_m']:.1f} m, "
+            f"90% radius {result['radius90_m']:.1f} m after {result['flight_s']:.0f} s, "
+            f"{result['measurements']} readings, {result['targets_sent']} targets sent; "
+            f"picture {args.png}; logs {work}"
+        )
+    return 0

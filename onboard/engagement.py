@@ -1,0 +1,104 @@
+"""Authority: when the service may command the vehicle (SPEC.md 8).
+
+States:
+
+- ``waiting``: no fresh heartbeat or position from the autopilot yet.
+- ``ready``: the vehicle is known; the service is not commanding.
+- ``engaged``: armed, airborne, in the guided mode (ArduPilot GUIDED, PX4 OFFBOARD), fresh
+  position, healthy estimator: targets stream.
+- ``disengaged``: something broke engagement (mode change, disarm, stale position, bad
+  estimator, lost heartbeat). Latched: the service engages again only after the operator
+  selects the guided mode anew (the vehicle is seen out of guided, then in it).
+
+The machine is a pure function of the observed conditions, so that replaying a log goes
+through the same transitions.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from enum import Enum
+
+
+class State(str, Enum):
+    WAITING = "waiting"
+    READY = "ready"
+    ENGAGED = "engaged"
+    DISENGAGED = "disengaged"
+
+
+@dataclass(frozen=True)
+class Conditions:
+    """What the engagement decision looks at, evaluated on the vehicle's clock."""
+
+    vehicle_known: bool
+    armed: bool
+    airborne: bool
+    guided: bool
+    position_fresh: bool
+    estimator_ok: bool
+
+    def blockers(self) -> list[str]:
+        out = []
+        if not self.armed:
+            out.append("disarmed")
+        if not self.airborne:
+            out.append("not airborne")
+        if not self.guided:
+            out.append("not in guided mode")
+        if not self.position_fresh:
+            out.append("stale position")
+        if not self.estimator_ok:
+            out.append("bad estimator")
+        return out
+
+
+@dataclass(frozen=True)
+class Transition:
+    old: State
+    new: State
+    reason: str
+
+
+class Engagement:
+    def __init__(self, state: State = State.WAITING, latch_cleared: bool = False):
+        self.state = state
+        # In ``disengaged``: has the vehicle been seen outside guided since the latch?
+        self.latch_cleared = latch_cleared
+
+    @property
+    def commanding(self) -> bool:
+        return self.state == State.ENGAGED
+
+    def _go(self, new: State, reason: str) -> Transition:
+        t = Transition(self.state, new, reason)
+        self.state = new
+        if new == State.DISENGAGED:
+            self.latch_cleared = False
+        return t
+
+    def update(self, c: Conditions) -> Transition | None:
+        """Advance on fresh conditions; returns the transition taken, if any."""
+        ok = not c.blockers()
+        if self.state == State.WAITING:
+            if c.vehicle_known and c.position_fresh:
+                return self._go(State.READY, "vehicle and position received")
+            return None
+        if self.state == State.READY:
+            if not c.vehicle_known:
+                return self._go(State.WAITING, "lost the vehicle")
+            if ok:
+                return self._go(State.ENGAGED, "guided mode selected, armed, airborne, healthy")
+            return None
+        if self.state == State.ENGAGED:
+            if not c.vehicle_known:
+                return self._go(State.DISENGAGED, "lost the vehicle's heartbeat")
+            if not ok:
+                return self._go(State.DISENGAGED, ", ".join(c.blockers()))
+            return None
+        # DISENGAGED
+        if not c.guided:
+            self.latch_cleared = True
+        if self.latch_cleared and ok:
+            return self._go(State.ENGAGED, "guided mode selected again")
+        return None

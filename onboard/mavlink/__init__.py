@@ -1,0 +1,1 @@
+"""MAVLink: link ownership, the SI codec, and the telemetry log writer."""

@@ -1,0 +1,136 @@
+"""One thread owns one pymavlink connection: it receives, sends, and heartbeats.
+
+pymavlink has no locks, so nothing else touches the connection: other threads hand messages to
+``send`` (a queue), and received messages go out through the ``on_message`` callback.
+Exceptions in the callback are logged and counted, never allowed to kill the link.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import queue
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+os.environ.setdefault("MAVLINK20", "1")
+
+from pymavlink import mavutil  # noqa: E402
+
+from onboard.mavlink.codec import mavlink  # noqa: E402
+
+log = logging.getLogger("onboard.mavlink")
+
+
+def open_connection(spec: str, source_system: int, source_component: int):
+    """``mavutil.mavlink_connection`` with the pitfalls handled.
+
+    A file path that does not exist would silently fall through to a serial open; refuse it.
+    """
+    kinds = ("tcp:", "tcpin:", "udp:", "udpin:", "udpout:", "udpbcast:", "serial:")
+    if not spec.startswith(kinds) and not spec.startswith("/dev/") and not Path(spec).exists():
+        raise ValueError(f"mavlink connection {spec!r}: not a known scheme and no such device")
+    return mavutil.mavlink_connection(
+        spec,
+        source_system=source_system,
+        source_component=source_component,
+        autoreconnect=True,
+        dialect="ardupilotmega",
+    )
+
+
+class MavlinkLink(threading.Thread):
+    """The owner thread of one connection."""
+
+    def __init__(
+        self,
+        spec: str,
+        on_message: Callable[[object, float], None],
+        source_system: int = 1,
+        source_component: int = mavlink.MAV_COMP_ID_ONBOARD_COMPUTER,
+        heartbeat_hz: float = 1.0,
+        setup: Callable[[object], None] | None = None,
+    ):
+        super().__init__(name=f"mavlink[{spec}]", daemon=True)
+        self.spec = spec
+        self._on_message = on_message
+        self._outbox: queue.Queue = queue.Queue(maxsize=1000)
+        self._halt = threading.Event()
+        self._heartbeat_period = 1.0 / heartbeat_hz if heartbeat_hz > 0 else None
+        self.source_system = source_system
+        self.source_component = source_component
+        self.conn = open_connection(spec, source_system, source_component)
+        if setup is not None:
+            setup(self.conn)
+        self.received = 0
+        self.sent = 0
+        self.callback_errors = 0
+        self.send_errors = 0
+        self.dropped = 0
+        self.tlog = None  # a TlogWriter: every sent packet is logged after it went out
+
+    @property
+    def mav(self):
+        """The encoder (``mav.*_encode``); encoding is safe from any thread, sending is not."""
+        return self.conn.mav
+
+    def send(self, msg) -> bool:
+        """Queue a message for the owner thread; False (and counted) when the queue is full."""
+        try:
+            self._outbox.put_nowait(msg)
+            return True
+        except queue.Full:
+            self.dropped += 1
+            return False
+
+    def stop(self) -> None:
+        self._halt.set()
+
+    def _heartbeat(self) -> None:
+        self._write(self.conn.mav.heartbeat_encode(
+            mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_AUTOPILOT_INVALID, 0, 0,
+            mavlink.MAV_STATE_ACTIVE,
+        ))  # fmt: skip
+
+    def _write(self, msg) -> None:
+        self.conn.mav.send(msg)
+        self.sent += 1
+        if self.tlog is not None:
+            self.tlog.write(msg.get_msgbuf(), time.time())
+
+    def run(self) -> None:
+        next_heartbeat = time.monotonic()
+        while not self._halt.is_set():
+            try:
+                if self._heartbeat_period and time.monotonic() >= next_heartbeat:
+                    self._heartbeat()
+                    next_heartbeat += self._heartbeat_period
+                while True:
+                    try:
+                        msg = self._outbox.get_nowait()
+                    except queue.Empty:
+                        break
+                    try:
+                        self._write(msg)
+                    except Exception as e:  # a closed socket; autoreconnect will retry
+                        self.send_errors += 1
+                        log.debug("send failed on %s: %s", self.spec, e)
+                msg = self.conn.recv_match(blocking=True, timeout=0.01)
+            except Exception as e:  # socket errors: keep the thread alive, retry shortly
+                log.warning("link %s: %s", self.spec, e)
+                time.sleep(0.1)
+                continue
+            if msg is None:
+                continue
+            self.received += 1
+            try:
+                self._on_message(msg, time.time())
+            except Exception:
+                self.callback_errors += 1
+                log.exception("message handler failed on %s", msg.get_type())
+        try:
+            self.conn.close()
+        except Exception:
+            pass

@@ -1,0 +1,172 @@
+"""The live service: threads own the sockets, one loop runs the pipeline.
+
+- a ``MavlinkLink`` thread owns the autopilot connection (receive, send, heartbeat);
+- a ``UdpRadioSource`` thread receives local radio datagrams;
+- the main loop takes their events from one queue, feeds the ``Pipeline`` in arrival order, and
+  ticks it; it alone touches the belief.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import queue
+import threading
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+
+from onboard.config import Config
+from onboard.mavlink.link import MavlinkLink
+from onboard.mavlink.tlog import TlogWriter
+from onboard.pipeline import Pipeline
+from onboard.radio.udp import UdpRadioSource
+
+log = logging.getLogger("onboard.service")
+
+
+def build_mapper(config: Config):
+    """The configured map provider; network maps fall back to exact ones, with a message."""
+    from onboard import mappers
+
+    grid, sensor = config.grid_geometry, config.sensor_for()
+    basis = mappers.basis_for(grid, sensor, config.fourier.r2_order, config.fourier.se2_order)
+    make = getattr(mappers, "make_mapper", None)
+    if config.maps.provider == "network":
+        if make is None:
+            log.warning("network maps are not available in this build; using exact maps")
+        else:
+            try:
+                return make("network", grid, sensor, config.maps.metric, basis)
+            except (ValueError, FileNotFoundError, OSError, RuntimeError) as e:
+                log.warning("network maps unusable (%s); using exact maps", e)
+    return mappers.ExactMapper(grid, sensor, config.maps.metric, basis)
+
+
+def build_planner(config: Config, mapper):
+    """The configured planner; ``default`` is the best measured one for the modality."""
+    from onboard import planning
+
+    grid, sensor = config.grid_geometry, config.sensor_for()
+    name = config.planner.name
+    defaults = getattr(planning, "DEFAULT_PLANNER", {})
+    if name == "default":
+        name = defaults.get(sensor.modality, "greedy")
+    make = getattr(planning, "make_planner", None)
+    if make is not None:
+        return make(name, grid, sensor, mapper)
+    if name != "greedy":
+        raise ValueError(f"planner.name: unknown planner {name!r}")
+    return planning.GreedyPlanner(grid, sensor)
+
+
+class Service:
+    """Runs one mission until ``stop()`` (or SIGTERM via the command line)."""
+
+    def __init__(self, config: Config, log_dir: str | Path | None = None):
+        self.config = config
+        self.log_dir = Path(log_dir or config.logging.log_dir) / config.mission_id
+        self.log_dir.mkdir(parents=True, exist_ok=True)
+        self._events: queue.Queue = queue.Queue(maxsize=20000)
+        self._stop = threading.Event()
+        self.dropped_events = 0
+        mapper = build_mapper(config)
+        planner = build_planner(config, mapper)
+        log.info(
+            "mission %s: %s sensor, %s maps (%s), planner %s", config.mission_id,
+            config.sensor.modality, mapper.name, config.maps.metric, planner.name,
+        )  # fmt: skip
+        self.tlog = None
+        if config.logging.tlog:
+            stamp = time.strftime("%Y%m%d-%H%M%S")
+            self.tlog = TlogWriter(self.log_dir / f"flight-{stamp}.tlog")
+            log.info("telemetry log: %s", self.tlog.path)
+        self.link = MavlinkLink(
+            config.mavlink.connection,
+            on_message=lambda msg, t: self._put(("mav", msg, t)),
+            source_system=config.mavlink.system_id,
+            heartbeat_hz=config.mavlink.heartbeat_hz,
+        )
+        self.link.tlog = self.tlog
+        self.pipeline = Pipeline(config, planner, send=self._send, tlog=self.tlog)
+        self.radio = None
+        if config.radio.udp_listen:
+            self.radio = UdpRadioSource(
+                config.radio.udp_listen, on_datagram=lambda d, t: self._put(("udp", d, t))
+            )
+            log.info("radio input: udp %s:%d", *self.radio.address)
+
+    def _put(self, event) -> None:
+        try:
+            self._events.put_nowait(event)
+        except queue.Full:
+            self.dropped_events += 1
+
+    def _send(self, msg) -> None:
+        self.link.send(msg)
+
+    def stop(self) -> None:
+        self._stop.set()
+
+    def run(self, duration_s: float | None = None) -> dict:
+        self.link.start()
+        if self.radio is not None:
+            self.radio.start()
+        deadline = None if duration_s is None else time.monotonic() + duration_s
+        p = self.pipeline
+        try:
+            while not self._stop.is_set() and (deadline is None or time.monotonic() < deadline):
+                try:
+                    kind, payload, t = self._events.get(timeout=0.002)
+                    while True:
+                        if kind == "mav":
+                            p.on_mavlink(payload, t)
+                        else:
+                            p.on_datagram(payload, t)
+                        kind, payload, t = self._events.get_nowait()
+                except queue.Empty:
+                    pass
+                p.tick(time.time())
+        finally:
+            self.link.stop()
+            if self.radio is not None:
+                self.radio.stop()
+            self.link.join(timeout=2)
+            if self.tlog is not None:
+                self.tlog.close()
+            summary = self.summary()
+            np.save(self.log_dir / "belief.npy", self.pipeline.filter.belief)
+            (self.log_dir / "summary.json").write_text(json.dumps(summary, indent=1))
+            log.info(
+                "stopped: %s",
+                json.dumps(
+                    {
+                        k: summary[k]
+                        for k in ("estimate_ned", "radius90_m", "measurements", "targets_sent")
+                    }
+                ),
+            )
+        return summary
+
+    def summary(self) -> dict:
+        p = self.pipeline
+        e = p.estimate()
+        return {
+            "modality": self.config.sensor.modality,
+            "estimate_ned": [e.mean_north_m, e.mean_east_m],
+            "radius90_m": e.radius90_m,
+            "entropy_nats": e.entropy_nats,
+            "measurements": len(p.measurements),
+            "targets_sent": p.targets_sent,
+            "hold_setpoints": p.hold_setpoints,
+            "engagement": p.engagement.state.value,
+            "rejects": dict(p.rejects),
+            "dropped_events": self.dropped_events,
+            "trajectory_ne": p.trajectory_ne().tolist(),
+            "first_reading_ms": p.measurements[0].time_boot_ms if p.measurements else None,
+            "last_reading_ms": p.measurements[-1].time_boot_ms if p.measurements else None,
+            "estimate": asdict(e),
+            "tlog": str(self.tlog.path) if self.tlog else None,
+        }

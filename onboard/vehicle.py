@@ -1,0 +1,237 @@
+"""What the service knows of the vehicle: mode, armed state, pose history, health, clock.
+
+Everything is in vehicle time (the autopilot's ``time_boot_ms``), so that a reading's own
+timestamp can be matched to the pose at that instant, and staleness is judged on the
+vehicle's clock whatever the simulator's speed-up.
+"""
+
+from __future__ import annotations
+
+import bisect
+import math
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+from onboard.geometry import GeoOrigin, wrap_deg
+from onboard.mavlink import codec
+from onboard.mavlink.codec import mavlink
+from onboard.sensors import Pose
+
+
+class PoseRejected(ValueError):
+    """A reading's timestamp has no usable pose; ``reason`` is a stable counter label."""
+
+    def __init__(self, reason: str, detail: str):
+        super().__init__(f"{reason}: {detail}")
+        self.reason = reason
+
+
+class TimeSeries:
+    """Bounded, time-ordered samples ``(t_ms, values...)`` with linear interpolation."""
+
+    def __init__(self, maxlen: int):
+        self._t: deque[int] = deque(maxlen=maxlen)
+        self._v: deque[tuple[float, ...]] = deque(maxlen=maxlen)
+
+    def __len__(self) -> int:
+        return len(self._t)
+
+    def add(self, t_ms: int, values: tuple[float, ...]) -> bool:
+        """Append; samples that go back in time are refused (a reordered or replayed packet)."""
+        if self._t and t_ms <= self._t[-1]:
+            return False
+        self._t.append(t_ms)
+        self._v.append(values)
+        return True
+
+    @property
+    def first_ms(self) -> int | None:
+        return self._t[0] if self._t else None
+
+    @property
+    def last_ms(self) -> int | None:
+        return self._t[-1] if self._t else None
+
+    def last(self) -> tuple[float, ...] | None:
+        return self._v[-1] if self._v else None
+
+    def clear(self) -> None:
+        self._t.clear()
+        self._v.clear()
+
+    def bracket(self, t_ms: int):
+        """The samples either side of ``t_ms`` and the interpolation weight of the later one."""
+        i = bisect.bisect_left(self._t, t_ms)
+        if i < len(self._t) and self._t[i] == t_ms:
+            return self._v[i], self._v[i], 0.0, 0
+        if i == 0 or i == len(self._t):
+            raise IndexError(t_ms)
+        t0, t1 = self._t[i - 1], self._t[i]
+        return self._v[i - 1], self._v[i], (t_ms - t0) / (t1 - t0), t1 - t0
+
+
+@dataclass
+class VehicleStatus:
+    """The latest of each piece of autopilot state."""
+
+    heartbeat: codec.Heartbeat | None = None
+    heartbeat_ms: int | None = None  # vehicle time when last heard
+    landed_state: int | None = None
+    relative_alt_m: float | None = None
+    ekf_ok: bool | None = None
+    gps_fix: int | None = None
+    home: tuple[float, float, float] | None = None
+
+
+class VehicleClock:
+    """Vehicle time from local time: the latest ``time_boot_ms`` plus the elapsed local time
+    scaled by the measured rate (1 for a real autopilot; the speed-up for a simulator)."""
+
+    def __init__(self):
+        self._anchor: tuple[float, int] | None = None
+        self._first: tuple[float, int] | None = None
+        self.rate = 1.0
+
+    def observe(self, local_s: float, boot_ms: int) -> None:
+        if self._first is None or boot_ms < self._first[1]:  # first sample, or a reboot
+            self._first = (local_s, boot_ms)
+        elif local_s - self._first[0] > 0.5:
+            rate = (boot_ms - self._first[1]) / 1000.0 / (local_s - self._first[0])
+            self.rate = float(min(max(rate, 0.05), 200.0))
+        if self._anchor is None or boot_ms >= self._anchor[1]:
+            self._anchor = (local_s, boot_ms)
+
+    def now_ms(self, local_s: float) -> int | None:
+        if self._anchor is None:
+            return None
+        t0, b0 = self._anchor
+        return int(b0 + max(local_s - t0, 0.0) * self.rate * 1000.0)
+
+
+class VehicleTracker:
+    """Consumes the autopilot's messages; answers "where was the vehicle at time t"."""
+
+    def __init__(
+        self,
+        origin: GeoOrigin,
+        history_s: float = 30.0,
+        max_gap_ms: int = 1500,
+        max_age_ms: int = 5000,
+        future_ms: int = 1000,
+    ):
+        self.origin = origin
+        # GLOBAL_POSITION_INT and ATTITUDE arrive at up to ~50 Hz; keep history_s of them.
+        self.positions = TimeSeries(maxlen=int(history_s * 50))
+        self.yaws = TimeSeries(maxlen=int(history_s * 50))
+        self.status = VehicleStatus()
+        self.clock = VehicleClock()
+        self.max_gap_ms = max_gap_ms
+        self.max_age_ms = max_age_ms
+        self.future_ms = future_ms
+        self.system_id: int | None = None
+
+    # -- ingest ----------------------------------------------------------------------------
+
+    def is_autopilot(self, msg) -> bool:
+        """Messages from the vehicle's autopilot (component 1 of its system) only."""
+        if msg.get_srcComponent() != mavlink.MAV_COMP_ID_AUTOPILOT1:
+            return False
+        if self.system_id is None:
+            if msg.get_type() == "HEARTBEAT" and msg.autopilot != mavlink.MAV_AUTOPILOT_INVALID:
+                self.system_id = msg.get_srcSystem()
+                return True
+            return False
+        return msg.get_srcSystem() == self.system_id
+
+    def handle(self, msg, local_s: float) -> str | None:
+        """Update from one autopilot message; returns the message type it understood."""
+        kind = msg.get_type()
+        t = getattr(msg, "time_boot_ms", None)
+        if isinstance(t, int):
+            self.clock.observe(local_s, t)
+        now = self.clock.now_ms(local_s)
+        if kind == "HEARTBEAT":
+            self.status.heartbeat = codec.decode_heartbeat(msg)
+            self.status.heartbeat_ms = now
+        elif kind == "GLOBAL_POSITION_INT":
+            p = codec.decode_global_position(msg)
+            north, east, _ = self.origin.geodetic_to_ned(p.lat_deg, p.lon_deg)
+            if self.positions.add(p.time_boot_ms, (float(north), float(east), p.relative_alt_m)):
+                self.status.relative_alt_m = p.relative_alt_m
+        elif kind == "ATTITUDE":
+            a = codec.decode_attitude(msg)
+            self.yaws.add(a.time_boot_ms, (a.yaw_deg,))
+        elif kind == "EXTENDED_SYS_STATE":
+            self.status.landed_state = msg.landed_state
+        elif kind == "EKF_STATUS_REPORT":
+            self.status.ekf_ok = (msg.flags & codec.EKF_REQUIRED) == codec.EKF_REQUIRED and not (
+                msg.flags & mavlink.EKF_UNINITIALIZED
+            )
+        elif kind == "GPS_RAW_INT":
+            self.status.gps_fix = msg.fix_type
+        elif kind in ("HOME_POSITION", "GPS_GLOBAL_ORIGIN"):
+            self.status.home = codec.decode_home(msg)
+        else:
+            return None
+        return kind
+
+    # -- queries ---------------------------------------------------------------------------
+
+    def pose_at(self, t_ms: int) -> Pose:
+        """Interpolated pose at vehicle time ``t_ms``; raises PoseRejected."""
+        last = self.positions.last_ms
+        if last is None:
+            raise PoseRejected("no_position", "no position received yet")
+        if t_ms > last + self.future_ms:
+            raise PoseRejected("future", f"t={t_ms} ms is {t_ms - last} ms after the newest pose")
+        if t_ms < last - self.max_age_ms:
+            raise PoseRejected("too_old", f"t={t_ms} ms is {last - t_ms} ms before the newest pose")
+        try:
+            p0, p1, w, gap = self.positions.bracket(t_ms)
+        except IndexError:
+            if t_ms > last:
+                raise PoseRejected("pending", "no pose after the reading yet") from None
+            raise PoseRejected("outside_history", f"t={t_ms} ms precedes the history") from None
+        if gap > self.max_gap_ms:
+            raise PoseRejected("position_gap", f"poses {gap} ms apart around t={t_ms} ms")
+        north = p0[0] + w * (p1[0] - p0[0])
+        east = p0[1] + w * (p1[1] - p0[1])
+        return Pose(north, east, self.yaw_at(t_ms))
+
+    def yaw_at(self, t_ms: int) -> float:
+        try:
+            y0, y1, w, _ = self.yaws.bracket(t_ms)
+        except IndexError:
+            last = self.yaws.last()
+            if last is None:
+                return float("nan")
+            return last[0]
+        return float(np.mod(y0[0] + w * wrap_deg(y1[0] - y0[0]), 360.0))
+
+    def latest_pose(self) -> Pose | None:
+        p = self.positions.last()
+        if p is None:
+            return None
+        y = self.yaws.last()
+        return Pose(p[0], p[1], y[0] if y else 0.0)
+
+    def position_age_ms(self, local_s: float) -> float:
+        now = self.clock.now_ms(local_s)
+        last = self.positions.last_ms
+        if now is None or last is None:
+            return math.inf
+        return float(now - last)
+
+    def heartbeat_age_ms(self, local_s: float) -> float:
+        now = self.clock.now_ms(local_s)
+        if now is None or self.status.heartbeat_ms is None:
+            return math.inf
+        return float(now - self.status.heartbeat_ms)
+
+    @property
+    def airborne(self) -> bool:
+        if self.status.landed_state is not None:
+            return self.status.landed_state == mavlink.MAV_LANDED_STATE_IN_AIR
+        return (self.status.relative_alt_m or 0.0) > 1.0
