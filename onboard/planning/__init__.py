@@ -1,6 +1,47 @@
-"""Planners: belief and vehicle pose in, a short sequence of waypoints with yaw out."""
+"""Planners: belief and vehicle pose in, a short sequence of waypoints with yaw out.
+
+``make_planner(name, grid, sensor, mapper, **kw)`` builds one by name for the service and the
+benchmark; ``DEFAULT_PLANNER`` names the best measured planner per modality
+(``onboard evaluate-search``). Each planner carries ``replan_every``, the number of 1 s steps
+between replans it was measured with.
+"""
 
 from onboard.planning.base import Planner, Waypoint
+from onboard.planning.ergodic import ErgodicPlanner
 from onboard.planning.greedy import GreedyPlanner, step_actions
+from onboard.planning.lawnmower import LawnmowerPlanner
 
-__all__ = ["GreedyPlanner", "Planner", "Waypoint", "step_actions"]
+PLANNERS = {
+    "ergodic": ErgodicPlanner,
+    "greedy": GreedyPlanner,
+    "lawnmower": LawnmowerPlanner,
+}
+
+# Best measured time to a 10 m 90 % radius (onboard evaluate-search, see planning/README).
+DEFAULT_PLANNER = {"bearing": "ergodic", "fov": "ergodic"}
+
+
+def make_planner(name: str, grid, sensor, mapper=None, **kw) -> Planner:
+    """A planner by name; ``mapper`` (a MapProvider) is required by the ergodic planner."""
+    if name not in PLANNERS:
+        raise ValueError(f"unknown planner {name!r}; expected one of {sorted(PLANNERS)}")
+    if name == "ergodic":
+        if mapper is None:
+            raise ValueError("the ergodic planner needs a map provider")
+        return ErgodicPlanner(grid, sensor, mapper, **kw)
+    if name == "greedy":
+        return GreedyPlanner(grid, sensor, **kw)
+    return LawnmowerPlanner(grid, sensor, **kw)
+
+
+__all__ = [
+    "DEFAULT_PLANNER",
+    "PLANNERS",
+    "ErgodicPlanner",
+    "GreedyPlanner",
+    "LawnmowerPlanner",
+    "Planner",
+    "Waypoint",
+    "make_planner",
+    "step_actions",
+]

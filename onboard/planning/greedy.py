@@ -39,6 +39,7 @@ class GreedyPlanner:
     """One waypoint: the reachable next state of largest mutual information."""
 
     name = "greedy"
+    replan_every = 1
 
     def __init__(self, grid: Grid, sensor: Sensor, step_m: float = 5.0, step_s: float = 1.0):
         self.grid = grid

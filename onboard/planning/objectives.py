@@ -1,0 +1,199 @@
+"""Ergodic objectives over a planned trajectory, with analytic gradients (SPEC.md section 5).
+
+The trajectory's coefficients are the mean of the basis over its states, past and planned:
+``c_k = (S_k + sum_t F_k(x_t)) / N`` where ``S_k`` sums (with forgetting weights) the basis over
+the states already flown and ``N`` is the total weight. The objective is the ergodic metric
+against the map's coefficients ``phi_k``, ``E = sum_k Lambda_k |c_k - phi_k|^2``. Each objective
+returns ``E`` and ``dE/d(state_t)`` for every planned state.
+
+R^2 (bearing): states ``(north_m, east_m)``; ``dE/dx_t = (2/N) sum_k Lambda_k (c_k - phi_k) dF_k/dx``.
+
+SE(2) (FOV): states ``(north_m, east_m, yaw_rad)``. ``F_{q,l,s}(x, z) = e^{iqz} P_{ls}(x)`` and the
+coefficients are means of ``conj(F)``. By the conjugate symmetry ``phi_{-q,-l,s} = conj(phi_{q,l,s})``
+only ``q >= 0`` is kept, the ``q > 0`` terms counted twice. With ``D = w_q Lambda (c - phi)``:
+``dE/dx_t = (2/N) Re sum_k D_k e^{iqz_t} dP_k/dx`` and ``dE/dz_t = (2/N) Re sum_k D_k iq e^{iqz_t} P_k``.
+
+The position factors ``P_ls(x) = e^{il psi} J_|l|(j_ls r / R) / h_ls`` need Bessel functions, which
+scipy evaluates at about a microsecond each: far too slow for 600 functions at every state of
+every optimiser iteration. ``RadialTable`` tabulates ``J_|l|(k r) / h`` and its derivative on a
+lattice in ``r`` and interpolates with cubic Hermite polynomials (error below 1e-5 of the peak at
+``dr = 0.25 m``; tested against scipy), whose derivative is exactly the interpolant's.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.special import jvp, jv
+
+from onboard.fourier import CosineBasis, Se2Basis
+
+
+class RadialTable:
+    """Cubic-Hermite tables of ``J_|l|(k_ls r) / h_ls`` and ``d/dr`` for an ``Se2Basis``."""
+
+    def __init__(self, basis: Se2Basis, dr_m: float = 0.25):
+        self.basis = basis
+        self.dr_m = float(dr_m)
+        K = basis.order
+        self.l_values = basis.l_values  # (2K+1,)
+        absl = np.abs(basis.l_values)[:, None]
+        k = basis.wavenumber  # (2K+1, K), rad/m
+        # The field's corners sit at r = R; one extra interval keeps the lookup in range.
+        r = np.arange(int(np.ceil(basis.radius_m / self.dr_m)) + 2) * self.dr_m
+        rk = r[:, None, None] * k[None]
+        self.value = (jv(absl[None], rk) / basis.h[None]).reshape(r.size, -1)  # (Nr, (2K+1) K)
+        self.slope = (k[None] * jvp(absl[None], rk) / basis.h[None]).reshape(r.size, -1)
+        self._l_cols = np.repeat(basis.l_values, K).astype(float)  # l of every column
+        self.size = r.size
+
+    def radial(self, r_m: np.ndarray):
+        """Interpolated ``J / h`` and ``d(J / h)/dr`` at radii ``r_m`` (T,), each (T, (2K+1) K)."""
+        x = np.clip(np.asarray(r_m, dtype=float) / self.dr_m, 0.0, self.size - 1.000001)
+        i = x.astype(int)
+        u = (x - i)[:, None]
+        u2, u3 = u * u, u * u * u
+        h00, h10, h01, h11 = 2 * u3 - 3 * u2 + 1, u3 - 2 * u2 + u, -2 * u3 + 3 * u2, u3 - u2
+        v0, v1 = self.value[i], self.value[i + 1]
+        s0, s1 = self.slope[i] * self.dr_m, self.slope[i + 1] * self.dr_m
+        val = h00 * v0 + h10 * s0 + h01 * v1 + h11 * s1
+        # d/du of the Hermite basis, then du/dr = 1/dr.
+        d00, d10, d01, d11 = 6 * u2 - 6 * u, 3 * u2 - 4 * u + 1, -6 * u2 + 6 * u, 3 * u2 - 2 * u
+        der = (d00 * v0 + d10 * s0 + d01 * v1 + d11 * s1) / self.dr_m
+        return val, der
+
+    def position_factors(self, north_m, east_m, gradient: bool = False):
+        """``P_ls`` at points, (T, (2K+1) K) complex; with ``gradient`` also dP/dn, dP/de."""
+        r, psi = self.basis._polar(north_m, east_m)
+        val, der = self.radial(r)
+        K = self.basis.order
+        phase = np.repeat(np.exp(1j * np.outer(psi, self.l_values)), K, axis=1)
+        p = phase * val
+        if not gradient:
+            return p
+        # r = |x - centre|, psi = atan2(de, dn): dr/dn = dn/r, dr/de = de/r,
+        # dpsi/dn = -de/r^2, dpsi/de = dn/r^2.
+        rs = np.maximum(r, 1e-9)[:, None]
+        c = self.basis.grid.size_m / 2.0
+        un = (np.asarray(north_m, dtype=float) - c)[:, None] / rs
+        ue = (np.asarray(east_m, dtype=float) - c)[:, None] / rs
+        il_over_r = 1j * self._l_cols[None] * val / rs
+        dpn = phase * (der * un - il_over_r * ue)
+        dpe = phase * (der * ue + il_over_r * un)
+        return p, dpn, dpe
+
+
+class R2Objective:
+    """Ergodic metric on the R^2 cosine basis for a bearing-sensor trajectory."""
+
+    dims = 2
+
+    def __init__(self, basis: CosineBasis, phi_k: np.ndarray):
+        self.basis = basis
+        self.phi = np.asarray(phi_k, dtype=float)
+        if self.phi.shape != basis.shape:
+            raise ValueError(f"R^2 coefficients must have shape {basis.shape}, got {self.phi.shape}")
+        self.weights = basis.weights
+        self.scale = float((self.weights * self.phi**2).sum())  # E of a trajectory with c = 0
+        self.past_sum = np.zeros(basis.shape)
+        self.past_weight = 0.0
+
+    def set_past(self, states: np.ndarray, weights: np.ndarray) -> None:
+        """States already flown, (P, 2) or wider, with forgetting weights (P,)."""
+        if len(states) == 0:
+            self.past_sum = np.zeros(self.basis.shape)
+            self.past_weight = 0.0
+            return
+        f = self.basis.evaluate(states[:, 0], states[:, 1])
+        self.past_sum = np.tensordot(weights, f, axes=1)
+        self.past_weight = float(np.sum(weights))
+
+    def coefficients(self, states: np.ndarray) -> np.ndarray:
+        f = self.basis.evaluate(states[:, 0], states[:, 1])
+        return (self.past_sum + f.sum(axis=0)) / (self.past_weight + len(states))
+
+    def value(self, states: np.ndarray) -> float:
+        return self.basis.ergodic_metric(self.coefficients(states), self.phi)
+
+    def value_grad(self, states: np.ndarray):
+        """``E`` and ``dE/d(north, east)``, shape (T, 2)."""
+        f, dfn, dfe = self.basis.evaluate(states[:, 0], states[:, 1], gradient=True)
+        n_total = self.past_weight + len(states)
+        c = (self.past_sum + f.sum(axis=0)) / n_total
+        d = self.weights * (c - self.phi)
+        e = float((d * (c - self.phi)).sum())
+        g = np.empty((len(states), 2))
+        g[:, 0] = 2.0 / n_total * np.tensordot(dfn, d, axes=2)
+        g[:, 1] = 2.0 / n_total * np.tensordot(dfe, d, axes=2)
+        return e, g
+
+
+class Se2Objective:
+    """Ergodic metric on the SE(2) Fourier-Bessel basis (half spectrum ``q >= 0``)."""
+
+    dims = 3
+
+    def __init__(self, table: RadialTable, phi_k: np.ndarray):
+        basis = table.basis
+        self.table = table
+        K = basis.order
+        phi_k = np.asarray(phi_k)
+        if phi_k.shape != basis.shape:
+            raise ValueError(f"SE(2) coefficients must have shape {basis.shape}, got {phi_k.shape}")
+        self.q = np.arange(K + 1)
+        self.phi = phi_k[K:].reshape(K + 1, -1)  # (K+1, (2K+1) K)
+        w_q = np.where(self.q == 0, 1.0, 2.0)[:, None]
+        self.weights = w_q * basis.weights[K:].reshape(K + 1, -1)
+        self.scale = float((self.weights * np.abs(self.phi) ** 2).sum())
+        self.past_sum = np.zeros_like(self.phi)
+        self.past_weight = 0.0
+
+    def _heading(self, yaw_rad):
+        return np.exp(1j * np.outer(yaw_rad, self.q))  # (T, K+1)
+
+    def set_past(self, states: np.ndarray, weights: np.ndarray) -> None:
+        if len(states) == 0:
+            self.past_sum = np.zeros_like(self.phi)
+            self.past_weight = 0.0
+            return
+        p = self.table.position_factors(states[:, 0], states[:, 1])
+        hq = self._heading(states[:, 2])
+        self.past_sum = np.conj((hq * weights[:, None]).T @ p)
+        self.past_weight = float(np.sum(weights))
+
+    def coefficients(self, states: np.ndarray) -> np.ndarray:
+        """Half-spectrum trajectory coefficients, (K+1, (2K+1) K), past included."""
+        p = self.table.position_factors(states[:, 0], states[:, 1])
+        hq = self._heading(states[:, 2])
+        return (self.past_sum + np.conj(hq.T @ p)) / (self.past_weight + len(states))
+
+    def value(self, states: np.ndarray) -> float:
+        diff = self.coefficients(states) - self.phi
+        return float((self.weights * (diff.real**2 + diff.imag**2)).sum())
+
+    def value_grad(self, states: np.ndarray):
+        """``E`` and ``dE/d(north, east, yaw_rad)``, shape (T, 3)."""
+        table = self.table
+        T, L = len(states), len(table.l_values)
+        r, psi = table.basis._polar(states[:, 0], states[:, 1])
+        val, der = table.radial(r)  # (T, (2K+1) K) real
+        phase = np.exp(1j * np.outer(psi, table.l_values))[:, :, None]  # (T, 2K+1, 1)
+        p = (phase * val.reshape(T, L, -1)).reshape(T, -1)
+        hq = self._heading(states[:, 2])
+        n_total = self.past_weight + T
+        diff = (self.past_sum + np.conj(hq.T @ p)) / n_total - self.phi
+        d = self.weights * diff
+        e = float((d.real * diff.real + d.imag * diff.imag).sum())
+        # a_t = sum_q D e^{iqz_t}; with P = e^{il psi} R(r): dP/dx = e^{il psi} (R' dr/dx + il R dpsi/dx).
+        ap = (hq @ d).reshape(T, L, -1) * phase
+        x = (ap.real.reshape(T, -1) * der).sum(axis=1)  # Re sum a e^{il psi} R'
+        y = -(ap.imag.reshape(T, -1) * (table._l_cols * val)).sum(axis=1)  # Re sum a e^{il psi} il R
+        az = ((hq * (1j * self.q)) @ d) * p
+        rs = np.maximum(r, 1e-9)
+        c = table.basis.grid.size_m / 2.0
+        un, ue = (states[:, 0] - c) / rs, (states[:, 1] - c) / rs
+        g = np.empty((T, 3))
+        scale = 2.0 / n_total
+        g[:, 0] = scale * (un * x - ue * y / rs)
+        g[:, 1] = scale * (ue * x + un * y / rs)
+        g[:, 2] = scale * az.real.sum(axis=1)
+        return e, g
