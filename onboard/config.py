@@ -173,9 +173,19 @@ class AutonomyConfig:
 
 @dataclass(frozen=True)
 class LoggingConfig:
+    """``checkpoint_period_s``: wall seconds between checkpoints of the mission (see
+    ``onboard.checkpoint``)."""
+
     log_dir: str = "logs"
     tlog: bool = True
     level: Literal["DEBUG", "INFO", "WARNING", "ERROR"] = "INFO"
+    checkpoint_period_s: float = 1.0
+
+    def __post_init__(self):
+        if not 0 < self.checkpoint_period_s <= 1.0:
+            raise ValueError(
+                f"checkpoint_period_s must be in (0, 1], got {self.checkpoint_period_s!r}"
+            )
 
 
 @dataclass(frozen=True)

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import logging
 import math
+import struct
 import time
 from collections import Counter, deque
 from collections.abc import Callable
@@ -78,6 +79,7 @@ class Pipeline:
             srcSystem=config.mavlink.system_id,
             srcComponent=mavlink.MAV_COMP_ID_ONBOARD_COMPUTER,
         )
+        self._log_decoder = mavlink.MAVLink(None)
         self.rejects: Counter[str] = Counter()
         self.pending: deque[tuple[Reading, float]] = deque()
         self.measurements: list[Measurement] = []
@@ -100,7 +102,8 @@ class Pipeline:
         """One received MAVLink message (live or from a log)."""
         kind = msg.get_type()
         if kind == "BAD_DATA":
-            self.rejects["mavlink.bad_data"] += 1
+            signature = "signature" in str(getattr(msg, "reason", ""))  # unsigned or forged
+            self.rejects["mavlink.bad_signature" if signature else "mavlink.bad_data"] += 1
             return
         if self.tlog is not None:
             self.tlog.write(msg.get_msgbuf(), local_s)
@@ -120,10 +123,15 @@ class Pipeline:
             self.rejects[f"udp.{e.reason}"] += 1
             log.debug("radio datagram rejected: %s", e)
             return
-        if self.tlog is not None:
+        try:
             packet = codec.encode_reading(self._log_encoder, reading).pack(self._log_encoder)
+        except (OverflowError, struct.error):  # beyond float32: the log could not carry it
+            self.rejects["udp.unrepresentable"] += 1
+            return
+        if self.tlog is not None:
             self.tlog.write(packet, local_s)
-        self._on_reading(reading)
+        # Use the reading as logged (float32 fields), so that a replay applies the same value.
+        self._on_reading(codec.decode_reading(self._log_decoder.decode(bytearray(packet))))
 
     def _on_debug_vect(self, msg, local_s: float) -> None:
         reading = codec.decode_reading(msg)

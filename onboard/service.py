@@ -17,8 +17,11 @@ from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
+import yaml
 
+from onboard import checkpoint
 from onboard.config import Config
+from onboard.mavlink import signing
 from onboard.mavlink.link import MavlinkLink
 from onboard.mavlink.tlog import TlogWriter
 from onboard.pipeline import Pipeline
@@ -65,10 +68,13 @@ def build_planner(config: Config, mapper):
 class Service:
     """Runs one mission until ``stop()`` (or SIGTERM via the command line)."""
 
-    def __init__(self, config: Config, log_dir: str | Path | None = None):
+    def __init__(self, config: Config, log_dir: str | Path | None = None, resume: bool = True):
         self.config = config
         self.log_dir = Path(log_dir or config.logging.log_dir) / config.mission_id
         self.log_dir.mkdir(parents=True, exist_ok=True)
+        # The configuration flown, beside the tlog: ``onboard replay`` reads it by default.
+        plain = json.loads(json.dumps(asdict(config)))  # tuples as lists, for safe_dump
+        (self.log_dir / "config.yaml").write_text(yaml.safe_dump(plain, sort_keys=False))
         self._events: queue.Queue = queue.Queue(maxsize=20000)
         self._stop = threading.Event()
         self.dropped_events = 0
@@ -88,15 +94,38 @@ class Service:
             on_message=lambda msg, t: self._put(("mav", msg, t)),
             source_system=config.mavlink.system_id,
             heartbeat_hz=config.mavlink.heartbeat_hz,
+            setup=self._signing_setup(),
         )
         self.link.tlog = self.tlog
         self.pipeline = Pipeline(config, planner, send=self._send, tlog=self.tlog)
+        if not resume and (self.log_dir / checkpoint.NAME).exists():
+            aside = checkpoint.set_aside(self.log_dir / checkpoint.NAME, "fresh")
+            log.info("fresh start: previous checkpoint renamed to %s", aside.name)
+        self.resumed = checkpoint.resume(self.pipeline, config, self.log_dir)
+        self.checkpointer = checkpoint.Checkpointer(
+            config, self.log_dir, config.logging.checkpoint_period_s
+        )
         self.radio = None
         if config.radio.udp_listen:
             self.radio = UdpRadioSource(
                 config.radio.udp_listen, on_datagram=lambda d, t: self._put(("udp", d, t))
             )
             log.info("radio input: udp %s:%d", *self.radio.address)
+
+    def _signing_setup(self):
+        """The link's setup hook for MAVLink 2 signing, or None when signing is off."""
+        key_file = self.config.mavlink.signing_key_file
+        if not key_file:
+            return None
+        key = signing.load_key(key_file)
+        start = signing.initial_timestamp(signing.read_timestamp(self.log_dir), time.time())
+        log.info("MAVLink 2 signing on (key %s); unsigned messages are rejected", key_file)
+        return lambda conn: signing.apply(conn.mav, key, start)
+
+    def _signing_timestamp(self) -> int | None:
+        if not self.config.mavlink.signing_key_file:
+            return None
+        return int(self.link.conn.mav.signing.timestamp)
 
     def _put(self, event) -> None:
         try:
@@ -129,6 +158,7 @@ class Service:
                 except queue.Empty:
                     pass
                 p.tick(time.time())
+                self.checkpointer.maybe(time.monotonic(), p, self._signing_timestamp())
         finally:
             self.link.stop()
             if self.radio is not None:
@@ -136,6 +166,7 @@ class Service:
             self.link.join(timeout=2)
             if self.tlog is not None:
                 self.tlog.close()
+            self.checkpointer.write(p, self._signing_timestamp())
             summary = self.summary()
             np.save(self.log_dir / "belief.npy", self.pipeline.filter.belief)
             (self.log_dir / "summary.json").write_text(json.dumps(summary, indent=1))
@@ -164,6 +195,8 @@ class Service:
             "engagement": p.engagement.state.value,
             "rejects": dict(p.rejects),
             "dropped_events": self.dropped_events,
+            "resumed": self.resumed,
+            "checkpoints_written": self.checkpointer.written,
             "trajectory_ne": p.trajectory_ne().tolist(),
             "first_reading_ms": p.measurements[0].time_boot_ms if p.measurements else None,
             "last_reading_ms": p.measurements[-1].time_boot_ms if p.measurements else None,

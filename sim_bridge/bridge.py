@@ -12,11 +12,13 @@ from __future__ import annotations
 import math
 import sys
 import threading
+import time
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from onboard.geometry import GeoOrigin
+from onboard.mavlink import signing
 from onboard.sensors import BearingSensor, FovSensor
 from sim_bridge.autopilot import DEFAULT_INTERVALS_S, Autopilot, AutopilotConfig
 from sim_bridge.clock import ClockConfig, SimClock
@@ -91,6 +93,7 @@ class BridgeConfig:
     faults: FaultConfig = field(default_factory=FaultConfig)
     seed: int = 0
     echo_statustext: bool = False
+    signing_key: bytes | None = None  # MAVLink 2 signing (32 bytes): sign all, verify all
 
 
 class Bridge:
@@ -106,7 +109,8 @@ class Bridge:
         self.encoder = Encoder(ap_cfg.system_id, ap_cfg.component_id)
         specs = [LinkSpec.parse(s, listen=True) for s in config.listen]
         specs += [LinkSpec.parse(s, listen=False) for s in config.connect]
-        self.hub = LinkHub(specs, LinkImpairment(config.faults.link, rng_link))
+        self.hub = LinkHub(specs, LinkImpairment(config.faults.link, rng_link),
+                           signing_key=config.signing_key)
         self.autopilot = Autopilot(ap_cfg, config.vehicle, self.encoder.mav, self._broadcast)
         for mc in config.faults.pilot.mode_changes:
             self.autopilot.flavour.mode(mc.mode)  # unknown names fail now, not mid-flight
@@ -134,6 +138,11 @@ class Bridge:
                 self.radio_out = MavlinkRadioOutput(ap_cfg.system_id, self._send_payload)
         self._next_radio_s = 1.0 / rc.rate_hz
         self._next_payload_hb_s = 0.0
+        if config.signing_key is not None:
+            start = signing.initial_timestamp(None, time.time())
+            signing.apply(self.encoder.mav, config.signing_key, start)
+            if isinstance(self.radio_out, MavlinkRadioOutput):
+                signing.apply(self.radio_out.encoder.mav, config.signing_key, start, link_id=1)
         self._self_ids = {(ap_cfg.system_id, ap_cfg.component_id)}
         if isinstance(self.radio_out, MavlinkRadioOutput):
             self._self_ids.add((ap_cfg.system_id, self.radio_out.encoder.component_id))

@@ -12,6 +12,7 @@ import sys
 from dataclasses import replace
 
 from onboard.geometry import GeoOrigin
+from onboard.mavlink.signing import load_key
 from onboard.sensors import BearingSensor, FovSensor
 from sim_bridge.autopilot import AutopilotConfig
 from sim_bridge.bridge import (
@@ -188,6 +189,9 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--step-ms", type=float, default=10.0, help="physics step, simulated ms")
     v.add_argument("--duration", type=float, help="stop after this many simulated seconds")
     v.add_argument("--verbose", action="store_true", help="echo STATUSTEXT on stderr")
+    v.add_argument("--signing-key", metavar="FILE",
+                   help="MAVLink 2 signing with this 32-byte key: sign everything sent, drop "
+                   "unsigned or badly signed input")
     add_radio_options(p)
     f = [g for g in p._action_groups if g.title and g.title.startswith("faults")][0]
     f.add_argument("--loss-pct", type=float, help="MAVLink packet loss, percent, each direction")
@@ -230,6 +234,7 @@ def config_from_args(a) -> BridgeConfig:
         faults=_faults(a),
         seed=a.seed,
         echo_statustext=a.verbose,
+        signing_key=None if a.signing_key is None else load_key(a.signing_key),
     )
 
 

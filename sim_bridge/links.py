@@ -331,9 +331,13 @@ class LinkHub:
     ``self_ids``: (system, component) pairs that are this process (never forwarded to).
     """
 
-    def __init__(self, specs: list[LinkSpec], impairment: LinkImpairment):
+    def __init__(self, specs: list[LinkSpec], impairment: LinkImpairment,
+                 signing_key: bytes | None = None):
         self.links = [_KINDS[s.kind](s) for s in specs]
         self.impairment = impairment
+        # MAVLink 2 signing: with a key, unsigned or badly signed input is dropped (counted).
+        self.signing_key = signing_key
+        self.rejected_unsigned = 0
         self._parsers: dict[Channel, object] = {}
         self._routes: dict[tuple[int, int], set[Channel]] = {}
         self._queue: list = []
@@ -412,12 +416,17 @@ class LinkHub:
         parser = self._parsers.get(ch)
         if parser is None:
             parser = self._parsers[ch] = new_parser()
+            if self.signing_key is not None:
+                parser.signing.secret_key = self.signing_key
+                parser.signing.allow_unsigned_callback = lambda mav, msg_id: False
         try:
             msgs = parser.parse_buffer(data) or []
         except Exception:  # noqa: BLE001 - a malformed packet must never kill the link
             return
         for msg in msgs:
             if msg.get_type() == "BAD_DATA":
+                if "signature" in str(getattr(msg, "reason", "")):
+                    self.rejected_unsigned += 1
                 continue
             delay = self.impairment.fate(now_s)
             if delay is None:

@@ -92,7 +92,10 @@ def run(args) -> int:
         "--emitter-ned", f"{target[0]:.3f},{target[1]:.3f}",
         "--speedup", str(args.speedup), "--seed", str(args.seed), "--gps-fix-s", "2",
     ]  # fmt: skip
-    service_cmd = [sys.executable, "-m", "onboard.cli", "run", "--config", str(config_path)]
+    # A new flight each time: never resume an earlier demo's checkpoint from the same folder.
+    service_cmd = [
+        sys.executable, "-m", "onboard.cli", "run", "--config", str(config_path), "--fresh",
+    ]  # fmt: skip
     gcs = mavutil.mavlink_connection(f"udpin:127.0.0.1:{gcs_port}", source_system=255)
     bridge = subprocess.Popen(
         bridge_cmd, stdout=subprocess.DEVNULL, stderr=open(work / "bridge.log", "w")

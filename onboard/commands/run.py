@@ -12,6 +12,11 @@ def add_arguments(p):
     p.add_argument("--duration", type=float, help="stop after this many seconds (local time)")
     p.add_argument("--log-dir", help="override logging.log_dir")
     p.add_argument("--mission-id", help="override mission_id")
+    p.add_argument(
+        "--fresh",
+        action="store_true",
+        help="start a new belief: the mission's checkpoint is renamed aside, not resumed",
+    )
 
 
 def run(args) -> int:
@@ -32,7 +37,7 @@ def run(args) -> int:
     from onboard.service import Service
 
     try:
-        service = Service(config, log_dir=args.log_dir)
+        service = Service(config, log_dir=args.log_dir, resume=not args.fresh)
     except (ValueError, OSError) as e:
         print(f"onboard run: error: {e}", file=sys.stderr)
         return 2

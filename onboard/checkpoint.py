@@ -1,0 +1,316 @@
+"""Mission checkpoints: belief and engagement state on disk, so a restart loses nothing.
+
+One file per mission, ``<log_dir>/<mission_id>/checkpoint.npz``, written atomically (temp file,
+fsync, rename, fsync of the folder) by the service at least every
+``logging.checkpoint_period_s`` seconds of wall time (1 s by default) and at stop. It holds:
+
+- ``identity``: mission id, grid, field origin, sensor and filter parameters. A checkpoint
+  whose identity differs from the running configuration is never used: it is renamed aside
+  (``checkpoint.npz.mismatch-<stamp>``) with a message naming the first difference. A file that
+  cannot be read is renamed aside as ``.corrupt-<stamp>``.
+- the filter's log-belief (restored bit for bit), its update count, the measurement table
+  (time, pose, value, estimate after it), reject counts, targets sent;
+- engagement: the state, the latch and whether the mission ever engaged. A service that was
+  latched ``disengaged`` resumes latched (the operator must select the guided mode again);
+  otherwise it resumes ``waiting`` and engages when the vehicle is seen in the guided mode. It
+  never re-runs demo autonomy (arm, takeoff, mode) for a mission that already engaged.
+
+Files hold numbers and a JSON header only (``np.load(allow_pickle=False)``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import os
+import time
+from collections import Counter
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from onboard.belief import Estimate
+from onboard.config import Config
+from onboard.engagement import Engagement, State
+from onboard.sensors import Pose
+
+log = logging.getLogger("onboard.service")
+
+FORMAT = 1
+NAME = "checkpoint.npz"
+
+
+class CheckpointError(ValueError):
+    """``reason``: ``corrupt`` or ``mismatch``."""
+
+    def __init__(self, reason: str, detail: str):
+        super().__init__(f"{reason}: {detail}")
+        self.reason = reason
+
+
+def identity(config: Config) -> dict:
+    """What a checkpoint must agree with to be used (JSON-compatible)."""
+    g = config.grid_geometry
+    return json.loads(
+        json.dumps(
+            {
+                "mission_id": config.mission_id,
+                "grid": {"size_m": g.size_m, "n": g.n, "headings": g.headings},
+                "field_origin": dataclasses.asdict(config.field.origin),
+                "modality": config.sensor.modality,
+                "sensor": dataclasses.asdict(config.sensor_for()),
+                "filter": dataclasses.asdict(config.filter),
+            }
+        )
+    )
+
+
+def _first_difference(a, b, path: str = "") -> str | None:
+    if isinstance(a, dict) and isinstance(b, dict):
+        for k in sorted(set(a) | set(b)):
+            d = _first_difference(a.get(k), b.get(k), f"{path}.{k}" if path else k)
+            if d:
+                return d
+        return None
+    if a != b:
+        return f"{path}: checkpoint has {a!r}, configuration has {b!r}"
+    return None
+
+
+@dataclass
+class Checkpoint:
+    identity: dict
+    log_belief: np.ndarray  # (n, n), log-sum-exp 0
+    updates: int
+    engagement_state: str
+    latch_cleared: bool
+    ever_engaged: bool
+    meas_t_ms: np.ndarray  # (M,) int64, vehicle time of each applied reading
+    meas_pose: np.ndarray  # (M, 3) north_m, east_m, yaw_deg
+    meas_z: np.ndarray  # (M,)
+    meas_est: np.ndarray  # (M, 8) Estimate fields, map_cell as two columns
+    rejects: dict
+    targets_sent: int
+    hold_setpoints: int
+    saved_unix_s: float
+
+
+def _est_row(e: Estimate) -> list[float]:
+    return [e.mean_north_m, e.mean_east_m, float(e.map_cell[0]), float(e.map_cell[1]),
+            e.map_north_m, e.map_east_m, e.radius90_m, e.entropy_nats]  # fmt: skip
+
+
+def _est_from_row(r) -> Estimate:
+    return Estimate(float(r[0]), float(r[1]), (int(r[2]), int(r[3])), float(r[4]), float(r[5]),
+                    float(r[6]), float(r[7]))  # fmt: skip
+
+
+def capture(pipeline, config: Config) -> Checkpoint:
+    """The pipeline's state now."""
+    ms = pipeline.measurements
+    return Checkpoint(
+        identity=identity(config),
+        log_belief=pipeline.filter.log_belief.copy(),
+        updates=pipeline.filter.updates,
+        engagement_state=pipeline.engagement.state.value,
+        latch_cleared=pipeline.engagement.latch_cleared,
+        ever_engaged=pipeline._ever_engaged,
+        meas_t_ms=np.array([m.time_boot_ms for m in ms], dtype=np.int64),
+        meas_pose=np.array([[m.pose.north_m, m.pose.east_m, m.pose.yaw_deg] for m in ms],
+                           dtype=np.float64).reshape(-1, 3),
+        meas_z=np.array([m.z for m in ms], dtype=np.float64),
+        meas_est=np.array([_est_row(m.estimate) for m in ms], dtype=np.float64).reshape(-1, 8),
+        rejects=dict(pipeline.rejects),
+        targets_sent=pipeline.targets_sent,
+        hold_setpoints=pipeline.hold_setpoints,
+        saved_unix_s=time.time(),
+    )
+
+
+def restore(pipeline, ck: Checkpoint) -> None:
+    """Put a (checked) checkpoint's state into a fresh pipeline."""
+    from onboard.pipeline import Measurement
+
+    pipeline.filter.log_belief = ck.log_belief.copy()
+    pipeline.filter.updates = ck.updates
+    state = State(ck.engagement_state)
+    if state == State.DISENGAGED:
+        pipeline.engagement = Engagement(State.DISENGAGED, latch_cleared=ck.latch_cleared)
+    else:
+        pipeline.engagement = Engagement(State.WAITING)
+    pipeline._ever_engaged = ck.ever_engaged
+    pipeline.measurements = [
+        Measurement(int(t), Pose(float(p[0]), float(p[1]), float(p[2])), float(z), _est_from_row(e))
+        for t, p, z, e in zip(ck.meas_t_ms, ck.meas_pose, ck.meas_z, ck.meas_est, strict=True)
+    ]
+    pipeline.rejects = Counter(ck.rejects)
+    pipeline.targets_sent = ck.targets_sent
+    pipeline.hold_setpoints = ck.hold_setpoints
+
+
+def save(path: str | Path, ck: Checkpoint) -> None:
+    """Write atomically: a temp file in the same folder, fsync, rename, fsync the folder."""
+    path = Path(path)
+    header = {
+        "format": FORMAT,
+        "identity": ck.identity,
+        "updates": ck.updates,
+        "engagement_state": ck.engagement_state,
+        "latch_cleared": ck.latch_cleared,
+        "ever_engaged": ck.ever_engaged,
+        "rejects": ck.rejects,
+        "targets_sent": ck.targets_sent,
+        "hold_setpoints": ck.hold_setpoints,
+        "saved_unix_s": ck.saved_unix_s,
+    }
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as f:
+        np.savez(
+            f,
+            header=np.frombuffer(json.dumps(header).encode(), dtype=np.uint8),
+            log_belief=ck.log_belief,
+            meas_t_ms=ck.meas_t_ms,
+            meas_pose=ck.meas_pose,
+            meas_z=ck.meas_z,
+            meas_est=ck.meas_est,
+        )
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+    fd = os.open(path.parent, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def load(path: str | Path) -> Checkpoint:
+    """Read and sanity-check a checkpoint file; raises CheckpointError('corrupt', ...)."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            header = json.loads(bytes(z["header"]).decode())
+            arrays = {k: np.array(z[k]) for k in
+                      ("log_belief", "meas_t_ms", "meas_pose", "meas_z", "meas_est")}  # fmt: skip
+    except (OSError, ValueError, KeyError, EOFError, UnicodeDecodeError) as e:
+        raise CheckpointError("corrupt", f"{path}: {type(e).__name__}: {e}") from None
+    except Exception as e:  # zipfile.BadZipFile and friends: anything unreadable is corrupt
+        raise CheckpointError("corrupt", f"{path}: {type(e).__name__}: {e}") from None
+    if not isinstance(header, dict) or header.get("format") != FORMAT:
+        raise CheckpointError("corrupt", f"{path}: unknown format {header!r:.80}")
+    lb = arrays["log_belief"]
+    m = len(arrays["meas_t_ms"])
+    ok = (
+        lb.ndim == 2
+        and lb.shape[0] == lb.shape[1]
+        and lb.dtype == np.float64
+        and np.all(np.isfinite(lb))
+        and abs(float(np.logaddexp.reduce(lb.ravel()))) < 1e-6
+        and arrays["meas_pose"].shape == (m, 3)
+        and arrays["meas_z"].shape == (m,)
+        and arrays["meas_est"].shape == (m, 8)
+    )
+    if not ok:
+        raise CheckpointError("corrupt", f"{path}: arrays fail their checks")
+    try:
+        State(header["engagement_state"])
+        return Checkpoint(
+            identity=header["identity"],
+            log_belief=lb,
+            updates=int(header["updates"]),
+            engagement_state=header["engagement_state"],
+            latch_cleared=bool(header["latch_cleared"]),
+            ever_engaged=bool(header["ever_engaged"]),
+            meas_t_ms=arrays["meas_t_ms"].astype(np.int64),
+            meas_pose=arrays["meas_pose"],
+            meas_z=arrays["meas_z"],
+            meas_est=arrays["meas_est"],
+            rejects={str(k): int(v) for k, v in dict(header["rejects"]).items()},
+            targets_sent=int(header["targets_sent"]),
+            hold_setpoints=int(header["hold_setpoints"]),
+            saved_unix_s=float(header["saved_unix_s"]),
+        )
+    except (KeyError, TypeError, ValueError) as e:
+        raise CheckpointError("corrupt", f"{path}: header: {type(e).__name__}: {e}") from None
+
+
+def check(ck: Checkpoint, config: Config) -> None:
+    """Raise CheckpointError('mismatch', ...) naming the first difference from ``config``."""
+    diff = _first_difference(ck.identity, identity(config))
+    if diff:
+        raise CheckpointError("mismatch", diff)
+    n = config.grid_geometry.n
+    if ck.log_belief.shape != (n, n):
+        raise CheckpointError("mismatch", f"belief shape {ck.log_belief.shape} != ({n}, {n})")
+
+
+def set_aside(path: Path, reason: str) -> Path:
+    aside = path.with_name(f"{path.name}.{reason}-{time.strftime('%Y%m%d-%H%M%S')}")
+    k = 1
+    while aside.exists():
+        aside = aside.with_name(f"{aside.name.split('~')[0]}~{k}")
+        k += 1
+    os.replace(path, aside)
+    return aside
+
+
+def load_for(config: Config, directory: str | Path) -> Checkpoint | None:
+    """The mission's checkpoint when it is usable; a bad one is renamed aside, with a message."""
+    path = Path(directory) / NAME
+    if not path.exists():
+        return None
+    try:
+        ck = load(path)
+        check(ck, config)
+    except CheckpointError as e:
+        aside = set_aside(path, e.reason)
+        log.warning("checkpoint %s not used (%s); renamed to %s", path, e, aside.name)
+        return None
+    return ck
+
+
+def resume(pipeline, config: Config, directory: str | Path) -> bool:
+    """Restore the mission's checkpoint into ``pipeline`` if there is a usable one."""
+    ck = load_for(config, directory)
+    if ck is None:
+        return False
+    restore(pipeline, ck)
+    e = pipeline.filter.estimate()
+    log.info(
+        "resumed mission %s from %s saved %.1f s ago: %d readings, engagement %s, estimate "
+        "north %.1f m east %.1f m, 90%% radius %.1f m", config.mission_id, Path(directory) / NAME,
+        time.time() - ck.saved_unix_s, len(ck.meas_t_ms), pipeline.engagement.state.value,
+        e.mean_north_m, e.mean_east_m, e.radius90_m,
+    )  # fmt: skip
+    return True
+
+
+class Checkpointer:
+    """Writes the checkpoint (and the signing timestamp) every ``period_s`` of wall time."""
+
+    def __init__(self, config: Config, directory: str | Path, period_s: float):
+        self.config = config
+        self.path = Path(directory) / NAME
+        self.period_s = period_s
+        self._next_s = 0.0
+        self.written = 0
+        self.errors = 0
+
+    def maybe(self, now_s: float, pipeline, signing_timestamp: int | None = None) -> None:
+        if now_s >= self._next_s:
+            self._next_s = now_s + self.period_s
+            self.write(pipeline, signing_timestamp)
+
+    def write(self, pipeline, signing_timestamp: int | None = None) -> None:
+        from onboard.mavlink import signing
+
+        try:
+            save(self.path, capture(pipeline, self.config))
+            if signing_timestamp is not None:
+                signing.write_timestamp(self.path.parent, signing_timestamp)
+            self.written += 1
+        except OSError as e:  # a full disk must not stop the search; say so, keep trying
+            self.errors += 1
+            if self.errors in (1, 10) or self.errors % 100 == 0:
+                log.error("checkpoint %s not written (%s); %d failures", self.path, e, self.errors)

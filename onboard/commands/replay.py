@@ -1,0 +1,70 @@
+"""``onboard replay LOG.tlog ...``: the service's pipeline over a recorded flight."""
+
+from __future__ import annotations
+
+import sys
+
+HELP = "replay a flight's .tlog through the service's pipeline (estimate, plots, summary)"
+
+
+def _ne(text: str) -> tuple[float, float]:
+    import argparse
+
+    try:
+        n, e = (float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected NORTH,EAST in metres, got {text!r}") from None
+    return n, e
+
+
+def add_arguments(p):
+    p.add_argument("logs", nargs="+", metavar="LOG.tlog",
+                   help="the service's or MAVProxy's tlog; several files are replayed in order "
+                   "(a resumed flight)")  # fmt: skip
+    p.add_argument("--config", help="YAML/JSON configuration (default: config.yaml beside the "
+                   "first log when the service wrote one, else the built-in defaults)")  # fmt: skip
+    p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+    p.add_argument("--report", metavar="DIR", help="write PNG plots and summary.md here")
+    p.add_argument("--realtime", action="store_true", help="pace by the logged times")
+    p.add_argument("--emitter-ned", type=_ne, metavar="N,E",
+                   help="the true emitter (north, east from the field corner, m): adds the error")
+
+
+def run(args) -> int:
+    import json
+    import logging
+
+    from onboard.config import ConfigError, load_config
+    from onboard.replay import config_beside, replay, write_report
+
+    log = logging.getLogger("onboard.replay")
+    config_path = args.config or config_beside(args.logs[0])
+    try:
+        config = load_config(config_path)
+    except ConfigError as e:
+        print(f"onboard replay: error: {e}", file=sys.stderr)
+        return 2
+    log.info("replaying %d log(s) with %s", len(args.logs),
+             f"configuration {config_path}" if config_path else "the built-in configuration")
+    try:
+        result = replay(args.logs, config, realtime=args.realtime)
+    except (FileNotFoundError, OSError) as e:
+        print(f"onboard replay: error: {e}", file=sys.stderr)
+        return 2
+    summary = result.summary(args.emitter_ned)
+    if args.report:
+        for path in write_report(result, args.report, args.emitter_ned):
+            log.info("wrote %s", path)
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        est = summary["estimate_ned"]
+        flight = summary["flight_s"]
+        print(
+            f"{summary['messages']} messages, {summary['measurements']} readings: estimate "
+            f"({est[0]:.1f}, {est[1]:.1f}) m, 90% radius {summary['radius90_m']:.1f} m"
+            + (f", error {summary['error_m']:.1f} m" if "error_m" in summary else "")
+            + (f", {flight:.0f} s after engagement" if flight is not None else "")
+            + f"; rejects {summary['rejects'] or 'none'}"
+        )
+    return 0

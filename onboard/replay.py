@@ -1,0 +1,240 @@
+"""The service's pipeline over a recorded .tlog: the same code, fed from a file.
+
+pymavlink's ``mavlink_connection`` opens a .tlog behind the same receive call as a live link, and
+each message carries the local time it was logged at (``msg._timestamp``). The replay hands every
+message to ``Pipeline.on_mavlink`` with that time and ticks the pipeline after it, with commanding
+off (nothing is sent) and readings accepted from any source: the service logs its UDP readings
+as DEBUG_VECT from its own component, a MAVProxy log has them from the payload component.
+
+Determinism: the belief depends only on the messages and their order (each reading is matched to
+the pose history by its own vehicle timestamp), and the service logs every message in the order
+its pipeline processed it, readings as the float32 values it applied. Replaying a service's
+tlog with the configuration it flew (``config.yaml`` beside the tlog, used by default)
+reproduces its final belief bit for bit. With another configuration (sigma, grid, provider) the
+same flight is reprocessed.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from onboard.config import Config
+from onboard.engagement import State
+from onboard.pipeline import Pipeline
+
+os.environ.setdefault("MAVLINK20", "1")
+
+log = logging.getLogger("onboard.replay")
+
+TARGET_TYPES = ("SET_POSITION_TARGET_GLOBAL_INT", "SET_POSITION_TARGET_LOCAL_NED")
+
+
+@dataclass
+class Sample:
+    """The estimate after one applied reading; ``t_s`` is vehicle time since boot."""
+
+    t_s: float
+    north_m: float
+    east_m: float
+    radius90_m: float
+    entropy_nats: float
+
+
+@dataclass
+class ReplayResult:
+    pipeline: Pipeline
+    files: list[Path]
+    messages: int = 0
+    bad_data: int = 0
+    targets_logged: int = 0  # position targets our component sent while engaged
+    engaged_ms: int | None = None
+    last_ms: int | None = None
+    track_ne: list[tuple[float, float]] = field(default_factory=list)  # every position
+    samples: list[Sample] = field(default_factory=list)
+
+    @property
+    def flight_s(self) -> float | None:
+        if self.engaged_ms is None or self.last_ms is None:
+            return None
+        return (self.last_ms - self.engaged_ms) / 1000.0
+
+    def summary(self, emitter_ne: tuple[float, float] | None = None) -> dict:
+        """The demo's ``--json`` fields, where the log tells them."""
+        p = self.pipeline
+        e = p.estimate()
+        out = {
+            "modality": p.config.sensor.modality,
+            "estimate_ned": [e.mean_north_m, e.mean_east_m],
+            "radius90_m": e.radius90_m,
+            "flight_s": self.flight_s,
+            "measurements": len(p.measurements),
+            "targets_sent": self.targets_logged,
+        }
+        if emitter_ne is not None:
+            out["target_ned"] = [float(emitter_ne[0]), float(emitter_ne[1])]
+            n, e_ = emitter_ne
+            out["error_m"] = math.hypot(e.mean_north_m - n, e.mean_east_m - e_)
+        out["entropy_nats"] = e.entropy_nats
+        out["rejects"] = dict(p.rejects)
+        out["messages"] = self.messages
+        out["files"] = [str(f) for f in self.files]
+        return out
+
+
+def config_beside(path: str | Path) -> Path | None:
+    """The ``config.yaml`` the service wrote beside its tlog, if any."""
+    c = Path(path).parent / "config.yaml"
+    return c if c.is_file() else None
+
+
+def replay(
+    paths: list[str | Path],
+    config: Config,
+    realtime: bool = False,
+    max_sleep_s: float = 5.0,
+) -> ReplayResult:
+    """Run the pipeline over one or more tlogs, in the order given (a resumed flight's files
+    in sequence); ``realtime`` paces the messages by their logged times (gaps capped)."""
+    from pymavlink import mavutil
+
+    pipeline = Pipeline(config, planner=None, commanding=False, accept_any_reading_source=True)
+    files = [Path(p) for p in paths]
+    result = ReplayResult(pipeline, files)
+    own = (config.mavlink.system_id, 191)
+    prev_t = None
+    wall0 = None
+    for path in files:
+        if not path.is_file():
+            raise FileNotFoundError(f"no such log: {path}")
+        conn = mavutil.mavlink_connection(str(path), dialect="ardupilotmega", robust_parsing=True)
+        try:
+            while True:
+                msg = conn.recv_msg()
+                if msg is None:
+                    break
+                t = float(getattr(msg, "_timestamp", 0.0) or 0.0)
+                if realtime:
+                    if prev_t is None:
+                        wall0 = (time.monotonic(), t)
+                    else:
+                        due = wall0[1] + (time.monotonic() - wall0[0])
+                        ahead = t - due
+                        if ahead > 0:
+                            time.sleep(min(ahead, max_sleep_s))
+                        if ahead > max_sleep_s:
+                            wall0 = (time.monotonic(), t)
+                prev_t = t
+                _step(result, msg, t, own)
+        finally:
+            conn.close()
+    return result
+
+
+def _step(result: ReplayResult, msg, t: float, own: tuple[int, int]) -> None:
+    p = result.pipeline
+    result.messages += 1
+    kind = msg.get_type()
+    if kind == "BAD_DATA":
+        result.bad_data += 1
+    n_before = len(p.measurements)
+    pos_before = p.vehicle.positions.last_ms
+    p.on_mavlink(msg, t)
+    p.tick(t)
+    if p.engagement.state == State.ENGAGED and result.engaged_ms is None:
+        result.engaged_ms = p.vehicle.clock.now_ms(t)
+    if kind in TARGET_TYPES and (msg.get_srcSystem(), msg.get_srcComponent()) == own:
+        if p.engagement.state == State.ENGAGED:
+            result.targets_logged += 1
+    last = p.vehicle.positions.last_ms
+    if last is not None and last != pos_before:
+        n, e, _ = p.vehicle.positions.last()
+        result.track_ne.append((n, e))
+        result.last_ms = last if result.last_ms is None else max(result.last_ms, last)
+    for m in p.measurements[n_before:]:
+        est = m.estimate
+        result.samples.append(Sample(m.time_boot_ms / 1000.0, est.mean_north_m, est.mean_east_m,
+                                     est.radius90_m, est.entropy_nats))  # fmt: skip
+
+
+def write_report(
+    result: ReplayResult, directory: str | Path, emitter_ne: tuple[float, float] | None = None
+) -> list[Path]:
+    """PNGs (trajectory over the final belief; entropy and 90 % radius over time; error over
+    time when the emitter is known) and ``summary.md``; returns the files written."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from onboard.plots import plot_trajectory
+
+    out = Path(directory)
+    out.mkdir(parents=True, exist_ok=True)
+    p = result.pipeline
+    grid = p.grid
+    written = []
+    track = np.asarray(result.track_ne, dtype=float).reshape(-1, 2)
+    if len(track) == 0:
+        track = p.trajectory_ne()
+    traj = out / "trajectory.png"
+    if len(track):
+        plot_trajectory(p.filter.belief, grid, track[:, 0], track[:, 1], traj, target_ne=emitter_ne,
+                        title=f"{p.config.sensor.modality} replay: final belief")  # fmt: skip
+        written.append(traj)
+    t = np.array([s.t_s for s in result.samples])
+    if len(t):
+        fig, ax1 = plt.subplots(figsize=(7, 3.5))
+        ax1.plot(t, [s.entropy_nats for s in result.samples], "b-", label="entropy (nats)")
+        ax1.set_xlabel("vehicle time (s)")
+        ax1.set_ylabel("entropy (nats)", color="b")
+        ax2 = ax1.twinx()
+        ax2.plot(t, [s.radius90_m for s in result.samples], "r-", label="90 % radius (m)")
+        ax2.set_ylabel("90 % radius (m)", color="r")
+        ax1.set_title("belief over time")
+        fig.tight_layout()
+        path = out / "entropy_radius.png"
+        fig.savefig(path, dpi=90)
+        plt.close(fig)
+        written.append(path)
+        if emitter_ne is not None:
+            err = [math.hypot(s.north_m - emitter_ne[0], s.east_m - emitter_ne[1])
+                   for s in result.samples]  # fmt: skip
+            fig, ax = plt.subplots(figsize=(7, 3.5))
+            ax.plot(t, err, "k-")
+            ax.set_xlabel("vehicle time (s)")
+            ax.set_ylabel("error of the mean (m)")
+            ax.set_title("estimate error over time")
+            fig.tight_layout()
+            path = out / "error.png"
+            fig.savefig(path, dpi=90)
+            plt.close(fig)
+            written.append(path)
+    s = result.summary(emitter_ne)
+    lines = [
+        "# Flight replay",
+        "",
+        f"- logs: {', '.join(f'`{f}`' for f in s['files'])}",
+        f"- modality: {s['modality']}; {s['messages']} messages, {s['measurements']} readings "
+        f"applied, {s['targets_sent']} position targets logged while engaged",
+        "- search time after engagement: "
+        + (f"{s['flight_s']:.1f} s" if s["flight_s"] is not None else "never engaged"),
+        f"- final estimate: north {s['estimate_ned'][0]:.1f} m, east {s['estimate_ned'][1]:.1f} m"
+        f", 90 % radius {s['radius90_m']:.1f} m, entropy {s['entropy_nats']:.2f} nats",
+    ]
+    if emitter_ne is not None:
+        lines.append(f"- emitter: north {emitter_ne[0]:.1f} m, east {emitter_ne[1]:.1f} m; "
+                     f"error {s['error_m']:.1f} m")  # fmt: skip
+    rejects = ", ".join(f"{k} {v}" for k, v in sorted(s["rejects"].items())) or "none"
+    lines += [f"- rejects: {rejects}", ""]
+    lines += [f"![{f.stem}]({f.name})" for f in written]
+    md = out / "summary.md"
+    md.write_text("\n".join(lines) + "\n")
+    written.append(md)
+    return written
