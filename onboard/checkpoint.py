@@ -21,6 +21,7 @@ Files hold numbers and a JSON header only (``np.load(allow_pickle=False)``).
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import logging
 import os
@@ -270,6 +271,12 @@ def load_for(config: Config, directory: str | Path) -> Checkpoint | None:
     return ck
 
 
+def belief_digest(log_belief: np.ndarray) -> str:
+    """Short fingerprint of a log-belief's exact bytes (for logs and tests)."""
+    data = np.ascontiguousarray(log_belief, dtype=np.float64).tobytes()
+    return hashlib.sha256(data).hexdigest()[:16]
+
+
 def resume(pipeline, config: Config, directory: str | Path) -> bool:
     """Restore the mission's checkpoint into ``pipeline`` if there is a usable one."""
     ck = load_for(config, directory)
@@ -279,9 +286,10 @@ def resume(pipeline, config: Config, directory: str | Path) -> bool:
     e = pipeline.filter.estimate()
     log.info(
         "resumed mission %s from %s saved %.1f s ago: %d readings, engagement %s, estimate "
-        "north %.1f m east %.1f m, 90%% radius %.1f m", config.mission_id, Path(directory) / NAME,
-        time.time() - ck.saved_unix_s, len(ck.meas_t_ms), pipeline.engagement.state.value,
-        e.mean_north_m, e.mean_east_m, e.radius90_m,
+        "north %.1f m east %.1f m, 90%% radius %.1f m, belief sha256 %s", config.mission_id,
+        Path(directory) / NAME, time.time() - ck.saved_unix_s, len(ck.meas_t_ms),
+        pipeline.engagement.state.value, e.mean_north_m, e.mean_east_m, e.radius90_m,
+        belief_digest(ck.log_belief),
     )  # fmt: skip
     return True
 
