@@ -33,14 +33,23 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of emitters, starts and noise (0)")
     p.add_argument("--modality", choices=("bearing", "fov"), help="one modality (default both)")
     p.add_argument("--steps", type=int, default=150, help="budget in 1 s steps at 5 m/s (150)")
-    p.add_argument("--metric", default="mutual", choices=("mutual", "fisher"),
-                   help="information map for the bearing sensor (FOV: always mutual)")
+    p.add_argument(
+        "--metric",
+        default="mutual",
+        choices=("mutual", "fisher"),
+        help="information map for the bearing sensor (FOV: always mutual)",
+    )
     p.add_argument("--processes", type=int, default=2, help="worker processes (2)")
     p.add_argument("--config", help="YAML configuration (field, grid, sensors)")
     p.add_argument("--json", action="store_true", help="print JSON, one object per modality")
     p.add_argument("--report", metavar="DIR", help="write Markdown tables and trajectory PNGs")
-    p.add_argument("--planner-option", action="append", default=[], metavar="KEY=VALUE",
-                   help="ergodic planner keyword (e.g. horizon=20), repeatable")
+    p.add_argument(
+        "--planner-option",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="ergodic planner keyword (e.g. horizon=20), repeatable",
+    )
 
 
 # -- one search (in a worker process) --------------------------------------------------------
@@ -134,8 +143,17 @@ def run_one(task):
         planner.reset()
     target, start = scenario(grid, seed, index)
     noise = np.random.default_rng([seed, index, 1])
-    res = simulate_search(grid, sensor, planner, target, start, steps, noise,
-                          replan_every=getattr(planner, "replan_every", 1), record_beliefs=keep)
+    res = simulate_search(
+        grid,
+        sensor,
+        planner,
+        target,
+        start,
+        steps,
+        noise,
+        replan_every=getattr(planner, "replan_every", 1),
+        record_beliefs=keep,
+    )
     radius = np.array([e.radius90_m for e in res.estimates])
     below = np.flatnonzero(radius < RADIUS_TARGET_M)
     out = {
@@ -181,21 +199,38 @@ def evaluate_modality(args, modality: str, options: dict, pool) -> tuple[dict, d
     rows, traces, notes = [], {}, {}
     keep_n = 3 if args.report else 0
     for planner, maps in ROWS:
-        key = (modality, planner, maps, metric,
-               tuple(sorted(options.items())) if planner == "ergodic" else (), args.config)
+        key = (
+            modality,
+            planner,
+            maps,
+            metric,
+            tuple(sorted(options.items())) if planner == "ergodic" else (),
+            args.config,
+        )
         try:
             grid, sensor = _geometry(args.config, modality)
             build_mapper(maps, grid, sensor, metric)
         except RuntimeError as e:
             log.warning("%s %s/%s: %s", modality, planner, maps, e)
             notes[(planner, maps)] = str(e)
-            rows.append({"planner": planner, "maps": maps, "error_m_median": None,
-                         "error_m_p90": None, "time_to_10m_s_median": None, "plan_ms_median": None})
+            rows.append(
+                {
+                    "planner": planner,
+                    "maps": maps,
+                    "error_m_median": None,
+                    "error_m_p90": None,
+                    "time_to_10m_s_median": None,
+                    "plan_ms_median": None,
+                }
+            )
             continue
         tasks = [(key, args.seed, i, args.steps, i < keep_n) for i in range(args.searches)]
         it = pool.imap(run_one, tasks) if pool is not None else map(run_one, tasks)
-        results = list(tqdm(it, total=len(tasks), desc=f"{modality} {planner}/{maps}",
-                            disable=None, leave=False))
+        results = list(
+            tqdm(
+                it, total=len(tasks), desc=f"{modality} {planner}/{maps}", disable=None, leave=False
+            )
+        )
         rows.append({"planner": planner, "maps": maps, **summarise(results)})
         traces[(planner, maps)] = [r["trace"] for r in results if "trace" in r]
     return {"modality": modality, "rows": rows}, {"traces": traces, "notes": notes}
@@ -245,8 +280,14 @@ def plot_traces(path, modality: str, traces: dict, grid) -> None:
             t = traces[key][c]
             background = t["map"] if t["map"] is not None else t["belief"]
             ax.imshow(background, origin="lower", extent=extent, cmap="Greys")
-            ax.contour(t["belief"], levels=3, origin="lower", extent=extent, colors="tab:blue",
-                       linewidths=0.6)
+            ax.contour(
+                t["belief"],
+                levels=3,
+                origin="lower",
+                extent=extent,
+                colors="tab:blue",
+                linewidths=0.6,
+            )
             p = t["poses"]
             ax.plot(p[:, 1], p[:, 0], "-", color="tab:orange", lw=0.8)
             ax.plot(p[0, 1], p[0, 0], "o", color="tab:green", ms=4)
@@ -292,9 +333,13 @@ def run(args) -> int:
         out = Path(args.report)
         out.mkdir(parents=True, exist_ok=True)
         command = "onboard evaluate-search " + " ".join(
-            f"--{k.replace('_', '-')} {v}" for k, v in
-            (("searches", args.searches), ("seed", args.seed), ("steps", args.steps),
-             ("metric", args.metric))
+            f"--{k.replace('_', '-')} {v}"
+            for k, v in (
+                ("searches", args.searches),
+                ("seed", args.seed),
+                ("steps", args.steps),
+                ("metric", args.metric),
+            )
         )
         text = [f"# Search benchmark\n\n`{command}`\n"]
         for table, extra in tables:

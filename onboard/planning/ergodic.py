@@ -91,6 +91,7 @@ class ErgodicPlanner:
         max_iter: int = 30,
         max_fun: int = 40,
         arcs: int = 5,
+        info_weight: float = 0.0,
     ):
         if horizon < 1:
             raise ValueError(f"ergodic horizon must be >= 1 step, got {horizon!r}")
@@ -107,7 +108,9 @@ class ErgodicPlanner:
         self.step_m = float(speed_mps) * self.step_s
         # None: the travel direction may change freely (a multicopter); the yaw stays limited.
         self.max_turn = (
-            math.pi if turn_rate_dps is None else min(math.radians(turn_rate_dps) * self.step_s, math.pi)
+            math.pi
+            if turn_rate_dps is None
+            else min(math.radians(turn_rate_dps) * self.step_s, math.pi)
         )
         self.max_yaw = math.radians(yaw_rate_dps) * self.step_s
         self.memory = float(memory)
@@ -118,6 +121,7 @@ class ErgodicPlanner:
         self.max_iter = int(max_iter)
         self.max_fun = int(max_fun)
         self.arcs = int(arcs)
+        self.info_weight = float(info_weight)
         basis = mapper.basis
         if sensor.modality == "fov":
             if not isinstance(basis, Se2Basis):
@@ -187,17 +191,17 @@ class ErgodicPlanner:
     def _cost(self, u, objective, x0, theta0, yaw0):
         T = self.horizon
         states = self._states(x0, theta0, yaw0, u)
-        e, g_state = objective.value_grad(states)
+        e, g_state = objective.value_grad(states)  # already E / E_0 - info term
         lo, hi = self.margin_m, self.grid.size_m - self.margin_m
         b, g_b = barrier(states[:, :2], lo, hi, self.step_m)
         limits = self._limits()
-        j = e / objective.scale + self.barrier_weight * b
+        j = e + self.barrier_weight * b
         j += self.control_weight * float(((u / limits) ** 2).sum())
-        g_pos = g_state[:, :2] / objective.scale + self.barrier_weight * g_b
+        g_pos = g_state[:, :2] + self.barrier_weight * g_b
         grad = np.empty_like(u)
         grad[:T] = rollout_gradient(theta0, u[:T], self.step_m, g_pos)
         if self.fov:
-            grad[T:] = np.cumsum((g_state[:, 2] / objective.scale)[::-1])[::-1]
+            grad[T:] = np.cumsum(g_state[::-1, 2])[::-1]
         grad += 2.0 * self.control_weight * u / limits**2
         return j, grad
 
@@ -230,7 +234,10 @@ class ErgodicPlanner:
 
     def plan(self, belief: np.ndarray, pose: Pose) -> list[Waypoint]:
         phi_k = self.mapper.coefficients(belief)
-        objective = Se2Objective(self._table, phi_k) if self.fov else R2Objective(self.mapper.basis, phi_k)
+        if self.fov:
+            objective = Se2Objective(self._table, phi_k, self.info_weight)
+        else:
+            objective = R2Objective(self.mapper.basis, phi_k, self.info_weight)
         shift = self._absorb_previous_plan(pose)
         self._past.append((pose.north_m, pose.east_m, math.radians(pose.yaw_deg)))
         past, weights = self._past_arrays()
@@ -259,7 +266,7 @@ class ErgodicPlanner:
             if best is None or j < best[0]:
                 best = (j, th, u)
         _, theta0, u0 = best
-        bounds = list(zip(-limits, limits))
+        bounds = list(zip(-limits, limits, strict=True))
         theta0_free = not theta_known and not free
         if theta0_free:
             # With no known travel direction the first turn is free.
@@ -286,6 +293,11 @@ class ErgodicPlanner:
             self._travel = None  # learnt from the flown steps at the next replan
         self.last_result = res
         return [
-            Waypoint(float(s[0]), float(s[1]), float(np.mod(math.degrees(s[2]), 360.0)), (t + 1) * self.step_s)
+            Waypoint(
+                float(s[0]),
+                float(s[1]),
+                float(np.mod(math.degrees(s[2]), 360.0)),
+                (t + 1) * self.step_s,
+            )
             for t, s in enumerate(states)
         ]

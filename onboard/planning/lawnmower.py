@@ -85,11 +85,14 @@ class LawnmowerPlanner:
             corners = corners[::-1]
         loop = np.vstack([corners, corners[::-1][1:]])  # there and back
         self._loop = resample(loop, self.step_m)
-        self._path = resample(np.vstack([start, corners[0]]), self.step_m) if np.hypot(
-            *(corners[0] - start)
-        ) > 1e-9 else np.empty((0, 2))
+        self._path = (
+            resample(np.vstack([start, corners[0]]), self.step_m)
+            if np.hypot(*(corners[0] - start)) > 1e-9
+            else np.empty((0, 2))
+        )
         self._path = np.vstack([self._path, self._loop])
         self._cursor = -1
+        self._planned = False
 
     def _extend(self, upto: int) -> None:
         while len(self._path) <= upto:
@@ -110,8 +113,9 @@ class LawnmowerPlanner:
         self._extend(lo + self.horizon + 1)
         window = self._path[lo : lo + self.horizon + 1]
         d = np.hypot(window[:, 0] - pose.north_m, window[:, 1] - pose.east_m)
-        if self._cursor >= 0 and d.min() <= 0.5 * self.step_m:
+        if self._planned and d.min() <= 0.5 * self.step_m:
             self._cursor = lo + int(np.argmin(d))
+        self._planned = True
         first = self._cursor + 1
         self._extend(first + self.horizon)
         return [

@@ -6,12 +6,20 @@ the states already flown and ``N`` is the total weight. The objective is the erg
 against the map's coefficients ``phi_k``, ``E = sum_k Lambda_k |c_k - phi_k|^2``. Each objective
 returns ``E`` and ``dE/d(state_t)`` for every planned state.
 
-R^2 (bearing): states ``(north_m, east_m)``; ``dE/dx_t = (2/N) sum_k Lambda_k (c_k - phi_k) dF_k/dx``.
+R^2 (bearing): states ``(north_m, east_m)``;
+``dE/dx_t = (2/N) sum_k Lambda_k (c_k - phi_k) dF_k/dx``.
 
-SE(2) (FOV): states ``(north_m, east_m, yaw_rad)``. ``F_{q,l,s}(x, z) = e^{iqz} P_{ls}(x)`` and the
-coefficients are means of ``conj(F)``. By the conjugate symmetry ``phi_{-q,-l,s} = conj(phi_{q,l,s})``
-only ``q >= 0`` is kept, the ``q > 0`` terms counted twice. With ``D = w_q Lambda (c - phi)``:
-``dE/dx_t = (2/N) Re sum_k D_k e^{iqz_t} dP_k/dx`` and ``dE/dz_t = (2/N) Re sum_k D_k iq e^{iqz_t} P_k``.
+SE(2) (FOV): states ``(north_m, east_m, yaw_rad)``. ``F_{q,l,s}(x, z) = e^{iqz} P_{ls}(x)`` and
+the coefficients are means of ``conj(F)``. By the conjugate symmetry
+``phi_{-q,-l,s} = conj(phi_{q,l,s})`` only ``q >= 0`` is kept, the ``q > 0`` terms counted twice.
+With ``D = w_q Lambda (c - phi)``: ``dE/dx_t = (2/N) Re sum_k D_k e^{iqz_t} dP_k/dx`` and
+``dE/dz_t = (2/N) Re sum_k D_k iq e^{iqz_t} P_k``.
+
+An optional information-seeking term subtracts ``info_weight`` times the mean, over the planned
+states, of the map reconstructed from its coefficients divided by its uniform level (1 on a flat
+map): a pull toward the peaks that the low-order-weighted ergodic metric alone spreads out. It is
+linear in ``F_k(x_t)``, so its gradient folds into ``D``. Objectives return
+``J = E / E_0 - info_weight * mean_t ratio(x_t)`` (``E_0 = sum Lambda |phi|^2``).
 
 The position factors ``P_ls(x) = e^{il psi} J_|l|(j_ls r / R) / h_ls`` need Bessel functions, which
 scipy evaluates at about a microsecond each: far too slow for 600 functions at every state of
@@ -23,7 +31,7 @@ lattice in ``r`` and interpolates with cubic Hermite polynomials (error below 1e
 from __future__ import annotations
 
 import numpy as np
-from scipy.special import jvp, jv
+from scipy.special import jv, jvp
 
 from onboard.fourier import CosineBasis, Se2Basis
 
@@ -87,11 +95,16 @@ class R2Objective:
 
     dims = 2
 
-    def __init__(self, basis: CosineBasis, phi_k: np.ndarray):
+    def __init__(self, basis: CosineBasis, phi_k: np.ndarray, info_weight: float = 0.0):
         self.basis = basis
+        self.info_weight = float(info_weight)
+        # Reconstructed map over its uniform level: L^2 sum_k phi_k F_k(x) (1 where flat).
+        self._ratio = basis.grid.size_m**2
         self.phi = np.asarray(phi_k, dtype=float)
         if self.phi.shape != basis.shape:
-            raise ValueError(f"R^2 coefficients must have shape {basis.shape}, got {self.phi.shape}")
+            raise ValueError(
+                f"R^2 coefficients must have shape {basis.shape}, got {self.phi.shape}"
+            )
         self.weights = basis.weights
         self.scale = float((self.weights * self.phi**2).sum())  # E of a trajectory with c = 0
         self.past_sum = np.zeros(basis.shape)
@@ -111,20 +124,32 @@ class R2Objective:
         f = self.basis.evaluate(states[:, 0], states[:, 1])
         return (self.past_sum + f.sum(axis=0)) / (self.past_weight + len(states))
 
+    def info_ratio(self, states: np.ndarray) -> np.ndarray:
+        """The map reconstructed at the states over its uniform level, (T,)."""
+        f = self.basis.evaluate(states[:, 0], states[:, 1])
+        return self._ratio * np.tensordot(f, self.phi, axes=2)
+
     def value(self, states: np.ndarray) -> float:
-        return self.basis.ergodic_metric(self.coefficients(states), self.phi)
+        """``J = E / E_0 - info_weight * mean_t ratio(x_t)``."""
+        e = self.basis.ergodic_metric(self.coefficients(states), self.phi)
+        return e / self.scale - self.info_weight * float(self.info_ratio(states).mean())
 
     def value_grad(self, states: np.ndarray):
-        """``E`` and ``dE/d(north, east)``, shape (T, 2)."""
+        """``J`` and ``dJ/d(north, east)``, shape (T, 2)."""
+        T = len(states)
         f, dfn, dfe = self.basis.evaluate(states[:, 0], states[:, 1], gradient=True)
-        n_total = self.past_weight + len(states)
+        n_total = self.past_weight + T
         c = (self.past_sum + f.sum(axis=0)) / n_total
         d = self.weights * (c - self.phi)
         e = float((d * (c - self.phi)).sum())
-        g = np.empty((len(states), 2))
-        g[:, 0] = 2.0 / n_total * np.tensordot(dfn, d, axes=2)
-        g[:, 1] = 2.0 / n_total * np.tensordot(dfe, d, axes=2)
-        return e, g
+        ratio = self._ratio * np.tensordot(f, self.phi, axes=2)
+        j = e / self.scale - self.info_weight * float(ratio.mean())
+        # Both terms are linear in F_k(x_t): one effective coefficient array.
+        d_eff = 2.0 / (n_total * self.scale) * d - self.info_weight * self._ratio / T * self.phi
+        g = np.empty((T, 2))
+        g[:, 0] = np.tensordot(dfn, d_eff, axes=2)
+        g[:, 1] = np.tensordot(dfe, d_eff, axes=2)
+        return j, g
 
 
 class Se2Objective:
@@ -132,9 +157,12 @@ class Se2Objective:
 
     dims = 3
 
-    def __init__(self, table: RadialTable, phi_k: np.ndarray):
+    def __init__(self, table: RadialTable, phi_k: np.ndarray, info_weight: float = 0.0):
         basis = table.basis
         self.table = table
+        self.info_weight = float(info_weight)
+        # Reconstruction over its uniform level: (L^2 2 pi) sum_k phi_k F_k(x, z).
+        self._ratio = basis.grid.size_m**2 * 2.0 * np.pi
         K = basis.order
         phi_k = np.asarray(phi_k)
         if phi_k.shape != basis.shape:
@@ -166,12 +194,22 @@ class Se2Objective:
         hq = self._heading(states[:, 2])
         return (self.past_sum + np.conj(hq.T @ p)) / (self.past_weight + len(states))
 
+    def info_ratio(self, states: np.ndarray) -> np.ndarray:
+        """The map reconstructed at the states over its uniform level, (T,)."""
+        p = self.table.position_factors(states[:, 0], states[:, 1])
+        hq = self._heading(states[:, 2])
+        w_q = np.where(self.q == 0, 1.0, 2.0)
+        # phi~ = Re sum_{q >= 0} w_q phi_k F_k by the conjugate symmetry.
+        return self._ratio * np.einsum("tq,qk,tk->t", hq * w_q, self.phi, p).real
+
     def value(self, states: np.ndarray) -> float:
+        """``J = E / E_0 - info_weight * mean_t ratio(x_t, z_t)``."""
         diff = self.coefficients(states) - self.phi
-        return float((self.weights * (diff.real**2 + diff.imag**2)).sum())
+        e = float((self.weights * (diff.real**2 + diff.imag**2)).sum())
+        return e / self.scale - self.info_weight * float(self.info_ratio(states).mean())
 
     def value_grad(self, states: np.ndarray):
-        """``E`` and ``dE/d(north, east, yaw_rad)``, shape (T, 3)."""
+        """``J`` and ``dJ/d(north, east, yaw_rad)``, shape (T, 3)."""
         table = self.table
         T, L = len(states), len(table.l_values)
         r, psi = table.basis._polar(states[:, 0], states[:, 1])
@@ -183,17 +221,24 @@ class Se2Objective:
         diff = (self.past_sum + np.conj(hq.T @ p)) / n_total - self.phi
         d = self.weights * diff
         e = float((d.real * diff.real + d.imag * diff.imag).sum())
-        # a_t = sum_q D e^{iqz_t}; with P = e^{il psi} R(r): dP/dx = e^{il psi} (R' dr/dx + il R dpsi/dx).
+        w_q = np.where(self.q == 0, 1.0, 2.0)[:, None]
+        ratio = self._ratio * (((hq * w_q[:, 0]) @ self.phi) * p).real.sum(axis=1)
+        j = e / self.scale - self.info_weight * float(ratio.mean())
+        # Both terms are linear in F_k(x_t): one effective coefficient array.
+        d = 2.0 / (n_total * self.scale) * d - self.info_weight * self._ratio / T * w_q * self.phi
+        # a_t = sum_q D e^{iqz_t}; with P = e^{il psi} R(r),
+        # dP/dx = e^{il psi} (R' dr/dx + il R dpsi/dx).
         ap = (hq @ d).reshape(T, L, -1) * phase
         x = (ap.real.reshape(T, -1) * der).sum(axis=1)  # Re sum a e^{il psi} R'
-        y = -(ap.imag.reshape(T, -1) * (table._l_cols * val)).sum(axis=1)  # Re sum a e^{il psi} il R
+        y = -(ap.imag.reshape(T, -1) * (table._l_cols * val)).sum(
+            axis=1
+        )  # Re sum a e^{il psi} il R
         az = ((hq * (1j * self.q)) @ d) * p
         rs = np.maximum(r, 1e-9)
         c = table.basis.grid.size_m / 2.0
         un, ue = (states[:, 0] - c) / rs, (states[:, 1] - c) / rs
         g = np.empty((T, 3))
-        scale = 2.0 / n_total
-        g[:, 0] = scale * (un * x - ue * y / rs)
-        g[:, 1] = scale * (ue * x + un * y / rs)
-        g[:, 2] = scale * az.real.sum(axis=1)
-        return e, g
+        g[:, 0] = un * x - ue * y / rs
+        g[:, 1] = ue * x + un * y / rs
+        g[:, 2] = az.real.sum(axis=1)
+        return j, g
