@@ -19,6 +19,7 @@ PROVIDERS = [
     "onboard.commands.bench:core_stages",
     "onboard.commands.bench:reference_stages",
     "models.bench_stages:network_stages",
+    "onboard.planning.bench_stages:planning_stages",
 ]
 
 
