@@ -25,6 +25,7 @@ import hashlib
 import json
 import logging
 import os
+import threading
 import time
 from collections import Counter
 from dataclasses import dataclass
@@ -295,7 +296,12 @@ def resume(pipeline, config: Config, directory: str | Path) -> bool:
 
 
 class Checkpointer:
-    """Writes the checkpoint (and the signing timestamp) every ``period_s`` of wall time."""
+    """Writes the checkpoint (and the signing timestamp) every ``period_s`` of wall time.
+
+    ``maybe`` only takes the snapshot (a copy of the belief and a few counters); a writer
+    thread does the file work, whose fsyncs can take a tenth of a second and must not stall
+    the loop that streams targets. ``write`` (at shutdown) writes in the caller's thread.
+    """
 
     def __init__(self, config: Config, directory: str | Path, period_s: float):
         self.config = config
@@ -304,17 +310,40 @@ class Checkpointer:
         self._next_s = 0.0
         self.written = 0
         self.errors = 0
+        self._slot: tuple | None = None
+        self._wake = threading.Condition()
+        self._writer: threading.Thread | None = None
 
     def maybe(self, now_s: float, pipeline, signing_timestamp: int | None = None) -> None:
-        if now_s >= self._next_s:
-            self._next_s = now_s + self.period_s
-            self.write(pipeline, signing_timestamp)
+        if now_s < self._next_s:
+            return
+        self._next_s = now_s + self.period_s
+        snapshot = (capture(pipeline, self.config), signing_timestamp)
+        with self._wake:
+            self._slot = snapshot  # the newest snapshot wins; an unwritten older one is moot
+            self._wake.notify()
+        if self._writer is None:
+            self._writer = threading.Thread(target=self._write_loop, name="checkpoint", daemon=True)
+            self._writer.start()
+
+    def _write_loop(self) -> None:
+        while True:
+            with self._wake:
+                while self._slot is None:
+                    self._wake.wait()
+                snapshot, self._slot = self._slot, None
+            self._save(*snapshot)
 
     def write(self, pipeline, signing_timestamp: int | None = None) -> None:
+        with self._wake:
+            self._slot = None
+        self._save(capture(pipeline, self.config), signing_timestamp)
+
+    def _save(self, ck, signing_timestamp: int | None) -> None:
         from onboard.mavlink import signing
 
         try:
-            save(self.path, capture(pipeline, self.config))
+            save(self.path, ck)
             if signing_timestamp is not None:
                 signing.write_timestamp(self.path.parent, signing_timestamp)
             self.written += 1

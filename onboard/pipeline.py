@@ -45,6 +45,13 @@ class Measurement:
     estimate: Estimate
 
 
+def timed_plan(planner: Planner, belief: np.ndarray, pose: Pose) -> tuple[list[Waypoint], float]:
+    """``planner.plan`` and its duration in ms."""
+    t0 = time.perf_counter()
+    plan = list(planner.plan(belief, pose))
+    return plan, (time.perf_counter() - t0) * 1e3
+
+
 class Pipeline:
     """State of one mission: belief, vehicle, engagement, plan; outputs via ``send``."""
 
@@ -56,6 +63,7 @@ class Pipeline:
         tlog=None,
         commanding: bool = True,
         accept_any_reading_source: bool = False,
+        plan_submit: Callable[[np.ndarray, Pose], object] | None = None,
     ):
         self.config = config
         self.grid = config.grid_geometry
@@ -86,6 +94,11 @@ class Pipeline:
         self.plan: list[Waypoint] = []
         self.plan_ms: int | None = None
         self.plan_times_ms: list[float] = []
+        # Planning beside the loop: ``plan_submit(belief, pose)`` returns a Future of
+        # ``(waypoints, ms)``; None plans inline with ``planner``.
+        self.plan_submit = plan_submit
+        self._plan_future = None
+        self._plan_asked_ms = 0
         self.targets_sent = 0
         self.hold_setpoints = 0
         self.clamped = 0
@@ -234,6 +247,7 @@ class Pipeline:
             if transition.new == State.ENGAGED:
                 self._ever_engaged = True
                 self.plan = []
+                self.plan_ms = None
                 self._next_target_ms = now
         if not self.commanding_enabled:
             return
@@ -254,17 +268,50 @@ class Pipeline:
         pose = self.vehicle.latest_pose()
         if pose is None:
             return
-        due = self.plan_ms is None or now - self.plan_ms >= self.config.planner.replan_s * 1000
-        if (not self.plan or due) and self.planner is not None:
-            t0 = time.perf_counter()
-            self.plan = list(self.planner.plan(self.filter.belief, pose))
-            self.plan_times_ms.append((time.perf_counter() - t0) * 1e3)
-            self.plan_ms = now
+        self._update_plan(now, pose)
         if not self.plan:
+            # Engaged before the first plan is ready: hold where we are (PX4 needs the stream).
+            self._send_target(now, pose.north_m, pose.east_m, pose.yaw_deg)
             return
         elapsed_s = (now - self.plan_ms) / 1000.0
         wp = next((w for w in self.plan if w.t_s >= elapsed_s + TARGET_LEAD_S), self.plan[-1])
         self._send_target(now, wp.north_m, wp.east_m, wp.yaw_deg)
+
+    def _update_plan(self, now: int, pose: Pose) -> None:
+        """Replan every ``planner.replan_s`` from the newest belief.
+
+        With ``plan_submit`` the planner runs beside the loop (targets keep streaming and readings
+        keep flowing while it thinks); the plan's clock starts when it was asked for.
+        """
+        if self.planner is None and self.plan_submit is None:
+            return
+        if self._plan_future is not None:
+            if not self._plan_future.done():
+                return
+            future, self._plan_future = self._plan_future, None
+            try:
+                self.plan, took_ms = future.result()
+                self.plan_times_ms.append(took_ms)
+                self.plan_ms = self._plan_asked_ms
+            except Exception:
+                self.rejects["planner.error"] += 1
+                log.exception("planner failed; keeping the previous plan")
+        due = self.plan_ms is None or now - self.plan_ms >= self.config.planner.replan_s * 1000
+        if not due or self._plan_future is not None:
+            return
+        belief = self.filter.belief
+        self._plan_asked_ms = now
+        if self.plan_submit is None:
+            self.plan, took_ms = timed_plan(self.planner, belief, pose)
+            self.plan_times_ms.append(took_ms)
+            self.plan_ms = now
+        else:
+            try:
+                self._plan_future = self.plan_submit(belief, pose)
+            except Exception as e:  # a dead planning worker: keep flying the last plan
+                self.rejects["planner.unavailable"] += 1
+                if self.rejects["planner.unavailable"] == 1:
+                    log.error("planning unavailable (%s); holding the last plan", e)
 
     def _send_target(self, now: int, north_m: float, east_m: float, yaw_deg: float) -> None:
         safety = self.config.safety
@@ -318,19 +365,12 @@ class Pipeline:
         if px4:
             if not hb.armed and a.arm:
                 self._command_long(target, comp, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)
-            elif hb.armed and not airborne and a.takeoff:
-                self._command_long(
-                    target,
-                    comp,
-                    mavlink.MAV_CMD_NAV_TAKEOFF,
-                    0,
-                    0,
-                    0,
-                    math.nan,
-                    math.nan,
-                    math.nan,
-                    self.config.safety.altitude_m,
-                )
+            elif hb.armed and not airborne and a.takeoff and self.vehicle.status.home:
+                # PX4 takes the takeoff altitude AMSL (ArduPilot: above home).
+                amsl = self.vehicle.status.home[2] + self.config.safety.altitude_m
+                nan = math.nan
+                takeoff = (0, 0, 0, nan, nan, nan, amsl)
+                self._command_long(target, comp, mavlink.MAV_CMD_NAV_TAKEOFF, *takeoff)
             elif airborne and not hb.guided and a.set_mode and self._altitude_reached():
                 self._set_mode(target, px4=True)
             return
@@ -383,6 +423,9 @@ class Pipeline:
         self._streams_requested = True
         m = self.config.mavlink
         rates = {
+            # A pilot's mode change shows only in HEARTBEAT: ask for it at 4 Hz so the
+            # service stops commanding within a quarter second of it.
+            mavlink.MAVLINK_MSG_ID_HEARTBEAT: 4.0,
             mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: m.position_hz,
             mavlink.MAVLINK_MSG_ID_ATTITUDE: m.attitude_hz,
             mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 1.0,

@@ -10,9 +10,11 @@ from __future__ import annotations
 
 import json
 import logging
+import multiprocessing
 import queue
 import threading
 import time
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict
 from pathlib import Path
 
@@ -24,7 +26,7 @@ from onboard.config import Config
 from onboard.mavlink import signing
 from onboard.mavlink.link import MavlinkLink
 from onboard.mavlink.tlog import TlogWriter
-from onboard.pipeline import Pipeline
+from onboard.pipeline import Pipeline, timed_plan
 from onboard.radio.udp import UdpRadioSource
 
 log = logging.getLogger("onboard.service")
@@ -65,8 +67,32 @@ def build_planner(config: Config, mapper):
     return planning.GreedyPlanner(grid, sensor)
 
 
+_WORKER: dict = {}
+
+
+def _init_planning_worker(config: Config) -> None:
+    logging.basicConfig(level=config.logging.level,
+                        format="%(asctime)s %(levelname)s %(name)s[planner]: %(message)s")
+    mapper = build_mapper(config)
+    _WORKER["planner"] = build_planner(config, mapper)
+    _WORKER["names"] = (mapper.name, _WORKER["planner"].name)
+
+
+def _describe_worker() -> tuple[str, str]:
+    return _WORKER["names"]
+
+
+def _plan_in_worker(belief, pose):
+    return timed_plan(_WORKER["planner"], belief, pose)
+
+
 class Service:
-    """Runs one mission until ``stop()`` (or SIGTERM via the command line)."""
+    """Runs one mission until ``stop()`` (or SIGTERM via the command line).
+
+    Maps and planning run in a worker process: they hold the interpreter for tens of
+    milliseconds at a time, which would otherwise delay the loop that streams targets (PX4
+    leaves OFFBOARD after a second without them) and judges staleness.
+    """
 
     def __init__(self, config: Config, log_dir: str | Path | None = None, resume: bool = True):
         self.config = config
@@ -78,11 +104,19 @@ class Service:
         self._events: queue.Queue = queue.Queue(maxsize=20000)
         self._stop = threading.Event()
         self.dropped_events = 0
-        mapper = build_mapper(config)
-        planner = build_planner(config, mapper)
+        self.max_tick_gap_ms = 0.0  # longest local time between two ticks of the loop
+        self._planning = ProcessPoolExecutor(
+            max_workers=1, mp_context=multiprocessing.get_context("spawn"),
+            initializer=_init_planning_worker, initargs=(config,),
+        )  # fmt: skip
+        try:
+            maps_name, planner_name = self._planning.submit(_describe_worker).result(timeout=120)
+        except Exception as e:
+            self._planning.shutdown(wait=False, cancel_futures=True)
+            raise ValueError(f"the planning worker did not start: {e}") from None
         log.info(
             "mission %s: %s sensor, %s maps (%s), planner %s", config.mission_id,
-            config.sensor.modality, mapper.name, config.maps.metric, planner.name,
+            config.sensor.modality, maps_name, config.maps.metric, planner_name,
         )  # fmt: skip
         self.tlog = None
         if config.logging.tlog:
@@ -97,7 +131,10 @@ class Service:
             setup=self._signing_setup(),
         )
         self.link.tlog = self.tlog
-        self.pipeline = Pipeline(config, planner, send=self._send, tlog=self.tlog)
+        self.pipeline = Pipeline(
+            config, None, send=self._send, tlog=self.tlog,
+            plan_submit=lambda b, p: self._planning.submit(_plan_in_worker, b, p),
+        )  # fmt: skip
         if not resume and (self.log_dir / checkpoint.NAME).exists():
             aside = checkpoint.set_aside(self.log_dir / checkpoint.NAME, "fresh")
             log.info("fresh start: previous checkpoint renamed to %s", aside.name)
@@ -145,6 +182,7 @@ class Service:
             self.radio.start()
         deadline = None if duration_s is None else time.monotonic() + duration_s
         p = self.pipeline
+        last_tick = None
         try:
             while not self._stop.is_set() and (deadline is None or time.monotonic() < deadline):
                 try:
@@ -157,13 +195,18 @@ class Service:
                         kind, payload, t = self._events.get_nowait()
                 except queue.Empty:
                     pass
-                p.tick(time.time())
+                t = time.time()
+                if last_tick is not None:
+                    self.max_tick_gap_ms = max(self.max_tick_gap_ms, (t - last_tick) * 1e3)
+                last_tick = t
+                p.tick(t)
                 self.checkpointer.maybe(time.monotonic(), p, self._signing_timestamp())
         finally:
             self.link.stop()
             if self.radio is not None:
                 self.radio.stop()
             self.link.join(timeout=2)
+            self._planning.shutdown(wait=False, cancel_futures=True)
             if self.tlog is not None:
                 self.tlog.close()
             self.checkpointer.write(p, self._signing_timestamp())
@@ -195,6 +238,8 @@ class Service:
             "engagement": p.engagement.state.value,
             "rejects": dict(p.rejects),
             "dropped_events": self.dropped_events,
+            "max_tick_gap_ms": self.max_tick_gap_ms,
+            "plan_ms_median": float(np.median(p.plan_times_ms)) if p.plan_times_ms else None,
             "resumed": self.resumed,
             "checkpoints_written": self.checkpointer.written,
             "trajectory_ne": p.trajectory_ne().tolist(),

@@ -103,6 +103,15 @@ class VehicleClock:
         if self._anchor is None or boot_ms >= self._anchor[1]:
             self._anchor = (local_s, boot_ms)
 
+    @property
+    def latest_ms(self) -> int | None:
+        """The newest vehicle time seen in any message."""
+        return None if self._anchor is None else self._anchor[1]
+
+    def silence_s(self, local_s: float) -> float:
+        """Local seconds since the newest timed message arrived."""
+        return math.inf if self._anchor is None else max(local_s - self._anchor[0], 0.0)
+
     def now_ms(self, local_s: float) -> int | None:
         if self._anchor is None:
             return None
@@ -151,10 +160,10 @@ class VehicleTracker:
         t = getattr(msg, "time_boot_ms", None)
         if isinstance(t, int):
             self.clock.observe(local_s, t)
-        now = self.clock.now_ms(local_s)
         if kind == "HEARTBEAT":
+            # HEARTBEAT has no timestamp of its own: it is as new as the newest vehicle time.
             self.status.heartbeat = codec.decode_heartbeat(msg)
-            self.status.heartbeat_ms = now
+            self.status.heartbeat_ms = self.clock.latest_ms
         elif kind == "GLOBAL_POSITION_INT":
             p = codec.decode_global_position(msg)
             north, east, _ = self.origin.geodetic_to_ned(p.lat_deg, p.lon_deg)
@@ -217,18 +226,23 @@ class VehicleTracker:
         y = self.yaws.last()
         return Pose(p[0], p[1], y[0] if y else 0.0)
 
-    def position_age_ms(self, local_s: float) -> float:
-        now = self.clock.now_ms(local_s)
-        last = self.positions.last_ms
-        if now is None or last is None:
+    def _age_ms(self, last_ms: int | None, local_s: float) -> float:
+        """Age of a sample in vehicle time, or the link's local silence if that is longer.
+
+        Vehicle time answers "telemetry flows but positions stopped" (GPS loss) exactly, and
+        does not mistake a scheduling hiccup of this computer (messages arriving late, all
+        together) for a stale position; local silence catches a dead link.
+        """
+        latest = self.clock.latest_ms
+        if latest is None or last_ms is None:
             return math.inf
-        return float(now - last)
+        return max(float(latest - last_ms), self.clock.silence_s(local_s) * 1000.0)
+
+    def position_age_ms(self, local_s: float) -> float:
+        return self._age_ms(self.positions.last_ms, local_s)
 
     def heartbeat_age_ms(self, local_s: float) -> float:
-        now = self.clock.now_ms(local_s)
-        if now is None or self.status.heartbeat_ms is None:
-            return math.inf
-        return float(now - self.status.heartbeat_ms)
+        return self._age_ms(self.status.heartbeat_ms, local_s)
 
     @property
     def airborne(self) -> bool:

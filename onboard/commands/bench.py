@@ -158,11 +158,18 @@ def run(args) -> int:
         if prefixes and not any(name.startswith(p) for p in prefixes):
             continue
         setup, fn = spec
-        torch.set_num_threads(1)
-        with threadpool_limits(1):
-            single = time_stage(setup, fn, budget_s=args.budget_s)
-        torch.set_num_threads(default_threads)
-        multi = time_stage(setup, fn, budget_s=args.budget_s)
+        try:
+            torch.set_num_threads(1)
+            with threadpool_limits(1):
+                single = time_stage(setup, fn, budget_s=args.budget_s)
+            torch.set_num_threads(default_threads)
+            multi = time_stage(setup, fn, budget_s=args.budget_s)
+        except (ValueError, OSError) as e:  # e.g. no trained network for this grid
+            torch.set_num_threads(default_threads)
+            out.setdefault("skipped", {})[name] = str(e).splitlines()[0]
+            if not args.json:
+                print(f"{name:34s} skipped: {str(e).splitlines()[0]}", flush=True)
+            continue
         out["stages"][name] = {
             "median_ms": single["median_ms"],
             "p90_ms": single["p90_ms"],
