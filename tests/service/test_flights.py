@@ -1,0 +1,180 @@
+"""The service against the simulated autopilot over real loopback sockets.
+
+Each flight runs the bridge (in-process thread, its own sockets) and the Service (its own
+threads and planning process) at a simulator speed-up; every wait is bounded in wall time.
+What the service sent is read back from its own .tlog.
+"""
+
+import math
+import os
+from dataclasses import replace
+
+import pytest
+
+os.environ["MAVLINK20"] = "1"
+
+from pymavlink import mavutil  # noqa: E402
+
+from onboard.mavlink.codec import mavlink, px4_custom_mode  # noqa: E402
+from onboard.service import Service  # noqa: E402
+from sim_bridge.autopilot import AutopilotConfig  # noqa: E402
+from sim_bridge.faults import (  # noqa: E402
+    FaultConfig,
+    GpsFaultConfig,
+    Interval,
+    ModeChange,
+    PilotFaultConfig,  # noqa: E402
+)
+from tests.replay.flight import (  # noqa: E402
+    EMITTER_NE,
+    Running,
+    free_port,
+    make_bridge,
+    service_config,
+    tcp_url,
+    wait_until,
+)
+
+
+def read_tlog(path):
+    """(targets, heartbeats): our position targets' vehicle times, and the autopilot's modes."""
+    conn = mavutil.mavlink_connection(str(path))
+    targets, modes, latest_ms = [], [], 0
+    while True:
+        m = conn.recv_match()
+        if m is None:
+            break
+        t = getattr(m, "time_boot_ms", None)
+        if m.get_srcComponent() == 1 and isinstance(t, int):
+            latest_ms = max(latest_ms, t)
+        if m.get_type() == "SET_POSITION_TARGET_GLOBAL_INT" and m.get_srcComponent() == 191:
+            targets.append(m.time_boot_ms)
+        elif m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 1:
+            modes.append((latest_ms, m.custom_mode))
+    return targets, modes
+
+
+def _start(tmp_path, modality="bearing", speedup=10.0, bridge_overrides=None, **sections):
+    radio = free_port()
+    bridge = make_bridge(radio, speedup=speedup, modality=modality, start=False,
+                         **(bridge_overrides or {}))  # fmt: skip
+    cfg = service_config(bridge, radio, tmp_path, modality=modality, **sections)
+    service = Service(cfg)  # starting the planning worker takes seconds: before the clock runs
+    bridge.start()
+    return bridge, service
+
+
+@pytest.mark.parametrize(
+    "modality,search_s,limit_m", [("bearing", 100.0, 10.0), ("fov", 150.0, 15.0)]
+)
+def test_localises_the_emitter(tmp_path, modality, search_s, limit_m):
+    bridge, service = _start(tmp_path, modality, maps={"provider": "network"})
+    run = Running(service)
+    try:
+        assert wait_until(lambda: service.pipeline.engagement.state.value == "engaged", 60)
+        t0 = bridge.now_s
+        assert wait_until(lambda: bridge.now_s >= t0 + search_s, 90)
+    finally:
+        summary = run.stop()
+        bridge.stop()
+    n, e = summary["estimate_ned"]
+    error = math.hypot(n - EMITTER_NE[0], e - EMITTER_NE[1])
+    assert error <= limit_m, summary
+    assert summary["targets_sent"] >= 10 * search_s * 0.8  # >= 10 Hz of vehicle time, nearly
+    assert summary["engagement"] == "engaged"
+
+
+def _select_guided(bridge, flavour="ardupilot"):
+    """A pilot's ground station on the bridge's TCP port selects the guided mode."""
+    gcs = mavutil.mavlink_connection(tcp_url(bridge), source_system=255, source_component=190)
+    try:
+        assert gcs.wait_heartbeat(timeout=5)
+        custom, sub = (4, 0) if flavour == "ardupilot" else (6, 0)
+        gcs.mav.command_long_send(1, 1, mavlink.MAV_CMD_DO_SET_MODE, 0,
+                                  mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, custom, sub,
+                                  0, 0, 0, 0)  # fmt: skip
+        ack = gcs.recv_match(type="COMMAND_ACK", blocking=True, timeout=5)
+        assert ack is not None and ack.result == mavlink.MAV_RESULT_ACCEPTED
+    finally:
+        gcs.close()
+
+
+def test_pilot_mode_change_stops_commands_until_guided_again(tmp_path):
+    change_s = 35.0
+    faults = FaultConfig(pilot=PilotFaultConfig(mode_changes=(ModeChange(change_s, "LOITER"),)))
+    bridge, service = _start(tmp_path, speedup=5.0, bridge_overrides={"faults": faults})
+    run = Running(service)
+    try:
+        assert wait_until(lambda: service.pipeline.engagement.state.value == "engaged", 30)
+        assert bridge.now_s < change_s, "engaged too late for the schedule"
+        assert wait_until(lambda: bridge.now_s >= change_s + 8.0, 30)
+        assert service.pipeline.engagement.state.value == "disengaged"
+        reselect_ms = bridge.now_s * 1000
+        _select_guided(bridge)
+        assert wait_until(lambda: service.pipeline.engagement.state.value == "engaged", 10)
+        resumed_by = bridge.now_s
+        assert wait_until(lambda: bridge.now_s >= resumed_by + 3.0, 10)
+    finally:
+        summary = run.stop()
+        bridge.stop()
+    targets, _ = read_tlog(summary["tlog"])
+    before = [t for t in targets if t < change_s * 1000]
+    after_change = [t for t in targets if change_s * 1000 <= t < reselect_ms]
+    resumed = [t for t in targets if t >= reselect_ms]
+    assert len(before) > 50
+    assert not after_change or max(after_change) <= change_s * 1000 + 500, after_change[-5:]
+    assert len(resumed) > 10
+
+
+def test_gps_loss_stops_commands_and_recovery_resumes_measurements(tmp_path):
+    loss = Interval(35.0, 45.0)
+    faults = FaultConfig(gps=GpsFaultConfig(loss=(loss,)))
+    bridge, service = _start(tmp_path, speedup=5.0, bridge_overrides={"faults": faults})
+    run = Running(service)
+    try:
+        assert wait_until(lambda: service.pipeline.engagement.state.value == "engaged", 30)
+        assert bridge.now_s < loss.t1_s
+        assert wait_until(lambda: bridge.now_s >= loss.t2_s + 10.0, 30)
+    finally:
+        summary = run.stop()
+        bridge.stop()
+    p = service.pipeline
+    targets, _ = read_tlog(summary["tlog"])
+    during = [t for t in targets if t >= loss.t1_s * 1000]
+    # Stale after 1 s without a position; a tick later no more targets.
+    assert not during or max(during) <= (loss.t1_s + 1.3) * 1000, during[-3:]
+    applied = [m.time_boot_ms for m in p.measurements]
+    assert any(t > loss.t2_s * 1000 + 1000 for t in applied), "no reading used after recovery"
+    assert not any(loss.t1_s * 1000 + 1500 < t < loss.t2_s * 1000 for t in applied)
+    assert sum(v for k, v in p.rejects.items() if k.startswith("pose.")) > 0
+    assert p.engagement.state.value == "disengaged"  # the autopilot landed: the pilot re-engages
+
+
+def test_px4_offboard_is_kept_alive_by_the_stream(tmp_path):
+    bridge, service = _start(
+        tmp_path, speedup=5.0,
+        bridge_overrides={"autopilot": replace(make_bridge(None, start=False).config.autopilot,
+                                               flavour="px4")},
+    )  # fmt: skip
+    run = Running(service)
+    try:
+        assert wait_until(lambda: service.pipeline.engagement.state.value == "engaged", 40)
+        t0 = bridge.now_s
+        assert wait_until(lambda: bridge.now_s >= t0 + 30.0, 20)
+        assert service.pipeline.engagement.state.value == "engaged"
+    finally:
+        summary = run.stop()
+        bridge.stop()
+    targets, modes = read_tlog(summary["tlog"])
+    offboard = px4_custom_mode(6)
+    engaged_at = next(t for t, m in modes if (m >> 16) & 0xFF == 6)
+    later = [m for t, m in modes if t >= engaged_at]
+    assert later and all((m >> 16) & 0xFF == (offboard >> 16) & 0xFF for m in later)
+    stream = [t for t in targets if t >= engaged_at]
+    gaps = [b - a for a, b in zip(stream, stream[1:], strict=False)]
+    assert len(stream) > 200 and max(gaps) < 500  # PX4 needs > 2 Hz; we send 10 Hz
+
+
+def test_autopilot_config_is_the_bridge_default():
+    # The px4 test above builds on the bridge's own autopilot config; keep that honest.
+    assert isinstance(make_bridge(None, start=False).config.autopilot, AutopilotConfig)
