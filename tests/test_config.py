@@ -40,3 +40,10 @@ def test_missing_and_invalid_files(tmp_path):
     (tmp_path / "bad.yaml").write_text("grid: [unclosed")
     with pytest.raises(ConfigError, match="not valid YAML"):
         load_config(tmp_path / "bad.yaml")
+
+
+def test_sample_config_is_valid_and_equals_the_defaults():
+    from pathlib import Path
+
+    sample = Path(__file__).resolve().parents[1] / "deploy" / "onboard.sample.yaml"
+    assert load_config(sample) == Config()
