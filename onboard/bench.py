@@ -20,6 +20,7 @@ PROVIDERS = [
     "onboard.commands.bench:reference_stages",
     "models.bench_stages:network_stages",
     "onboard.planning.bench_stages:planning_stages",
+    "onboard.commands.bench:cycle_stages",
 ]
 
 

@@ -82,6 +82,17 @@ def _describe_worker() -> tuple[str, str]:
     return _WORKER["names"]
 
 
+def _worker_rss_mb() -> float:
+    return _max_rss_mb()
+
+
+def _max_rss_mb() -> float:
+    """Peak resident memory of this process, MB (Linux reports kB)."""
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
 def _plan_in_worker(belief, pose):
     return timed_plan(_WORKER["planner"], belief, pose)
 
@@ -206,6 +217,10 @@ class Service:
             if self.radio is not None:
                 self.radio.stop()
             self.link.join(timeout=2)
+            try:
+                self.worker_rss_mb = self._planning.submit(_worker_rss_mb).result(timeout=5)
+            except Exception:
+                self.worker_rss_mb = None
             self._planning.shutdown(wait=False, cancel_futures=True)
             if self.tlog is not None:
                 self.tlog.close()
@@ -239,6 +254,7 @@ class Service:
             "rejects": dict(p.rejects),
             "dropped_events": self.dropped_events,
             "max_tick_gap_ms": self.max_tick_gap_ms,
+            "rss_mb": {"service": _max_rss_mb(), "planner": getattr(self, "worker_rss_mb", None)},
             "plan_ms_median": float(np.median(p.plan_times_ms)) if p.plan_times_ms else None,
             "resumed": self.resumed,
             "checkpoints_written": self.checkpointer.written,

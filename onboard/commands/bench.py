@@ -196,3 +196,53 @@ def run(args) -> int:
             print(f"reference {name:28s} {ms:12.1f} ms{ratio}")
         print(f"machine: {out['machine']}; default threads {default_threads}; n = {config.grid.n}")
     return 0
+
+
+def cycle_stages(config):
+    """One reading through belief, network map, coefficients and plan to a position target.
+
+    The service's own pieces: the filter update, the default planner over the configured map
+    provider (networks when shipped; it computes the map and its coefficients), and the
+    encoding of the target it streams.
+    """
+    import dataclasses
+
+    import numpy as np
+
+    from onboard.belief import HistogramFilter
+    from onboard.mavlink import codec
+    from onboard.mavlink.codec import mavlink
+    from onboard.sensors import Pose
+    from onboard.service import build_mapper, build_planner
+
+    stages = {}
+    for modality in ("bearing", "fov"):
+
+        def setup(modality=modality):
+            cfg = dataclasses.replace(
+                config, sensor=dataclasses.replace(config.sensor, modality=modality)
+            )
+            grid, sensor = cfg.grid_geometry, cfg.sensor_for()
+            mapper = build_mapper(cfg)
+            planner = build_planner(cfg, mapper)
+            f = HistogramFilter(grid, sensor)
+            rng = np.random.default_rng(0)
+            target = (0.7 * grid.size_m, 0.4 * grid.size_m)
+            pose = Pose(0.3 * grid.size_m, 0.3 * grid.size_m, 30.0)
+            for _ in range(8):  # a belief with some structure, as mid-search
+                f.update(sensor.sample(pose, target, rng), pose)
+                pose = Pose(pose.north_m + 5.0, pose.east_m + 2.0, pose.yaw_deg + 20.0)
+            enc = mavlink.MAVLink(None, srcSystem=1, srcComponent=191)
+            return cfg, f, planner, sensor, target, pose, rng, enc
+
+        def cycle(inp):
+            cfg, f, planner, sensor, target, pose, rng, enc = inp
+            f.update(sensor.sample(pose, target, rng), pose)
+            wp = planner.plan(f.belief, pose)[0]
+            lat, lon, _ = cfg.field.origin.ned_to_geodetic(wp.north_m, wp.east_m)
+            codec.encode_position_target_global(
+                enc, 0, 1, 1, float(lat), float(lon), cfg.safety.altitude_m, wp.yaw_deg
+            ).pack(enc)
+
+        stages[f"cycle.{modality}"] = (setup, cycle)
+    return stages
