@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import multiprocessing
 import os
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass
@@ -194,7 +195,12 @@ def generate(spec: DataSpec, workers: int = 2, progress: bool = True) -> dict[st
             results.append(run_one(job))
             bar.update()
     else:
-        with ProcessPoolExecutor(max_workers=workers) as pool:
+        # Fresh interpreters with one BLAS thread each: forked workers would inherit the
+        # parent's thread pools and oversubscribe the cores many times over.
+        for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+            os.environ.setdefault(var, "1")
+        ctx = multiprocessing.get_context("spawn")
+        with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
             for r in pool.map(run_one, jobs, chunksize=4):
                 results.append(r)
                 bar.update()

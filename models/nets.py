@@ -45,21 +45,22 @@ class BeliefFeatures:
 class MapNetConfig:
     n: int = 28
     out_channels: int = 1  # 1 for bearing maps, H for FOV maps
-    c1: int = 16
-    c2: int = 32
+    c1: int = 8
+    c2: int = 16
     c3: int = 32
-    hidden: int = 128
+    hidden: int = 64
+    out_kernel: int = 3
 
 
 @dataclass(frozen=True)
 class CoefNetConfig:
     n: int = 28
     out_dim: int = 36
-    c1: int = 16
-    c2: int = 32
+    c1: int = 8
+    c2: int = 16
     c3: int = 32
-    hidden: int = 256
-    hidden2: int = 128
+    hidden: int = 128
+    hidden2: int = 64
 
 
 class _Encoder(nn.Module):
@@ -69,7 +70,7 @@ class _Encoder(nn.Module):
         super().__init__()
         if n % 4:
             raise ValueError(f"networks need the grid n divisible by 4, got {n}")
-        self.conv1 = nn.Conv2d(2, c1, 5, padding=2)
+        self.conv1 = nn.Conv2d(2, c1, 3, padding=1)
         self.conv2 = nn.Conv2d(c1, c2, 3, stride=2, padding=1)
         self.conv3 = nn.Conv2d(c2, c3, 3, stride=2, padding=1)
 
@@ -90,17 +91,19 @@ class MapNet(nn.Module):
         self.enc = _Encoder(cfg.n, cfg.c1, cfg.c2, cfg.c3)
         self.fc1 = nn.Linear(cfg.c3 * m * m, cfg.hidden)
         self.fc2 = nn.Linear(cfg.hidden, cfg.c3 * m * m)
-        self.up1 = nn.ConvTranspose2d(cfg.c3 * 2, cfg.c2, 4, stride=2, padding=1)
-        self.up2 = nn.ConvTranspose2d(cfg.c2 * 2, cfg.c1, 4, stride=2, padding=1)
-        self.out = nn.Conv2d(cfg.c1 * 2, cfg.out_channels, 3, padding=1)
+        self.up1 = nn.ConvTranspose2d(cfg.c3, cfg.c2, 4, stride=2, padding=1)
+        self.up2 = nn.ConvTranspose2d(cfg.c2, cfg.c1, 4, stride=2, padding=1)
+        self.out = nn.Conv2d(cfg.c1, cfg.out_channels, cfg.out_kernel,
+                             padding=cfg.out_kernel // 2)
 
     def forward(self, x):
         h1, h2, h3 = self.enc(x)
         b = F.relu(self.fc1(h3.flatten(1)))
-        b = F.relu(self.fc2(b)).view_as(h3)
-        u = F.relu(self.up1(torch.cat([b, h3], 1)))
-        u = F.relu(self.up2(torch.cat([u, h2], 1)))
-        logits = self.out(torch.cat([u, h1], 1))  # (B, C, n, n)
+        b = self.fc2(b).view_as(h3)
+        # Additive skips from the encoder (U-Net style, cheaper than concatenation).
+        u = F.relu(self.up1(F.relu(b + h3)) + h2)
+        u = F.relu(self.up2(u) + h1)
+        logits = self.out(u)  # (B, C, n, n)
         if self.cfg.out_channels > 1:
             logits = logits.permute(0, 2, 3, 1)  # heading last
         else:

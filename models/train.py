@@ -37,7 +37,7 @@ log = logging.getLogger(__name__)
 # from planners other than the greedy one (see the evaluation's --controller).
 TRAIN_COUNTS = {
     "bearing": {"greedy": 1200, "random": 400, "lawnmower": 400},
-    "fov": {"greedy": 700, "random": 250, "lawnmower": 250},
+    "fov": {"greedy": 500, "random": 150, "lawnmower": 150},
 }
 DRY_RUN_COUNTS = {"greedy": 2, "random": 1, "lawnmower": 1}
 
@@ -48,7 +48,7 @@ def default_net(kind: str, modality: str, grid: Grid, order: int) -> MapNetConfi
         return MapNetConfig(n=grid.n, out_channels=out)
     if modality == "bearing":
         return CoefNetConfig(n=grid.n, out_dim=vector_size(modality, order))
-    return CoefNetConfig(n=grid.n, out_dim=vector_size(modality, order), hidden=256, hidden2=64)
+    return CoefNetConfig(n=grid.n, out_dim=vector_size(modality, order), hidden=128, hidden2=48)
 
 
 @dataclass(frozen=True)
@@ -130,11 +130,47 @@ def fit(net, loss_fn, x, y, x_val, y_val, settings: TrainSettings, gen: torch.Ge
     return history
 
 
+def reconstruction_kl_loss(basis, mean: np.ndarray, scale: float, l1_weight: float = 0.1,
+                           rel_floor: float = 1e-6):
+    """``D(phi~ || phi~_nn)`` on clipped reconstructions plus ``l1_weight`` times the L1 loss.
+
+    The evaluation's coefficient metric, made a loss: reconstruction is linear, so one matrix
+    ``R`` (states x coefficients, from reconstructing unit vectors) maps normalised outputs to
+    maps. The L1 term keeps a gradient where the clip flattens the KL's. Cosine bases only
+    (an SE(2) reconstruction per sample is too dear for a CPU training loop).
+    """
+    if np.iscomplexobj(basis.reconstruct(np.zeros(basis.shape))) or len(basis.shape) != 2:
+        raise ValueError("the 'kl' coefficient loss is implemented for the bearing basis only")
+    eye = np.eye(mean.size).reshape((mean.size,) + basis.shape)
+    # Double precision: the clip floor (1e-6 of the peak) is at float32's resolution.
+    R = torch.tensor(np.stack([basis.reconstruct(e).ravel() for e in eye], 1),
+                     dtype=torch.float64)
+    mean_t = torch.as_tensor(mean, dtype=torch.float64)
+
+    def clipped(y):
+        rec = (y.double() * scale + mean_t) @ R.T
+        top = rec.max(dim=1, keepdim=True).values.clamp(min=1e-30)
+        rec = torch.maximum(rec, rel_floor * top)
+        return rec / rec.sum(dim=1, keepdim=True)
+
+    def loss(pred, target):
+        p = clipped(target)
+        q = clipped(pred)
+        kl = (p * (torch.log(p) - torch.log(q))).sum(1).mean()
+        return kl + l1_weight * (pred - target).abs().mean()
+
+    return loss
+
+
 def train_case(grid: Grid, sensor: Sensor, metric: str, kind: str, *, seed: int = 0,
                dry_run: bool = False, out_dir: Path | None = None, workers: int = 2,
                settings: TrainSettings = TrainSettings(), net_config=None,
-               r2_order: int = 5, se2_order: int = 17, progress: bool = True) -> dict:
-    """Train one network; returns the summary written to its card."""
+               r2_order: int = 5, se2_order: int = 17, progress: bool = True,
+               init_from: Path | None = None) -> dict:
+    """Train one network; returns the summary written to its card.
+
+    ``init_from``: start from that checkpoint's weights and network config (fine-tuning).
+    """
     modality = sensor.modality
     order = r2_order if modality == "bearing" else se2_order
     torch.set_num_threads(settings.threads)
@@ -169,13 +205,25 @@ def train_case(grid: Grid, sensor: Sensor, metric: str, kind: str, *, seed: int 
         elif settings.coef_loss == "mse":
             def loss_fn(pred, target):
                 return ((pred - target) ** 2).mean()
+        elif settings.coef_loss == "kl":
+            loss_fn = reconstruction_kl_loss(basis_for(grid, sensor, r2_order, se2_order),
+                                             mean, scale)
         else:
-            raise ValueError(f"coef_loss must be 'l1' or 'mse', got {settings.coef_loss!r}")
+            raise ValueError(f"coef_loss must be 'l1', 'mse' or 'kl', got {settings.coef_loss!r}")
 
     cfg = net_config or default_net(kind, modality, grid, order)
+    init = None
+    if init_from is not None:
+        from models.checkpoint import check_compatible, read_checkpoint
+
+        init = read_checkpoint(init_from)
+        check_compatible(init, grid, sensor, metric, order, source=str(init_from))
+        cfg = type(cfg)(**init["net_config"])
     with torch.random.fork_rng():
         torch.manual_seed(seed)
         net = build(kind, asdict(cfg))
+    if init is not None:
+        net.load_state_dict(init["state_dict"])
     gen = torch.Generator().manual_seed(seed)
     label = f"{modality}/{metric}/{kind}"
     t0 = time.perf_counter()
@@ -213,7 +261,9 @@ def train_case(grid: Grid, sensor: Sensor, metric: str, kind: str, *, seed: int 
         "metrics": metrics,
         "train_time_s": train_s,
         "parameters": int(n_params),
-        "torch": torch.__version__,
+        "init_from": None if init_from is None else Path(init_from).name,
+        "history_before": [] if init is None else init["meta"].get("history", []),
+        "torch": str(torch.__version__),
     }
     folder = Path(out_dir) if out_dir is not None else MODELS_DIR
     path = checkpoint_path(modality, metric, kind, folder)

@@ -18,7 +18,13 @@ def add_arguments(parser) -> None:
     parser.add_argument("--epochs", type=int, default=None)
     parser.add_argument("--time-budget-s", type=float, default=None,
                         help="stop training a network after this many seconds")
-    parser.add_argument("--coef-loss", default=None, choices=["l1", "mse"])
+    parser.add_argument("--lr", type=float, default=None, help="Adam learning rate (2e-3)")
+    parser.add_argument("--threads", type=int, default=None, help="torch threads (default 2)")
+    parser.add_argument("--coef-loss", default=None, choices=["l1", "mse", "kl"],
+                        help="coefficient loss: l1 (paper), mse, or kl "
+                        "(reconstruction KL + 0.1 L1, bearing only)")
+    parser.add_argument("--init", default=None, metavar="CKPT",
+                        help="fine-tune: start from this checkpoint's weights")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
@@ -39,16 +45,20 @@ def run(args) -> int:
         return 2
     settings = TrainSettings()
     for field, value in (("epochs", args.epochs), ("time_budget_s", args.time_budget_s),
-                         ("coef_loss", args.coef_loss)):
+                         ("coef_loss", args.coef_loss), ("threads", args.threads), ("lr", args.lr)):
         if value is not None:
             settings = replace(settings, **{field: value})
     out = Path(args.out) if args.out else (Path("runs/dry-run") if args.dry_run else None)
     kinds = ["map", "coef"] if args.kind == "both" else [args.kind]
+    if args.init and len(kinds) > 1:
+        log.error("--init fine-tunes one network: give --kind map or --kind coef")
+        return 2
     for kind in kinds:
         summary = train_case(
             grid, sensor, args.metric, kind, seed=args.seed, dry_run=args.dry_run, out_dir=out,
             workers=args.workers, settings=settings, r2_order=cfg.fourier.r2_order,
             se2_order=cfg.fourier.se2_order, progress=not args.no_progress,
+            init_from=args.init,
         )
         m = summary["metrics"]
         log.info("%s: %s, %.0f s", summary["path"],

@@ -1,0 +1,56 @@
+import dataclasses
+
+import numpy as np
+import pytest
+
+from models.checkpoint import CheckpointMismatch, Inference, checkpoint_path, read_checkpoint
+from onboard.geometry import Grid
+from onboard.mappers import NetworkMapper
+from tests.conftest import random_belief
+from tests.models.conftest import CASES
+
+
+@pytest.mark.parametrize("kind", ["map", "coef"])
+@pytest.mark.parametrize(("modality", "metric"), CASES, ids=lambda v: str(v))
+def test_round_trip_rebuilds_the_same_network(dry_models, config, modality, metric, kind, rng):
+    path = checkpoint_path(modality, metric, kind, dry_models)
+    ckpt = read_checkpoint(path)  # weights_only=True
+    for key in ("state_dict", "net_config", "grid", "sensor", "features", "fourier_order",
+                "metric", "modality", "kind"):
+        assert key in ckpt
+    a = Inference.load(path, config.grid_geometry, config.sensor_for(modality), metric)
+    b = Inference.load(path, config.grid_geometry, config.sensor_for(modality), metric)
+    belief = random_belief(rng, config.grid.n, "peaked")
+    fa = a.map if kind == "map" else a.coefficients
+    fb = b.map if kind == "map" else b.coefficients
+    np.testing.assert_array_equal(fa(belief), fb(belief))
+
+
+def test_refuses_other_grid(dry_models, config):
+    path = checkpoint_path("bearing", "fisher", "map", dry_models)
+    with pytest.raises(CheckpointMismatch, match=r"grid\.n: checkpoint has 28, configuration has 32"):
+        Inference.load(path, Grid(size_m=200.0, n=32), config.sensor_for("bearing"))
+
+
+def test_refuses_other_sensor(dry_models, config):
+    path = checkpoint_path("bearing", "mutual", "coef", dry_models)
+    sensor = dataclasses.replace(config.sensor_for("bearing"), sigma_deg=5.0)
+    with pytest.raises(CheckpointMismatch, match=r"sensor\.sigma_deg"):
+        Inference.load(path, config.grid_geometry, sensor)
+    with pytest.raises(ValueError):  # CheckpointMismatch is a ValueError
+        NetworkMapper(config.grid_geometry, sensor, "mutual", folder=dry_models)
+
+
+def test_missing_checkpoint_names_the_file(tmp_path, config):
+    with pytest.raises(FileNotFoundError, match="bearing_fisher_map.pt"):
+        NetworkMapper(config.grid_geometry, config.sensor_for("bearing"), "fisher",
+                      folder=tmp_path)
+
+
+@pytest.mark.parametrize(("modality", "metric"), CASES, ids=lambda v: str(v))
+def test_shipped_checkpoints_match_the_default_config(config, modality, metric):
+    path = checkpoint_path(modality, metric, "map")
+    if not path.is_file():
+        pytest.skip("no shipped checkpoint")
+    mapper = NetworkMapper(config.grid_geometry, config.sensor_for(modality), metric)
+    assert mapper.name == "network"

@@ -1,0 +1,83 @@
+import json
+
+import numpy as np
+import pytest
+
+from onboard.cli import main
+
+
+def test_dry_run_training_end_to_end(tmp_path, data_dir):
+    out = tmp_path / "m"
+    rc = main(["train", "--modality", "bearing", "--metric", "fisher", "--dry-run",
+               "--out", str(out), "--no-progress"])
+    assert rc == 0
+    for kind in ("map", "coef"):
+        assert (out / f"bearing_fisher_{kind}.pt").is_file()
+        card = (out / f"bearing_fisher_{kind}.md").read_text()
+        assert "seed 0" in card and "Validation" in card
+    assert not data_dir.exists()  # dry runs do not fill the cache
+
+
+def test_train_refuses_fisher_for_fov(tmp_path):
+    rc = main(["train", "--modality", "fov", "--metric", "fisher", "--dry-run",
+               "--out", str(tmp_path)])
+    assert rc == 2
+
+
+def test_evaluate_json_shape(dry_models, data_dir, capsys, tmp_path):
+    rc = main(["evaluate", "--simulations", "1", "--steps", "2", "--json", "--workers", "1",
+               "--models", str(dry_models), "--report", str(tmp_path / "rep")])
+    assert rc == 0
+    out = json.loads(capsys.readouterr().out)
+    assert [(c["modality"], c["metric"]) for c in out["cases"]] == [
+        ("bearing", "fisher"), ("bearing", "mutual"), ("fov", "mutual")]
+    for c in out["cases"]:
+        assert set(c) == {"modality", "metric", "kl_map", "kl_coef", "kl_truncation", "time_ms"}
+        assert set(c["time_ms"]) == {"map_exact", "map_network", "coef_exact", "coef_network"}
+        assert all(v >= 0 for v in (c["kl_map"], c["kl_coef"], c["kl_truncation"]))
+    report = (tmp_path / "rep" / "report.md").read_text()
+    assert "0.069" in report  # the paper's figure beside ours
+    assert (tmp_path / "rep" / "figure_fov_mutual.png").is_file()
+
+
+@pytest.mark.parametrize("controller", ["random", "lawnmower"])
+def test_evaluate_other_controllers(dry_models, data_dir, capsys, controller):
+    rc = main(["evaluate", "--simulations", "1", "--steps", "1", "--json", "--workers", "1",
+               "--models", str(dry_models), "--controller", controller])
+    assert rc == 0
+    assert len(json.loads(capsys.readouterr().out)["cases"]) == 3
+
+
+@pytest.mark.parametrize(("modality", "metric"), [("bearing", "mutual"), ("fov", "mutual")])
+def test_map_command_with_network(dry_models, monkeypatch, tmp_path, modality, metric):
+    import models.checkpoint
+
+    monkeypatch.setattr(models.checkpoint, "MODELS_DIR", dry_models)
+    out, coef = tmp_path / "map.npy", tmp_path / "coef.npy"
+    rc = main(["map", "--modality", modality, "--metric", metric, "--method", "network",
+               "--out", str(out), "--coefficients-out", str(coef)])
+    assert rc == 0
+    phi = np.load(out)
+    assert phi.shape == ((28, 28) if modality == "bearing" else (28, 28, 36))
+    assert phi.sum() == pytest.approx(1.0)
+    c = np.load(coef)
+    assert c.shape == ((6, 6) if modality == "bearing" else (35, 35, 17))
+
+
+def test_map_command_network_missing_checkpoint(monkeypatch, tmp_path, capsys):
+    import models.checkpoint
+
+    monkeypatch.setattr(models.checkpoint, "MODELS_DIR", tmp_path)
+    rc = main(["map", "--modality", "bearing", "--metric", "fisher", "--method", "network",
+               "--out", str(tmp_path / "m.npy")])
+    assert rc == 2
+    assert "does not exist" in capsys.readouterr().err
+
+
+def test_network_bench_stage_names():
+    from models.bench_stages import network_stages
+    from onboard.config import Config
+
+    names = set(network_stages(Config()))
+    assert names == {f"{k}.{m}.{x}.network" for k in ("map", "coef")
+                     for m, x in [("bearing", "fisher"), ("bearing", "mutual"), ("fov", "mutual")]}

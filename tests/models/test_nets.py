@@ -1,0 +1,66 @@
+import numpy as np
+import pytest
+import torch
+
+from models.coefs import from_vector, full_coefficients, to_vectors, vector_size
+from models.nets import BeliefFeatures, CoefNetConfig, MapNetConfig, build
+from onboard.mappers import ExactMapper, NetworkMapper, basis_for
+from tests.conftest import random_belief
+from tests.models.conftest import CASES
+
+
+@pytest.mark.parametrize("out_channels", [1, 36], ids=["bearing", "fov"])
+def test_map_net_outputs_a_distribution(out_channels):
+    net = build("map", {"n": 28, "out_channels": out_channels}).eval()
+    x = BeliefFeatures()(torch.rand(3, 28, 28))
+    with torch.inference_mode():
+        log_q = net(x)
+    shape = (3, 28, 28) if out_channels == 1 else (3, 28, 28, 36)
+    assert log_q.shape == shape
+    np.testing.assert_allclose(log_q.exp().flatten(1).sum(1).numpy(), 1.0, rtol=1e-5)
+
+
+def test_features_are_scale_free_and_finite():
+    b = torch.zeros(1, 28, 28)
+    b[0, 3, 4] = 1.0
+    f = BeliefFeatures()
+    x = f(b)
+    assert x.shape == (1, 2, 28, 28) and torch.isfinite(x).all()
+    torch.testing.assert_close(f(b * 7.0), x)
+
+
+def test_coef_net_shape():
+    cfg = CoefNetConfig(n=28, out_dim=vector_size("fov", 17))
+    assert build("coef", vars(cfg)).eval()(torch.zeros(2, 2, 28, 28)).shape == (2, 21420)
+    assert vector_size("bearing", 5) == 36
+    assert MapNetConfig().n == 28
+
+
+@pytest.mark.parametrize(("modality", "metric"), CASES, ids=lambda v: str(v))
+def test_network_mapper_contract(dry_models, config, modality, metric, rng):
+    grid, sensor = config.grid_geometry, config.sensor_for(modality)
+    basis = basis_for(grid, sensor)
+    net = NetworkMapper(grid, sensor, metric, basis, folder=dry_models)
+    exact = ExactMapper(grid, sensor, metric, basis)
+    belief = random_belief(rng, grid.n, "peaked")
+    phi, phi_nn = exact.map(belief), net.map(belief)
+    assert phi_nn.shape == phi.shape and phi_nn.dtype == np.float64
+    assert np.all(phi_nn > 0) and phi_nn.sum() == pytest.approx(1.0)
+    coef, coef_nn = exact.coefficients(belief), net.coefficients(belief)
+    assert coef_nn.shape == coef.shape and coef_nn.dtype == coef.dtype
+    if modality == "fov":
+        K = basis.order
+        np.testing.assert_allclose(coef_nn[::-1, ::-1], np.conj(coef_nn), atol=1e-12)
+        assert coef_nn.shape == (2 * K + 1, 2 * K + 1, K)
+    rec = basis.reconstruct(coef_nn)
+    assert rec.shape == phi.shape and np.isrealobj(rec)
+
+
+def test_se2_half_round_trip(config, rng):
+    grid, sensor = config.grid_geometry, config.sensor_for("fov")
+    basis = basis_for(grid, sensor)
+    coef = ExactMapper(grid, sensor, "mutual", basis).coefficients(random_belief(rng, grid.n))
+    K = basis.order
+    vec = to_vectors(coef[None, K:], "fov")[0]
+    np.testing.assert_allclose(from_vector(vec, "fov", K), coef, atol=1e-6)
+    np.testing.assert_allclose(full_coefficients(coef[K:], K), coef, atol=1e-12)
