@@ -84,18 +84,31 @@ def parse_options(items: list[str]) -> dict:
     return out
 
 
+_BASES: dict = {}
+
+
+def _basis(grid, sensor):
+    """One Fourier basis per grid and sensor (the SE(2) one takes a while to tabulate)."""
+    from onboard.mappers import basis_for
+
+    key = (grid, sensor.modality)
+    if key not in _BASES:
+        _BASES[key] = basis_for(grid, sensor)
+    return _BASES[key]
+
+
 def build_mapper(maps: str, grid, sensor, metric: str):
     """The map provider of a row, or raise RuntimeError saying why it is unavailable."""
     from onboard import mappers
 
     if maps == "exact":
-        return mappers.ExactMapper(grid, sensor, metric)
+        return mappers.ExactMapper(grid, sensor, metric, _basis(grid, sensor))
     if maps == "network":
         make_mapper = getattr(mappers, "make_mapper", None)
         if make_mapper is None:
             raise RuntimeError("onboard.mappers has no make_mapper (network maps not built yet)")
         try:
-            return make_mapper("network", grid, sensor, metric, mappers.basis_for(grid, sensor))
+            return make_mapper("network", grid, sensor, metric, _basis(grid, sensor))
         except (FileNotFoundError, ValueError, ImportError) as e:
             raise RuntimeError(f"network maps unavailable: {e}") from e
     return None
@@ -208,8 +221,7 @@ def evaluate_modality(args, modality: str, options: dict, pool) -> tuple[dict, d
             args.config,
         )
         try:
-            grid, sensor = _geometry(args.config, modality)
-            build_mapper(maps, grid, sensor, metric)
+            _setup(key)  # fails here, once, when the maps are unavailable
         except RuntimeError as e:
             log.warning("%s %s/%s: %s", modality, planner, maps, e)
             notes[(planner, maps)] = str(e)

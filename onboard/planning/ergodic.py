@@ -37,7 +37,7 @@ from scipy.optimize import minimize
 from onboard.fourier import CosineBasis, Se2Basis
 from onboard.geometry import Grid
 from onboard.planning.base import Waypoint
-from onboard.planning.objectives import R2Objective, RadialTable, Se2Objective
+from onboard.planning.objectives import R2Objective, Se2Objective, radial_table
 from onboard.sensors import Pose, Sensor
 
 
@@ -78,20 +78,20 @@ class ErgodicPlanner:
         mapper,
         *,
         horizon: int = 20,
-        replan_every: int = 5,
+        replan_every: int = 3,
         step_s: float = 1.0,
         speed_mps: float = 5.0,
         turn_rate_dps: float | None = None,
         yaw_rate_dps: float = 45.0,
-        memory: float = 0.95,
+        memory: float = 0.8,
         history: int = 150,
         margin_m: float = 2.0,
         barrier_weight: float = 10.0,
         control_weight: float = 1e-3,
         max_iter: int = 30,
-        max_fun: int = 40,
+        max_fun: int = 25,
         arcs: int = 5,
-        info_weight: float = 0.0,
+        info_weight: float = 1.0,
     ):
         if horizon < 1:
             raise ValueError(f"ergodic horizon must be >= 1 step, got {horizon!r}")
@@ -126,7 +126,7 @@ class ErgodicPlanner:
         if sensor.modality == "fov":
             if not isinstance(basis, Se2Basis):
                 raise ValueError("the FOV sensor needs a map provider with an SE(2) basis")
-            self._table = RadialTable(basis)
+            self._table = radial_table(basis)
         elif not isinstance(basis, CosineBasis):
             raise ValueError("the bearing sensor needs a map provider with an R^2 cosine basis")
         self.fov = sensor.modality == "fov"
@@ -205,6 +205,14 @@ class ErgodicPlanner:
         grad += 2.0 * self.control_weight * u / limits**2
         return j, grad
 
+    def _value(self, u, objective, x0, theta0, yaw0) -> float:
+        """``J`` without its gradient (cheaper: ranks the starts)."""
+        states = self._states(x0, theta0, yaw0, u)
+        lo, hi = self.margin_m, self.grid.size_m - self.margin_m
+        b = barrier(states[:, :2], lo, hi, self.step_m)[0]
+        j = objective.value(states) + self.barrier_weight * b
+        return j + self.control_weight * float(((u / self._limits()) ** 2).sum())
+
     def _limits(self):
         T = self.horizon
         if self.fov:
@@ -262,7 +270,7 @@ class ErgodicPlanner:
         limits = self._limits()
         best = None
         for th, u in candidates:
-            j = self._cost(u, objective, x0, th, yaw0)[0]
+            j = self._value(u, objective, x0, th, yaw0)
             if best is None or j < best[0]:
                 best = (j, th, u)
         _, theta0, u0 = best

@@ -30,6 +30,8 @@ lattice in ``r`` and interpolates with cubic Hermite polynomials (error below 1e
 
 from __future__ import annotations
 
+import weakref
+
 import numpy as np
 from scipy.special import jv, jvp
 
@@ -53,31 +55,35 @@ class RadialTable:
         self.slope = (k[None] * jvp(absl[None], rk) / basis.h[None]).reshape(r.size, -1)
         self._l_cols = np.repeat(basis.l_values, K).astype(float)  # l of every column
         self.size = r.size
+        # Row i holds [v_i, dr s_i, v_{i+1}, dr s_{i+1}]: one gather per lookup.
+        v, s = self.value, self.slope * self.dr_m
+        self._rows = np.stack([v[:-1], s[:-1], v[1:], s[1:]], axis=1)  # (Nr-1, 4, cols)
 
-    def radial(self, r_m: np.ndarray):
-        """Interpolated ``J / h`` and ``d(J / h)/dr`` at radii ``r_m`` (T,), each (T, (2K+1) K)."""
+    def radial(self, r_m: np.ndarray, derivative: bool = True):
+        """Interpolated ``J / h`` (and ``d(J / h)/dr``) at radii ``r_m`` (T,), each (T, cols)."""
         x = np.clip(np.asarray(r_m, dtype=float) / self.dr_m, 0.0, self.size - 1.000001)
         i = x.astype(int)
-        u = (x - i)[:, None]
+        u = x - i
         u2, u3 = u * u, u * u * u
-        h00, h10, h01, h11 = 2 * u3 - 3 * u2 + 1, u3 - 2 * u2 + u, -2 * u3 + 3 * u2, u3 - u2
-        v0, v1 = self.value[i], self.value[i + 1]
-        s0, s1 = self.slope[i] * self.dr_m, self.slope[i + 1] * self.dr_m
-        val = h00 * v0 + h10 * s0 + h01 * v1 + h11 * s1
-        # d/du of the Hermite basis, then du/dr = 1/dr.
-        d00, d10, d01, d11 = 6 * u2 - 6 * u, 3 * u2 - 4 * u + 1, -6 * u2 + 6 * u, 3 * u2 - 2 * u
-        der = (d00 * v0 + d10 * s0 + d01 * v1 + d11 * s1) / self.dr_m
-        return val, der
+        w = [np.stack([2 * u3 - 3 * u2 + 1, u3 - 2 * u2 + u, -2 * u3 + 3 * u2, u3 - u2], axis=1)]
+        if derivative:
+            # d/du of the Hermite basis, then du/dr = 1/dr.
+            d = np.stack([6 * u2 - 6 * u, 3 * u2 - 4 * u + 1, -6 * u2 + 6 * u, 3 * u2 - 2 * u], 1)
+            w.append(d / self.dr_m)
+        out = np.matmul(np.stack(w, axis=1), self._rows[i])  # (T, 1 or 2, cols)
+        if derivative:
+            return out[:, 0], out[:, 1]
+        return out[:, 0]
 
     def position_factors(self, north_m, east_m, gradient: bool = False):
         """``P_ls`` at points, (T, (2K+1) K) complex; with ``gradient`` also dP/dn, dP/de."""
         r, psi = self.basis._polar(north_m, east_m)
-        val, der = self.radial(r)
         K = self.basis.order
         phase = np.repeat(np.exp(1j * np.outer(psi, self.l_values)), K, axis=1)
-        p = phase * val
         if not gradient:
-            return p
+            return phase * self.radial(r, derivative=False)
+        val, der = self.radial(r)
+        p = phase * val
         # r = |x - centre|, psi = atan2(de, dn): dr/dn = dn/r, dr/de = de/r,
         # dpsi/dn = -de/r^2, dpsi/de = dn/r^2.
         rs = np.maximum(r, 1e-9)[:, None]
@@ -88,6 +94,17 @@ class RadialTable:
         dpn = phase * (der * un - il_over_r * ue)
         dpe = phase * (der * ue + il_over_r * un)
         return p, dpn, dpe
+
+
+_TABLES: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def radial_table(basis: Se2Basis, dr_m: float = 0.25) -> RadialTable:
+    """The ``RadialTable`` of a basis, built once per basis object (about 3e5 Bessel values)."""
+    table = _TABLES.get(basis)
+    if table is None or table.dr_m != dr_m:
+        table = _TABLES[basis] = RadialTable(basis, dr_m)
+    return table
 
 
 class R2Objective:
@@ -169,8 +186,8 @@ class Se2Objective:
             raise ValueError(f"SE(2) coefficients must have shape {basis.shape}, got {phi_k.shape}")
         self.q = np.arange(K + 1)
         self.phi = phi_k[K:].reshape(K + 1, -1)  # (K+1, (2K+1) K)
-        w_q = np.where(self.q == 0, 1.0, 2.0)[:, None]
-        self.weights = w_q * basis.weights[K:].reshape(K + 1, -1)
+        self._w_q = np.where(self.q == 0, 1.0, 2.0)
+        self.weights = self._w_q[:, None] * basis.weights[K:].reshape(K + 1, -1)
         self.scale = float((self.weights * np.abs(self.phi) ** 2).sum())
         self.past_sum = np.zeros_like(self.phi)
         self.past_weight = 0.0
@@ -194,19 +211,24 @@ class Se2Objective:
         hq = self._heading(states[:, 2])
         return (self.past_sum + np.conj(hq.T @ p)) / (self.past_weight + len(states))
 
+    def _ratio_from(self, hq: np.ndarray, p: np.ndarray) -> np.ndarray:
+        # phi~ = Re sum_{q >= 0} w_q phi_k F_k by the conjugate symmetry.
+        return self._ratio * (((hq * self._w_q) @ self.phi) * p).real.sum(axis=1)
+
     def info_ratio(self, states: np.ndarray) -> np.ndarray:
         """The map reconstructed at the states over its uniform level, (T,)."""
         p = self.table.position_factors(states[:, 0], states[:, 1])
-        hq = self._heading(states[:, 2])
-        w_q = np.where(self.q == 0, 1.0, 2.0)
-        # phi~ = Re sum_{q >= 0} w_q phi_k F_k by the conjugate symmetry.
-        return self._ratio * np.einsum("tq,qk,tk->t", hq * w_q, self.phi, p).real
+        return self._ratio_from(self._heading(states[:, 2]), p)
 
     def value(self, states: np.ndarray) -> float:
         """``J = E / E_0 - info_weight * mean_t ratio(x_t, z_t)``."""
-        diff = self.coefficients(states) - self.phi
+        p = self.table.position_factors(states[:, 0], states[:, 1])
+        hq = self._heading(states[:, 2])
+        diff = (self.past_sum + np.conj(hq.T @ p)) / (self.past_weight + len(states)) - self.phi
         e = float((self.weights * (diff.real**2 + diff.imag**2)).sum())
-        return e / self.scale - self.info_weight * float(self.info_ratio(states).mean())
+        if self.info_weight == 0.0:
+            return e / self.scale
+        return e / self.scale - self.info_weight * float(self._ratio_from(hq, p).mean())
 
     def value_grad(self, states: np.ndarray):
         """``J`` and ``dJ/d(north, east, yaw_rad)``, shape (T, 3)."""
@@ -221,11 +243,12 @@ class Se2Objective:
         diff = (self.past_sum + np.conj(hq.T @ p)) / n_total - self.phi
         d = self.weights * diff
         e = float((d.real * diff.real + d.imag * diff.imag).sum())
-        w_q = np.where(self.q == 0, 1.0, 2.0)[:, None]
-        ratio = self._ratio * (((hq * w_q[:, 0]) @ self.phi) * p).real.sum(axis=1)
-        j = e / self.scale - self.info_weight * float(ratio.mean())
-        # Both terms are linear in F_k(x_t): one effective coefficient array.
-        d = 2.0 / (n_total * self.scale) * d - self.info_weight * self._ratio / T * w_q * self.phi
+        j = e / self.scale
+        d = 2.0 / (n_total * self.scale) * d
+        if self.info_weight != 0.0:
+            j -= self.info_weight * float(self._ratio_from(hq, p).mean())
+            # Both terms are linear in F_k(x_t): one effective coefficient array.
+            d = d - self.info_weight * self._ratio / T * self._w_q[:, None] * self.phi
         # a_t = sum_q D e^{iqz_t}; with P = e^{il psi} R(r),
         # dP/dx = e^{il psi} (R' dr/dx + il R dpsi/dx).
         ap = (hq @ d).reshape(T, L, -1) * phase
