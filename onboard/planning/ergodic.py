@@ -4,27 +4,34 @@ Each replan asks the map provider for the newest coefficients ``phi_k`` and opti
 ``horizon`` states so that the whole trajectory (the states already flown, with forgetting, plus
 the plan) is ergodic with respect to the map: it minimises
 
-    J(u) = E(c(past + x(u))) / E_0 + w_b sum_t (d_t / step)^2 + w_u sum_t (u_t / u_max)^2
+    J(u) = E(c(past + x(u))) / E_0 - w_i mean_t ratio(x_t) + w_b sum_t (d_t / step)^2
+           + w_u sum_t (u_t / u_max)^2
 
-where ``E`` is the ergodic metric (``onboard.planning.objectives``), ``E_0`` the metric of an
-empty trajectory (a per-map scale), ``d_t`` how far state ``t`` lies outside the field shrunk by
-``margin_m`` (a quadratic barrier) and ``u`` the turn increments.
+where ``E`` is the ergodic metric and ``ratio`` the map reconstructed from its coefficients over
+its uniform level (``onboard.planning.objectives``), ``E_0`` the metric of an empty trajectory
+(a per-map scale), ``d_t`` how far state ``t`` lies outside the field shrunk by ``margin_m`` (a
+quadratic barrier) and ``u`` the controls.
 
 Limits hold by construction. The vehicle flies at ``speed_mps``; the controls are the change of
-travel direction per step, bounded by ``turn_rate_dps * step_s``, and for the FOV sensor the
-change of sensor heading per step, bounded by ``yaw_rate_dps * step_s`` (a multicopter can point
-its antennas independently of its travel direction, and the FOV measurement depends on where
-they point, so the heading is optimised with the path). L-BFGS-B keeps the increments inside
-their bounds; the positions are finally projected onto the field (a non-expansive projection,
-so no step grows). For the bearing sensor the yaw is along track.
+travel direction per step, bounded by ``turn_rate_dps * step_s`` (default: unbounded, a
+multicopter), and for the FOV sensor the change of sensor heading per step, bounded by
+``yaw_rate_dps * step_s`` (a multicopter points its antennas independently of its travel
+direction, and the FOV measurement depends on where they point, so the heading is optimised with
+the path). L-BFGS-B keeps the increments inside their bounds; the positions are finally
+projected onto the field (a non-expansive projection, so no step grows). For the bearing sensor
+the yaw follows the track within the yaw-rate limit (the sensor ignores it).
 
 The rollout ``x_t = x_0 + v dt sum_{tau <= t} (cos theta_tau, sin theta_tau)``,
 ``theta_t = theta_0 + sum_{sigma <= t} u_sigma`` makes the gradient two reverse cumulative sums
 of ``dJ/dx`` (see ``rollout_gradient``).
 
-Several starts are tried (the previous plan shifted to now, and arcs of constant turn rate);
-the best by ``J`` is refined. Past states come from the previous plan: the planner assumes the
-waypoints up to the one nearest the current pose were flown.
+Several starts are ranked by ``J`` (the previous plan shifted to now; straight lines in 8
+directions, or arcs when the turn is bounded; for FOV each with the heading held or scanning at
+the full yaw rate) and the best is refined. Past states come from the previous plan: the
+planner assumes the waypoints up to the one nearest the current pose were flown.
+
+Defaults (memory 0.8 per step, info weight 1, horizon 10, replan every step, 25 objective
+evaluations) were chosen by ``onboard evaluate-search`` runs; see the issue 4 report.
 """
 
 from __future__ import annotations
@@ -77,8 +84,8 @@ class ErgodicPlanner:
         sensor: Sensor,
         mapper,
         *,
-        horizon: int = 20,
-        replan_every: int = 3,
+        horizon: int = 10,
+        replan_every: int = 1,
         step_s: float = 1.0,
         speed_mps: float = 5.0,
         turn_rate_dps: float | None = None,
