@@ -95,6 +95,10 @@ class MapNet(nn.Module):
         self.up2 = nn.ConvTranspose2d(cfg.c2, cfg.c1, 4, stride=2, padding=1)
         self.out = nn.Conv2d(cfg.c1, cfg.out_channels, cfg.out_kernel,
                              padding=cfg.out_kernel // 2)
+        # Start from the uniform map: with 28 224 FOV states a random output layer starts at a
+        # KL of ~4 and training stalled at the uniform map's 0.28; from zero it learns at once.
+        nn.init.zeros_(self.out.weight)
+        nn.init.zeros_(self.out.bias)
 
     def forward(self, x):
         h1, h2, h3 = self.enc(x)

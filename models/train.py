@@ -64,6 +64,15 @@ class TrainSettings:
     val_fraction: float = 0.1
 
 
+def default_settings(kind: str, modality: str) -> TrainSettings:
+    """Per-case defaults that worked: the FOV map needs a gentler rate; FOV coefficients MSE."""
+    if modality == "fov" and kind == "map":
+        return TrainSettings(lr=5e-4)
+    if modality == "fov" and kind == "coef":
+        return TrainSettings(coef_loss="mse")
+    return TrainSettings()
+
+
 def split_by_search(search_ids: np.ndarray, fraction: float, rng: np.random.Generator):
     """Row indices of training and validation sets; whole searches go to one side."""
     ids = np.unique(search_ids)
@@ -184,14 +193,14 @@ def train_case(grid: Grid, sensor: Sensor, metric: str, kind: str, *, seed: int 
                             cache=not dry_run)
     rng = np.random.default_rng(np.random.SeedSequence([seed, 7]))
     train_idx, val_idx = split_by_search(np.asarray(data["search"]), settings.val_fraction, rng)
-    beliefs = torch.from_numpy(np.ascontiguousarray(data["belief"]))
+    beliefs = torch.from_numpy(np.array(data["belief"]))
     features = BeliefFeatures()
-    with torch.inference_mode():
+    with torch.no_grad():
         x_all = torch.cat([features(beliefs[i : i + 4096]) for i in range(0, len(beliefs), 4096)])
 
     extras = {}
     if kind == "map":
-        y_all = torch.from_numpy(np.ascontiguousarray(data[f"map_{metric}"]))
+        y_all = torch.from_numpy(np.array(data[f"map_{metric}"]))
         loss_fn = kl_loss
     else:
         vec = to_vectors(np.asarray(data[f"coef_{metric}"]), modality)
@@ -275,16 +284,45 @@ def train_case(grid: Grid, sensor: Sensor, metric: str, kind: str, *, seed: int 
 
 
 ARCH_NOTES = {
-    "map": ("input 2 x n x n (b n^2, log) -> conv5 c1 -> conv3/2 c2 -> conv3/2 c3 -> FC hidden -> "
-            "FC c3 (n/4)^2 -> tconv4/2 c2 (skip) -> tconv4/2 c1 (skip) -> conv3 out -> "
-            "log-softmax over all states"),
-    "coef": ("input 2 x n x n (b n^2, log) -> conv5 c1 -> conv3/2 c2 -> conv3/2 c3 -> FC hidden -> "
-             "FC hidden2 -> FC out (normalised coefficients)"),
+    "map": ("input 2 x n x n (b n^2, log) -> conv3 c1 -> conv3/2 c2 -> conv3/2 c3 -> FC hidden -> "
+            "FC c3 (n/4)^2 (+ skip) -> tconv4/2 c2 (+ skip) -> tconv4/2 c1 (+ skip) -> "
+            "conv out_kernel out_channels (zero-initialised) -> log-softmax over all states; "
+            "ReLU throughout"),
+    "coef": ("input 2 x n x n (b n^2, log) -> conv3 c1 -> conv3/2 c2 -> conv3/2 c3 -> FC hidden -> "
+             "FC hidden2 -> FC out (normalised coefficients); ReLU throughout"),
 }
 
 
+SIZES_TRIED = """\
+Measured on the 2-core development machine (shared with other jobs, so times are upper bounds):
+
+- Map network, first design (c1 16, c2 32, c3 32, hidden 128, 5x5 first convolution,
+  concatenated skips; 467 k parameters): 4.1 ms a map single-threaded, over the 1 ms budget.
+  Shipped: c1 8, c2 16, c3 32, hidden 64, 3x3 first convolution, additive skips (219 k).
+- FOV coefficient network: hidden 256 / 64 (1.8 M parameters, 2.0 ms), 256 / 128 (3.2 M, 7.9 ms);
+  shipped 128 / 48 (1.26 M): the 21 420-wide output layer dominates both size and time.
+- FOV map network: a randomly initialised output layer stalled at the uniform map
+  (validation KL 0.33; uniform 0.28); a zero-initialised one learns at once.
+- FOV coefficients with the L1 loss stalled at the mean (validation 0.124 for 3 epochs); MSE
+  learns (Parseval: it is the L2 error of the reconstruction).
+- Bearing coefficients: L1 alone gave validation D(phi~ || phi~_nn) 0.057 (Fisher) and
+  0.045 (MI); fine-tuning with the reconstruction-KL loss (+ 0.1 L1) brought both to 0.023.
+  Projecting the map network's output on the cosine basis gave 0.016 (Fisher) but costs a
+  map inference; not shipped.
+"""
+
+
+def card_from_checkpoint(path: Path) -> None:
+    """(Re)write the model card beside a checkpoint from what the checkpoint holds."""
+    from models.checkpoint import read_checkpoint
+
+    c = read_checkpoint(path)
+    write_card(Path(path).with_suffix(".md"), Path(path), c["kind"], c["modality"], c["metric"],
+               c["net_config"], c["meta"], tried=SIZES_TRIED)
+
+
 def write_card(path: Path, ckpt: Path, kind, modality, metric, cfg: dict, meta: dict,
-               tried: str | None = None) -> None:
+               tried: str | None = SIZES_TRIED) -> None:
     m = meta["metrics"]
     lines = [
         f"# {modality} / {metric} {kind} network",
@@ -306,9 +344,16 @@ def write_card(path: Path, ckpt: Path, kind, modality, metric, cfg: dict, meta: 
         f"- settings: `{meta['settings']}`",
         f"- time: {meta['train_time_s']:.0f} s on {meta['settings']['threads']} CPU threads, "
         f"best epoch {m['best_epoch']} of {len(meta['history'])}",
-        "",
-        "## Validation",
     ]
+    before = meta.get("history_before") or []
+    if meta.get("init_from"):
+        t_before = before[-1]["time_s"] if before else 0.0
+        lines.append(
+            f"- fine-tuned from `{meta['init_from']}`, which had trained {len(before)} epochs "
+            f"in {t_before:.0f} s (best validation {min((h['val'] for h in before), default=0):.5g}"
+            f" with its own loss); total {t_before + meta['train_time_s']:.0f} s"
+        )
+    lines += ["", "## Validation"]
     lines += [f"- {k}: {v:.6g}" for k, v in m.items() if isinstance(v, float)]
     lines += ["", "| epoch | train | val | time s |", "|---|---|---|---|"]
     lines += [f"| {h['epoch']} | {h['train']:.6g} | {h['val']:.6g} | {h['time_s']:.0f} |"

@@ -33,7 +33,7 @@ def run(args) -> int:
     from dataclasses import replace
     from pathlib import Path
 
-    from models.train import TrainSettings, train_case
+    from models.train import default_settings, train_case
     from onboard.config import load_config
 
     log = logging.getLogger("onboard.train")
@@ -43,17 +43,18 @@ def run(args) -> int:
     if args.metric == "fisher" and args.modality != "bearing":
         log.error("metric 'fisher' is defined only for the bearing sensor")
         return 2
-    settings = TrainSettings()
-    for field, value in (("epochs", args.epochs), ("time_budget_s", args.time_budget_s),
-                         ("coef_loss", args.coef_loss), ("threads", args.threads), ("lr", args.lr)):
-        if value is not None:
-            settings = replace(settings, **{field: value})
+    overrides = {k: v for k, v in (("epochs", args.epochs), ("time_budget_s", args.time_budget_s),
+                                   ("coef_loss", args.coef_loss), ("threads", args.threads),
+                                   ("lr", args.lr)) if v is not None}
     out = Path(args.out) if args.out else (Path("runs/dry-run") if args.dry_run else None)
     kinds = ["map", "coef"] if args.kind == "both" else [args.kind]
     if args.init and len(kinds) > 1:
         log.error("--init fine-tunes one network: give --kind map or --kind coef")
         return 2
     for kind in kinds:
+        settings = default_settings(kind, args.modality)
+        for field, value in overrides.items():
+            settings = replace(settings, **{field: value})
         summary = train_case(
             grid, sensor, args.metric, kind, seed=args.seed, dry_run=args.dry_run, out_dir=out,
             workers=args.workers, settings=settings, r2_order=cfg.fourier.r2_order,
