@@ -131,7 +131,7 @@ class Inference:
         return cls(ckpt, source=str(path))
 
     def _input(self, belief: np.ndarray) -> torch.Tensor:
-        b = np.asarray(belief, dtype=np.float32)
+        b = np.array(belief, dtype=np.float32)  # a copy: torch wants writable memory
         if b.shape != (self.n, self.n):
             raise ValueError(f"belief must have shape ({self.n}, {self.n}), got {b.shape}")
         return self.features(torch.from_numpy(b)[None])
