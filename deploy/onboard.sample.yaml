@@ -31,7 +31,7 @@ maps:
                                # mutual, or fisher (bearing only)
 planner:
   name: default                # default (best measured), ergodic, greedy or lawnmower
-  replan_s: 3.0                # vehicle seconds between plans
+  replan_s: 1.0                # vehicle seconds between plans (measured best: every step)
 
 mavlink:
   connection: tcp:127.0.0.1:5760   # e.g. udpin:127.0.0.1:14555 behind mavlink-router,

@@ -91,7 +91,7 @@ class PlannerConfig:
     """``name``: ``default`` (the best measured planner for the modality) or a planner name."""
 
     name: str = "default"
-    replan_s: float = 3.0
+    replan_s: float = 1.0  # the ergodic planner was measured best replanning every step
 
     def __post_init__(self):
         _positive(self, "replan_s")
