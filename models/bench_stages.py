@@ -1,8 +1,29 @@
-"""``onboard bench`` stages for the shipped networks (single-threaded inference, no gradients)."""
+"""``onboard bench`` stages for the shipped networks (single-threaded inference, no gradients).
+
+A case whose checkpoints are missing or were trained for another grid or sensor (e.g.
+``onboard bench --n 40``) has no network stages rather than failing the whole bench.
+"""
 
 from __future__ import annotations
 
 CASES = (("bearing", "fisher"), ("bearing", "mutual"), ("fov", "mutual"))
+
+
+def _available(grid, sensor, metric) -> bool:
+    from models.checkpoint import (
+        CheckpointMismatch,
+        check_compatible,
+        checkpoint_path,
+        read_checkpoint,
+    )
+
+    try:
+        for kind in ("map", "coef"):
+            check_compatible(read_checkpoint(checkpoint_path(sensor.modality, metric, kind)),
+                             grid, sensor, metric)
+    except (FileNotFoundError, CheckpointMismatch):
+        return False
+    return True
 
 
 def network_stages(config):
@@ -22,6 +43,8 @@ def network_stages(config):
         return setup
 
     for modality, metric in CASES:
+        if not _available(grid, config.sensor_for(modality), metric):
+            continue
         setup = setup_for(modality, metric)
         stages[f"map.{modality}.{metric}.network"] = (setup, lambda inp: inp[0].map(inp[1]))
         stages[f"coef.{modality}.{metric}.network"] = (

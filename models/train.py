@@ -62,6 +62,7 @@ class TrainSettings:
     coef_loss: str = "l1"
     threads: int = 2
     val_fraction: float = 0.1
+    controllers: tuple[str, ...] | None = None  # train on these controllers' beliefs only
 
 
 def default_settings(kind: str, modality: str) -> TrainSettings:
@@ -193,6 +194,12 @@ def train_case(grid: Grid, sensor: Sensor, metric: str, kind: str, *, seed: int 
                             cache=not dry_run)
     rng = np.random.default_rng(np.random.SeedSequence([seed, 7]))
     train_idx, val_idx = split_by_search(np.asarray(data["search"]), settings.val_fraction, rng)
+    if settings.controllers:
+        from models.data import CONTROLLERS
+
+        keep = np.isin(np.asarray(data["controller"]),
+                       [CONTROLLERS.index(c) for c in settings.controllers])
+        train_idx, val_idx = train_idx[keep[train_idx]], val_idx[keep[val_idx]]
     beliefs = torch.from_numpy(np.array(data["belief"]))
     features = BeliefFeatures()
     with torch.no_grad():

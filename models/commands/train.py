@@ -19,6 +19,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--time-budget-s", type=float, default=None,
                         help="stop training a network after this many seconds")
     parser.add_argument("--lr", type=float, default=None, help="Adam learning rate (2e-3)")
+    parser.add_argument("--controllers", default=None,
+                        help="comma-separated controllers whose beliefs to train on "
+                        "(default: all of the data set's; e.g. greedy for fine-tuning)")
     parser.add_argument("--threads", type=int, default=None, help="torch threads (default 2)")
     parser.add_argument("--coef-loss", default=None, choices=["l1", "mse", "kl"],
                         help="coefficient loss: l1 (paper), mse, or kl "
@@ -46,6 +49,8 @@ def run(args) -> int:
     overrides = {k: v for k, v in (("epochs", args.epochs), ("time_budget_s", args.time_budget_s),
                                    ("coef_loss", args.coef_loss), ("threads", args.threads),
                                    ("lr", args.lr)) if v is not None}
+    if args.controllers:
+        overrides["controllers"] = tuple(args.controllers.split(","))
     out = Path(args.out) if args.out else (Path("runs/dry-run") if args.dry_run else None)
     kinds = ["map", "coef"] if args.kind == "both" else [args.kind]
     if args.init and len(kinds) > 1:

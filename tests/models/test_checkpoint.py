@@ -28,7 +28,8 @@ def test_round_trip_rebuilds_the_same_network(dry_models, config, modality, metr
 
 def test_refuses_other_grid(dry_models, config):
     path = checkpoint_path("bearing", "fisher", "map", dry_models)
-    with pytest.raises(CheckpointMismatch, match=r"grid\.n: checkpoint has 28, configuration has 32"):
+    msg = r"grid\.n: checkpoint has 28, configuration has 32"
+    with pytest.raises(CheckpointMismatch, match=msg):
         Inference.load(path, Grid(size_m=200.0, n=32), config.sensor_for("bearing"))
 
 
