@@ -73,6 +73,14 @@ _WORKER: dict = {}
 def _init_planning_worker(config: Config) -> None:
     logging.basicConfig(level=config.logging.level,
                         format="%(asctime)s %(levelname)s %(name)s[planner]: %(message)s")
+    # One thread each for torch and for every BLAS (scipy ships its own OpenBLAS): with two,
+    # L-BFGS-B in the ergodic planner ran 25 times slower on a 2-core machine.
+    import scipy.optimize  # noqa: F401  (load scipy's BLAS before limiting it)
+    import torch
+    from threadpoolctl import threadpool_limits
+
+    torch.set_num_threads(1)
+    threadpool_limits(1)
     mapper = build_mapper(config)
     _WORKER["planner"] = build_planner(config, mapper)
     _WORKER["names"] = (mapper.name, _WORKER["planner"].name)
