@@ -9,7 +9,8 @@ the best epoch's weights, and writes ``models/<modality>_<metric>_<kind>.pt`` pl
 Losses: map networks minimise ``D(phi || phi_nn)`` (the evaluation metric itself; the
 log-softmax output keeps the very peaky Fisher maps representable). Coefficient networks
 minimise the mean absolute error of the normalised coefficients (``--coef-loss l1``, the
-paper's) or the squared error (``mse``); the card records which.
+paper's), the squared error (``mse``) or the reconstruction KL (``kl``, the evaluation's
+``D(phi~ || phi~_nn)`` plus 0.1 L1); the card records which.
 """
 
 from __future__ import annotations
@@ -146,11 +147,14 @@ def reconstruction_kl_loss(basis, mean: np.ndarray, scale: float, l1_weight: flo
 
     The evaluation's coefficient metric, made a loss: reconstruction is linear, so one matrix
     ``R`` (states x coefficients, from reconstructing unit vectors) maps normalised outputs to
-    maps. The L1 term keeps a gradient where the clip flattens the KL's. Cosine bases only
-    (an SE(2) reconstruction per sample is too dear for a CPU training loop).
+    maps. The L1 term keeps a gradient where the clip flattens the KL's. For an SE(2) basis
+    the states x coefficients matrix would be too big; ``se2_reconstruction_kl_loss``
+    factorises it.
     """
+    if len(basis.shape) == 3:
+        return se2_reconstruction_kl_loss(basis, mean, scale, l1_weight, rel_floor)
     if np.iscomplexobj(basis.reconstruct(np.zeros(basis.shape))) or len(basis.shape) != 2:
-        raise ValueError("the 'kl' coefficient loss is implemented for the bearing basis only")
+        raise ValueError("the 'kl' coefficient loss needs a cosine or SE(2) basis")
     eye = np.eye(mean.size).reshape((mean.size,) + basis.shape)
     # Double precision: the clip floor (1e-6 of the peak) is at float32's resolution.
     R = torch.tensor(np.stack([basis.reconstruct(e).ravel() for e in eye], 1),
@@ -167,6 +171,57 @@ def reconstruction_kl_loss(basis, mean: np.ndarray, scale: float, l1_weight: flo
         p = clipped(target)
         q = clipped(pred)
         kl = (p * (torch.log(p) - torch.log(q))).sum(1).mean()
+        return kl + l1_weight * (pred - target).abs().mean()
+
+    return loss
+
+
+def se2_reconstruction_kl_loss(basis, mean: np.ndarray, scale: float, l1_weight: float = 0.1,
+                               rel_floor: float = 1e-6):
+    """The SE(2) version of ``reconstruction_kl_loss`` (FOV coefficients, ``q >= 0`` half).
+
+    ``basis.reconstruct`` in torch, real arithmetic, float32: the ``q = 0`` row is made
+    conjugate-symmetric as in ``models.coefs.full_coefficients``; ``G_q = sum_{l,s} phi_{q,l,s}
+    F_ls`` at the cell centres is one matrix product, and the sum over ``q`` at the ``H``
+    headings (``H irfft``) is a second, small one. About 70 MFLOP a sample.
+    """
+    K = basis.order
+    n2 = basis._pos.shape[0]
+    H = basis.grid.headings
+    L = 2 * K + 1
+    pos = basis._pos  # (n*n, (2K+1)*K) complex
+    # [re, im] (.., 2 (2K+1) K) @ P -> [G_re, G_im] (.., 2 n^2)
+    P = np.block([[pos.real.T, pos.imag.T], [-pos.imag.T, pos.real.T]])
+    P_t = torch.tensor(P, dtype=torch.float32)
+    z = 2 * np.pi * np.arange(H) / H
+    q = np.arange(K + 1)
+    w = np.where(q == 0, 1.0, 2.0)[:, None]
+    C = torch.tensor(w * np.cos(np.outer(q, z)) * basis._volume, dtype=torch.float32)  # (K+1, H)
+    S = torch.tensor(-w * np.sin(np.outer(q, z)) * basis._volume, dtype=torch.float32)
+    mean_t = torch.as_tensor(mean, dtype=torch.float32)
+    rev = torch.arange(L - 1, -1, -1)
+
+    def clipped(y):
+        B = y.shape[0]
+        c = (y * scale + mean_t).view(B, 2, K + 1, L, K)
+        re, im = c[:, 0], c[:, 1]
+        re0 = 0.5 * (re[:, 0] + re[:, 0, rev])
+        im0 = 0.5 * (im[:, 0] - im[:, 0, rev])
+        re = torch.cat([re0[:, None], re[:, 1:]], 1).reshape(B, K + 1, L * K)
+        im = torch.cat([im0[:, None], im[:, 1:]], 1).reshape(B, K + 1, L * K)
+        g = torch.cat([re, im], 2) @ P_t  # (B, K+1, 2 n^2)
+        g_re, g_im = g[..., :n2], g[..., n2:]
+        rec = g_re.transpose(1, 2) @ C + g_im.transpose(1, 2) @ S  # (B, n^2, H)
+        rec = rec.reshape(B, -1)
+        top = rec.max(dim=1, keepdim=True).values.clamp(min=1e-30)
+        rec = torch.maximum(rec, rel_floor * top)
+        return rec / rec.sum(dim=1, keepdim=True)
+
+    def loss(pred, target):
+        with torch.no_grad():
+            p = clipped(target)
+        qd = clipped(pred)
+        kl = (p * (torch.log(p) - torch.log(qd))).sum(1).mean()
         return kl + l1_weight * (pred - target).abs().mean()
 
     return loss
@@ -279,6 +334,7 @@ def train_case(grid: Grid, sensor: Sensor, metric: str, kind: str, *, seed: int 
         "parameters": int(n_params),
         "init_from": None if init_from is None else Path(init_from).name,
         "history_before": [] if init is None else init["meta"].get("history", []),
+        "earlier_runs": [] if init is None else earlier_runs(init["meta"], Path(init_from).name),
         "torch": str(torch.__version__),
     }
     folder = Path(out_dir) if out_dir is not None else MODELS_DIR
@@ -288,6 +344,25 @@ def train_case(grid: Grid, sensor: Sensor, metric: str, kind: str, *, seed: int 
     write_card(path.with_suffix(".md"), path, kind, modality, metric, asdict(cfg), meta)
     log.info("%s wrote %s (%d parameters, %.0f s)", label, path, n_params, train_s)
     return {"path": str(path), **meta}
+
+
+def _run_summary(name: str, meta: dict) -> dict:
+    hist = meta.get("history") or []
+    return {"name": name, "epochs": len(hist), "time_s": float(meta.get("train_time_s", 0.0)),
+            "threads": meta.get("settings", {}).get("threads"),
+            "lr": meta.get("settings", {}).get("lr"),
+            "best_val": min((h["val"] for h in hist), default=None)}
+
+
+def earlier_runs(init_meta: dict, init_name: str) -> list[dict]:
+    """Every run before this fine-tune, oldest first (the init checkpoint's own included)."""
+    runs = list(init_meta.get("earlier_runs") or [])
+    if not runs and init_meta.get("init_from"):  # checkpoints made before this field
+        before = init_meta.get("history_before") or []
+        runs = [{"name": init_meta["init_from"], "epochs": len(before),
+                 "time_s": float(before[-1]["time_s"]) if before else 0.0, "threads": None,
+                 "lr": None, "best_val": min((h["val"] for h in before), default=None)}]
+    return runs + [_run_summary(init_name, init_meta)]
 
 
 ARCH_NOTES = {
@@ -316,6 +391,23 @@ Measured on the 2-core development machine (shared with other jobs, so times are
   0.045 (MI); fine-tuning with the reconstruction-KL loss (+ 0.1 L1) brought both to 0.023.
   Projecting the map network's output on the cosine basis gave 0.016 (Fisher) but costs a
   map inference; not shipped.
+
+Second round, on the quiet machine (epochs 3-5 times faster than in the first round), each a
+fine-tune of the checkpoint shipped before it; validation figures, then the evaluation's
+(`onboard evaluate`, 100 greedy searches), before -> after:
+
+- FOV coefficients: 40 more MSE epochs (lr 5e-4, 251 s): D(phi~ || phi~_nn) 0.062 -> 0.057;
+  then the reconstruction-KL loss on the SE(2) basis (`--coef-loss kl`, factorised in torch,
+  about 60 s an epoch), lr 2e-4 for 10 epochs (675 s), then lr 1e-4 for 7 (573 s): 0.057 ->
+  0.035 -> 0.033; evaluation 0.111 -> 0.062. Shipped.
+- Bearing Fisher coefficients, KL loss, lr 1e-4, 40 epochs (240 s): 0.023 -> 0.017;
+  evaluation 0.034 -> 0.028. Shipped.
+- Bearing MI coefficients overfit at once (train 0.033, validation 0.062 with lr 1e-4); lr
+  3e-5 with weight decay 1e-4 (101 s): 0.0234 -> 0.0225; evaluation 0.0546 -> 0.0535. Shipped.
+- Bearing MI map, lr 2.5e-4 (202 s): 0.0410 -> 0.0397; evaluation 0.0529 -> 0.0517. Shipped.
+- FOV map, lr 1.5e-4 (465 s): 0.0448 -> 0.0407; evaluation 0.0576 -> 0.0524. Shipped.
+- Bearing Fisher map, lr 2.5e-4 (134 s): validation 0.0766 -> 0.0759 but evaluation 0.0918 ->
+  0.0925; on greedy beliefs only (lr 1e-4, 61 s) evaluation 0.0929. Neither shipped.
 """
 
 
@@ -353,7 +445,17 @@ def write_card(path: Path, ckpt: Path, kind, modality, metric, cfg: dict, meta: 
         f"best epoch {m['best_epoch']} of {len(meta['history'])}",
     ]
     before = meta.get("history_before") or []
-    if meta.get("init_from"):
+    runs = meta.get("earlier_runs") or []
+    if runs:
+        lines.append(f"- fine-tuned from `{meta['init_from']}`; the runs before this one:")
+        for r in runs:
+            val = "" if r["best_val"] is None else f", best validation {r['best_val']:.5g}"
+            lr = "" if r.get("lr") is None else f", lr {r['lr']:g}"
+            lines.append(f"  - `{r['name']}`: {r['epochs']} epochs in {r['time_s']:.0f} s{lr}{val}"
+                         " (with its own loss)")
+        total = sum(r["time_s"] for r in runs) + meta["train_time_s"]
+        lines.append(f"- total training time, all runs: {total:.0f} s")
+    elif meta.get("init_from"):
         t_before = before[-1]["time_s"] if before else 0.0
         lines.append(
             f"- fine-tuned from `{meta['init_from']}`, which had trained {len(before)} epochs "

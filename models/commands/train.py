@@ -19,13 +19,15 @@ def add_arguments(parser) -> None:
     parser.add_argument("--time-budget-s", type=float, default=None,
                         help="stop training a network after this many seconds")
     parser.add_argument("--lr", type=float, default=None, help="Adam learning rate (2e-3)")
+    parser.add_argument("--weight-decay", type=float, default=None,
+                        help="Adam weight decay (default 0)")
     parser.add_argument("--controllers", default=None,
                         help="comma-separated controllers whose beliefs to train on "
                         "(default: all of the data set's; e.g. greedy for fine-tuning)")
     parser.add_argument("--threads", type=int, default=None, help="torch threads (default 2)")
     parser.add_argument("--coef-loss", default=None, choices=["l1", "mse", "kl"],
                         help="coefficient loss: l1 (paper), mse, or kl "
-                        "(reconstruction KL + 0.1 L1, bearing only)")
+                        "(reconstruction KL + 0.1 L1; cosine or SE(2) basis)")
     parser.add_argument("--init", default=None, metavar="CKPT",
                         help="fine-tune: start from this checkpoint's weights")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
@@ -48,7 +50,8 @@ def run(args) -> int:
         return 2
     overrides = {k: v for k, v in (("epochs", args.epochs), ("time_budget_s", args.time_budget_s),
                                    ("coef_loss", args.coef_loss), ("threads", args.threads),
-                                   ("lr", args.lr)) if v is not None}
+                                   ("lr", args.lr), ("weight_decay", args.weight_decay))
+                 if v is not None}
     if args.controllers:
         overrides["controllers"] = tuple(args.controllers.split(","))
     out = Path(args.out) if args.out else (Path("runs/dry-run") if args.dry_run else None)

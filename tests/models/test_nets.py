@@ -64,3 +64,24 @@ def test_se2_half_round_trip(config, rng):
     vec = to_vectors(coef[None, K:], "fov")[0]
     np.testing.assert_allclose(from_vector(vec, "fov", K), coef, atol=1e-6)
     np.testing.assert_allclose(full_coefficients(coef[K:], K), coef, atol=1e-12)
+
+
+def test_se2_reconstruction_kl_loss_matches_the_metric(config, rng):
+    """The FOV 'kl' training loss (torch, float32) is the evaluation's reconstruction KL."""
+    from models.coefs import reconstruction_kl
+    from models.train import reconstruction_kl_loss
+
+    grid, sensor = config.grid_geometry, config.sensor_for("fov")
+    basis = basis_for(grid, sensor)
+    K = basis.order
+    exact = ExactMapper(grid, sensor, "mutual", basis)
+    coefs = np.stack([exact.coefficients(random_belief(rng, grid.n))[K:] for _ in range(3)])
+    vec = to_vectors(coefs, "fov").astype(np.float64)
+    noisy = vec + 0.1 * vec.std() * rng.standard_normal(vec.shape)
+    mean, scale = vec.mean(0), float(vec.std())
+    loss = reconstruction_kl_loss(basis, mean, scale, l1_weight=0.0)
+    got = float(loss(torch.tensor((noisy - mean) / scale, dtype=torch.float32),
+                     torch.tensor((vec - mean) / scale, dtype=torch.float32)))
+    want = np.mean([reconstruction_kl(basis, from_vector(a, "fov", K), from_vector(b, "fov", K))
+                    for a, b in zip(vec, noisy, strict=True)])
+    assert got == pytest.approx(want, rel=1e-3)
