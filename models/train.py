@@ -231,7 +231,7 @@ def train_case(grid: Grid, sensor: Sensor, metric: str, kind: str, *, seed: int 
                dry_run: bool = False, out_dir: Path | None = None, workers: int = 2,
                settings: TrainSettings = TrainSettings(), net_config=None,
                r2_order: int = 5, se2_order: int = 17, progress: bool = True,
-               init_from: Path | None = None) -> dict:
+               init_from: Path | None = None, extra_greedy: int = 0) -> dict:
     """Train one network; returns the summary written to its card.
 
     ``init_from``: start from that checkpoint's weights and network config (fine-tuning).
@@ -249,6 +249,20 @@ def train_case(grid: Grid, sensor: Sensor, metric: str, kind: str, *, seed: int 
                             cache=not dry_run)
     rng = np.random.default_rng(np.random.SeedSequence([seed, 7]))
     train_idx, val_idx = split_by_search(np.asarray(data["search"]), settings.val_fraction, rng)
+    extra_key = None
+    if extra_greedy and not dry_run:
+        # More greedy searches from the next seed's stream, all for training: the validation
+        # set stays the one above, so figures compare with runs without them.
+        extra = DataSpec.make(grid, sensor, seed=seed + 1, counts={"greedy": extra_greedy},
+                              steps=steps, r2_order=r2_order, se2_order=se2_order)
+        more = load_or_generate(extra, workers=workers, progress=progress)
+        extra_key = extra.key()
+        offset = int(np.asarray(data["search"]).max()) + 1
+        first = len(data["search"])
+        data = {k: np.concatenate([np.asarray(data[k]),
+                                   np.asarray(more[k]) + (offset if k == "search" else 0)])
+                for k in data}
+        train_idx = np.concatenate([train_idx, np.arange(first, len(data["search"]))])
     if settings.controllers:
         from models.data import CONTROLLERS
 
@@ -323,6 +337,7 @@ def train_case(grid: Grid, sensor: Sensor, metric: str, kind: str, *, seed: int 
     meta = {
         "seed": seed,
         "data_key": spec.key(),
+        "extra_data_key": extra_key,
         "searches": dict(spec.counts),
         "steps": steps,
         "samples_train": int(len(train_idx)),
@@ -408,6 +423,13 @@ fine-tune of the checkpoint shipped before it; validation figures, then the eval
 - FOV map, lr 1.5e-4 (465 s): 0.0448 -> 0.0407; evaluation 0.0576 -> 0.0524. Shipped.
 - Bearing Fisher map, lr 2.5e-4 (134 s): validation 0.0766 -> 0.0759 but evaluation 0.0918 ->
   0.0925; on greedy beliefs only (lr 1e-4, 61 s) evaluation 0.0929. Neither shipped.
+- More greedy data (`--extra-greedy 1200`: 1 200 more greedy searches from seed 1, for
+  training only, generated in under 3 minutes on 2 cores; validation set unchanged), one more
+  fine-tune each of the four bearing networks: Fisher map (lr 2.5e-4, 295 s) validation
+  0.0766 -> 0.0655, evaluation 0.0918 -> 0.0777; MI map (lr 2.5e-4, 335 s) 0.0397 -> 0.0350,
+  evaluation 0.0517 -> 0.0450; Fisher coefficients (KL, lr 1e-4, 273 s) 0.0166 -> 0.0142,
+  evaluation 0.0285 -> 0.0235; MI coefficients (KL, lr 3e-5, weight decay 1e-4, 197 s)
+  0.0225 -> 0.0166, evaluation 0.0535 -> 0.0429. All shipped: data, not epochs, was the limit.
 """
 
 
@@ -434,6 +456,11 @@ def write_card(path: Path, ckpt: Path, kind, modality, metric, cfg: dict, meta: 
         f"- searches per controller: {meta['searches']}, {meta['steps']} steps each",
         f"- {meta['samples_train']} training / {meta['samples_val']} validation beliefs "
         "(10 % of searches held out)",
+    ]
+    if meta.get("extra_data_key"):
+        lines.append(f"- plus, for training only, greedy searches `{meta['extra_data_key']}` "
+                     "(seed + 1)")
+    lines += [
         "",
         "## Architecture",
         f"- {ARCH_NOTES[kind]}",

@@ -19,6 +19,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--time-budget-s", type=float, default=None,
                         help="stop training a network after this many seconds")
     parser.add_argument("--lr", type=float, default=None, help="Adam learning rate (2e-3)")
+    parser.add_argument("--extra-greedy", type=int, default=0, metavar="N",
+                        help="also train on N greedy searches from seed S+1 (generated and "
+                        "cached like the rest; validation set unchanged)")
     parser.add_argument("--weight-decay", type=float, default=None,
                         help="Adam weight decay (default 0)")
     parser.add_argument("--controllers", default=None,
@@ -67,7 +70,7 @@ def run(args) -> int:
             grid, sensor, args.metric, kind, seed=args.seed, dry_run=args.dry_run, out_dir=out,
             workers=args.workers, settings=settings, r2_order=cfg.fourier.r2_order,
             se2_order=cfg.fourier.se2_order, progress=not args.no_progress,
-            init_from=args.init,
+            init_from=args.init, extra_greedy=args.extra_greedy,
         )
         m = summary["metrics"]
         log.info("%s: %s, %.0f s", summary["path"],
