@@ -56,7 +56,9 @@ def test_replay_reproduces_the_live_estimate_bit_for_bit(flight):
 def test_replay_with_another_config_reprocesses_the_flight(flight):
     s = flight["summary"]
     base = dataclasses.asdict(load_config(config_beside(flight["tlog"])))
-    base["sensor"]["bearing"]["sigma_deg"] = 5.0
+    # A wider sigma than the true 10 deg: still consistent with the readings (a narrower one is
+    # overconfident and can settle a cell or three off in a short flight).
+    base["sensor"]["bearing"]["sigma_deg"] = 15.0
     base["grid"]["n"] = 20
     r = replay([flight["tlog"]], build(Config, json.loads(json.dumps(base))))
     assert r.pipeline.filter.belief.shape == (20, 20)
