@@ -2,8 +2,7 @@
 
 A stage provider is a function ``(config) -> dict[name, (setup, fn)]`` where ``setup()`` builds
 the inputs once and ``fn(inputs)`` is the timed call. Providers live beside the code they time
-and are listed in ``PROVIDERS`` as ``"module:function"`` strings; a provider whose module does
-not exist yet is skipped.
+and are listed in ``PROVIDERS`` as ``"module:function"`` strings.
 """
 
 from __future__ import annotations
@@ -28,14 +27,7 @@ def load_stages(config) -> dict[str, tuple[Callable, Callable]]:
     stages: dict = {}
     for spec in PROVIDERS:
         module_name, func = spec.split(":")
-        try:
-            module = importlib.import_module(module_name)
-        except ModuleNotFoundError as e:
-            if e.name is None or not (
-                module_name == e.name or module_name.startswith(e.name + ".")
-            ):
-                raise
-            continue
+        module = importlib.import_module(module_name)
         stages.update(getattr(module, func)(config))
     return stages
 

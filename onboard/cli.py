@@ -25,16 +25,6 @@ COMMANDS = {
 }
 
 
-def _available():
-    for name, module in COMMANDS.items():
-        try:
-            yield name, importlib.import_module(module)
-        except ModuleNotFoundError as e:
-            # A subcommand whose module is not written yet is simply absent.
-            if e.name is None or not (module == e.name or module.startswith(e.name + ".")):
-                raise
-
-
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="onboard",
@@ -42,7 +32,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for name, module in _available():
+    for name, module_name in COMMANDS.items():
+        module = importlib.import_module(module_name)
         p = sub.add_parser(name, help=module.HELP, description=module.HELP)
         module.add_arguments(p)
         p.set_defaults(_run=module.run)

@@ -38,15 +38,11 @@ def build_mapper(config: Config):
 
     grid, sensor = config.grid_geometry, config.sensor_for()
     basis = mappers.basis_for(grid, sensor, config.fourier.r2_order, config.fourier.se2_order)
-    make = getattr(mappers, "make_mapper", None)
     if config.maps.provider == "network":
-        if make is None:
-            log.warning("network maps are not available in this build; using exact maps")
-        else:
-            try:
-                return make("network", grid, sensor, config.maps.metric, basis)
-            except (ValueError, FileNotFoundError, OSError, RuntimeError) as e:
-                log.warning("network maps unusable (%s); using exact maps", e)
+        try:
+            return mappers.make_mapper("network", grid, sensor, config.maps.metric, basis)
+        except (ValueError, FileNotFoundError, OSError, RuntimeError) as e:
+            log.warning("network maps unusable (%s); using exact maps", e)
     return mappers.ExactMapper(grid, sensor, config.maps.metric, basis)
 
 
@@ -54,25 +50,20 @@ def build_planner(config: Config, mapper):
     """The configured planner; ``default`` is the best measured one for the modality."""
     from onboard import planning
 
-    grid, sensor = config.grid_geometry, config.sensor_for()
     name = config.planner.name
-    defaults = getattr(planning, "DEFAULT_PLANNER", {})
     if name == "default":
-        name = defaults.get(sensor.modality, "greedy")
-    make = getattr(planning, "make_planner", None)
-    if make is not None:
-        return make(name, grid, sensor, mapper)
-    if name != "greedy":
-        raise ValueError(f"planner.name: unknown planner {name!r}")
-    return planning.GreedyPlanner(grid, sensor)
+        name = planning.DEFAULT_PLANNER[config.sensor.modality]
+    return planning.make_planner(name, config.grid_geometry, config.sensor_for(), mapper)
 
 
 _WORKER: dict = {}
 
 
 def _init_planning_worker(config: Config) -> None:
-    logging.basicConfig(level=config.logging.level,
-                        format="%(asctime)s %(levelname)s %(name)s[planner]: %(message)s")
+    logging.basicConfig(
+        level=config.logging.level,
+        format="%(asctime)s %(levelname)s %(name)s[planner]: %(message)s",
+    )
     # One thread each for torch and for every BLAS (scipy ships its own OpenBLAS): with two,
     # L-BFGS-B in the ergodic planner ran 25 times slower on a 2-core machine.
     import scipy.optimize  # noqa: F401  (load scipy's BLAS before limiting it)

@@ -62,13 +62,7 @@ def run(args) -> int:
         raw = _load_belief(args.belief) if args.belief else example_belief(grid)
         belief = validate_belief(raw, grid.n)
         basis = mappers.basis_for(grid, sensor, config.fourier.r2_order, config.fourier.se2_order)
-        make = getattr(mappers, "make_mapper", None)
-        if make is not None:
-            mapper = make(args.method, grid, sensor, args.metric, basis)
-        elif args.method == "exact":
-            mapper = mappers.ExactMapper(grid, sensor, args.metric, basis)
-        else:
-            return _fail("network maps are not available in this build")
+        mapper = mappers.make_mapper(args.method, grid, sensor, args.metric, basis)
         phi = mapper.map(belief)
     except (ConfigError, ValueError, FileNotFoundError) as e:
         return _fail(str(e).splitlines()[0])

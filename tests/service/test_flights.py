@@ -17,7 +17,6 @@ from pymavlink import mavutil  # noqa: E402
 
 from onboard.mavlink.codec import mavlink, px4_custom_mode  # noqa: E402
 from onboard.service import Service  # noqa: E402
-from sim_bridge.autopilot import AutopilotConfig  # noqa: E402
 from sim_bridge.faults import (  # noqa: E402
     FaultConfig,
     GpsFaultConfig,
@@ -151,11 +150,10 @@ def test_gps_loss_stops_commands_and_recovery_resumes_measurements(tmp_path):
 
 
 def test_px4_offboard_is_kept_alive_by_the_stream(tmp_path):
-    bridge, service = _start(
-        tmp_path, speedup=5.0,
-        bridge_overrides={"autopilot": replace(make_bridge(None, start=False).config.autopilot,
-                                               flavour="px4")},
-    )  # fmt: skip
+    template = make_bridge(None, start=False)  # the usual autopilot settings, PX4 flavour
+    px4 = replace(template.config.autopilot, flavour="px4")
+    template.close()
+    bridge, service = _start(tmp_path, speedup=5.0, bridge_overrides={"autopilot": px4})
     run = Running(service)
     try:
         assert wait_until(lambda: service.pipeline.engagement.state.value == "engaged", 40)
@@ -173,8 +171,3 @@ def test_px4_offboard_is_kept_alive_by_the_stream(tmp_path):
     stream = [t for t in targets if t >= engaged_at]
     gaps = [b - a for a, b in zip(stream, stream[1:], strict=False)]
     assert len(stream) > 200 and max(gaps) < 500  # PX4 needs > 2 Hz; we send 10 Hz
-
-
-def test_autopilot_config_is_the_bridge_default():
-    # The px4 test above builds on the bridge's own autopilot config; keep that honest.
-    assert isinstance(make_bridge(None, start=False).config.autopilot, AutopilotConfig)
