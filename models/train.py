@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from models.augment import transform_coefficients, transform_features, transform_maps
 from models.checkpoint import MODELS_DIR, checkpoint_path, save_checkpoint
 from models.coefs import from_vector, reconstruction_kl, to_vectors, vector_size
 from models.data import DataSpec, load_or_generate
@@ -40,6 +41,10 @@ TRAIN_COUNTS = {
     "bearing": {"greedy": 1200, "random": 400, "lawnmower": 400},
     "fov": {"greedy": 500, "random": 150, "lawnmower": 150},
 }
+# More greedy searches from seed + 1, training only (``onboard train``'s default
+# ``--extra-greedy``): the evaluation flies the greedy controller, and data, not epochs, limited
+# the first networks.
+EXTRA_GREEDY = {"bearing": 4800, "fov": 1500}
 DRY_RUN_COUNTS = {"greedy": 2, "random": 1, "lawnmower": 1}
 
 
@@ -61,17 +66,26 @@ class TrainSettings:
     patience: int = 4
     time_budget_s: float = 840.0
     coef_loss: str = "l1"
+    # Epochs with ``warmup_loss`` before ``coef_loss`` (coefficient networks): the
+    # reconstruction KL learns slowly from a random start, the plain losses quickly.
+    warmup_epochs: int = 0
+    warmup_loss: str = "l1"
+    augment: bool = True  # a random D4 element per batch (models/augment.py)
     threads: int = 2
     val_fraction: float = 0.1
     controllers: tuple[str, ...] | None = None  # train on these controllers' beliefs only
 
 
 def default_settings(kind: str, modality: str) -> TrainSettings:
-    """Per-case defaults that worked: the FOV map needs a gentler rate; FOV coefficients MSE."""
+    """Per-case defaults that worked: the FOV map needs a gentler rate; coefficient networks
+    warm up on L1 (bearing) or MSE (FOV, which stalls on L1), then train on the evaluation's
+    reconstruction KL."""
     if modality == "fov" and kind == "map":
         return TrainSettings(lr=5e-4)
     if modality == "fov" and kind == "coef":
-        return TrainSettings(coef_loss="mse")
+        return TrainSettings(coef_loss="kl", warmup_loss="mse", warmup_epochs=12, lr=5e-4)
+    if kind == "coef":
+        return TrainSettings(coef_loss="kl", warmup_loss="l1", warmup_epochs=4)
     return TrainSettings()
 
 
@@ -91,23 +105,35 @@ def _batches(n: int, batch: int, gen: torch.Generator | None):
 
 
 def fit(net, loss_fn, x, y, x_val, y_val, settings: TrainSettings, gen: torch.Generator,
-        progress: bool = True, label: str = ""):
-    """Adam with a plateau schedule and early stopping; returns the history (best weights kept)."""
+        progress: bool = True, label: str = "", augment=None, first_epoch: int = 1):
+    """Adam with a plateau schedule and early stopping; returns the history (best weights kept).
+
+    ``augment(x, y, element)`` transforms a training batch by a D4 element drawn from ``gen``
+    (validation batches are left as they are). Stops after ``settings.epochs`` epochs, after
+    ``patience`` epochs without improvement, or before an epoch that would end past
+    ``time_budget_s``.
+    """
     from tqdm import tqdm
+
+    from models.augment import ELEMENTS
 
     opt = torch.optim.Adam(net.parameters(), lr=settings.lr, weight_decay=settings.weight_decay)
     sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, factor=0.5, patience=1)
     best, best_state, since_best = math.inf, None, 0
     history = []
     t0 = time.perf_counter()
-    for epoch in range(1, settings.epochs + 1):
+    for epoch in range(first_epoch, first_epoch + settings.epochs):
         net.train()
         total, count = 0.0, 0
         steps = math.ceil(len(x) / settings.batch)
         bar = tqdm(_batches(len(x), settings.batch, gen), total=steps, leave=False,
                    desc=f"{label} epoch {epoch}", disable=not progress)
         for idx in bar:
-            loss = loss_fn(net(x[idx]), y[idx])
+            xb, yb = x[idx], y[idx]
+            if augment is not None:
+                g = ELEMENTS[int(torch.randint(len(ELEMENTS), (1,), generator=gen))]
+                xb, yb = augment(xb, yb, g)
+            loss = loss_fn(net(xb), yb)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
@@ -134,8 +160,10 @@ def fit(net, loss_fn, x, y, x_val, y_val, settings: TrainSettings, gen: torch.Ge
         if since_best >= settings.patience:
             log.info("%s early stop: no improvement for %d epochs", label, settings.patience)
             break
-        if elapsed > settings.time_budget_s * (epoch + 1) / epoch:
-            log.info("%s time budget %.0f s reached", label, settings.time_budget_s)
+        done = epoch - first_epoch + 1
+        if elapsed * (done + 1) / done > settings.time_budget_s:
+            log.info("%s time budget %.0f s: no time for another epoch", label,
+                     settings.time_budget_s)
             break
     net.load_state_dict(best_state)
     return history
@@ -227,6 +255,17 @@ def se2_reconstruction_kl_loss(basis, mean: np.ndarray, scale: float, l1_weight:
     return loss
 
 
+def coefficient_loss(name: str, basis, mean: np.ndarray, scale: float):
+    """The coefficient network's loss ``name`` on normalised vectors: l1, mse or kl."""
+    if name == "l1":
+        return lambda pred, target: (pred - target).abs().mean()
+    if name == "mse":
+        return lambda pred, target: ((pred - target) ** 2).mean()
+    if name == "kl":
+        return reconstruction_kl_loss(basis, mean, scale)
+    raise ValueError(f"coef_loss must be 'l1', 'mse' or 'kl', got {name!r}")
+
+
 def train_case(grid: Grid, sensor: Sensor, metric: str, kind: str, *, seed: int = 0,
                dry_run: bool = False, out_dir: Path | None = None, workers: int = 2,
                settings: TrainSettings = TrainSettings(), net_config=None,
@@ -242,7 +281,8 @@ def train_case(grid: Grid, sensor: Sensor, metric: str, kind: str, *, seed: int 
     counts = DRY_RUN_COUNTS if dry_run else TRAIN_COUNTS[modality]
     steps = 5 if dry_run else 20
     if dry_run:
-        settings = replace(settings, epochs=min(settings.epochs, 2))
+        settings = replace(settings, epochs=min(settings.epochs, 2),
+                           warmup_epochs=min(settings.warmup_epochs, 1))
     spec = DataSpec.make(grid, sensor, seed=seed, counts=counts, steps=steps,
                          r2_order=r2_order, se2_order=se2_order)
     data = load_or_generate(spec, workers=1 if dry_run else workers, progress=progress,
@@ -277,24 +317,28 @@ def train_case(grid: Grid, sensor: Sensor, metric: str, kind: str, *, seed: int 
     extras = {}
     if kind == "map":
         y_all = torch.from_numpy(np.array(data[f"map_{metric}"]))
-        loss_fn = kl_loss
+        losses = {"kl": kl_loss}
+        phases = [("kl", settings)]
+
+        def augment(xb, yb, g):
+            return transform_features(xb, g), transform_maps(yb, g, modality)
     else:
         vec = to_vectors(np.asarray(data[f"coef_{metric}"]), modality)
         mean = vec[train_idx].mean(axis=0)
         scale = float((vec[train_idx] - mean).std())
         extras = {"coef_mean": mean, "coef_scale": scale}
         y_all = torch.from_numpy((vec - mean) / scale)
-        if settings.coef_loss == "l1":
-            def loss_fn(pred, target):
-                return (pred - target).abs().mean()
-        elif settings.coef_loss == "mse":
-            def loss_fn(pred, target):
-                return ((pred - target) ** 2).mean()
-        elif settings.coef_loss == "kl":
-            loss_fn = reconstruction_kl_loss(basis_for(grid, sensor, r2_order, se2_order),
-                                             mean, scale)
-        else:
-            raise ValueError(f"coef_loss must be 'l1', 'mse' or 'kl', got {settings.coef_loss!r}")
+        basis = basis_for(grid, sensor, r2_order, se2_order)
+        phases = [(settings.coef_loss, settings)]
+        if settings.warmup_epochs and init_from is None:
+            warmup = replace(settings, epochs=settings.warmup_epochs)
+            phases.insert(0, (settings.warmup_loss, warmup))
+        losses = {name: coefficient_loss(name, basis, mean, scale) for name, _ in phases}
+        mean_t = torch.from_numpy(mean)
+
+        def augment(xb, yb, g):
+            return (transform_features(xb, g),
+                    transform_coefficients(yb, g, modality, order, mean_t, scale))
 
     cfg = net_config or default_net(kind, modality, grid, order)
     init = None
@@ -312,18 +356,27 @@ def train_case(grid: Grid, sensor: Sensor, metric: str, kind: str, *, seed: int 
     gen = torch.Generator().manual_seed(seed)
     label = f"{modality}/{metric}/{kind}"
     t0 = time.perf_counter()
-    history = fit(net, loss_fn, x_all[train_idx], y_all[train_idx], x_all[val_idx],
-                  y_all[val_idx], settings, gen, progress=progress, label=label)
+    x_train, y_train = x_all[train_idx], y_all[train_idx]
+    x_val, y_val = x_all[val_idx], y_all[val_idx]
+    history: list[dict] = []
+    for name, phase in phases:
+        spent = time.perf_counter() - t0
+        phase = replace(phase, time_budget_s=max(settings.time_budget_s - spent, 0.0))
+        part = fit(net, losses[name], x_train, y_train, x_val, y_val, phase, gen,
+                   progress=progress, label=f"{label} [{name}]",
+                   augment=augment if settings.augment else None,
+                   first_epoch=len(history) + 1)
+        history += [{**h, "loss": name, "time_s": h["time_s"] + spent} for h in part]
     train_s = time.perf_counter() - t0
 
-    best = min(history, key=lambda h: h["val"])
+    final = phases[-1][0]
+    best = min((h for h in history if h["loss"] == final), key=lambda h: h["val"])
     metrics = {"val_loss": best["val"], "best_epoch": best["epoch"]}
     net.eval()
     sub = val_idx[:: max(1, len(val_idx) // 400)]
     with torch.inference_mode():
         out = net(x_all[sub]).numpy()
     if kind == "coef":
-        basis = basis_for(grid, sensor, r2_order, se2_order)
         kls = []
         for row, y in zip(sub, out, strict=True):
             truth = from_vector(vec[row], modality, order)
@@ -491,9 +544,9 @@ def write_card(path: Path, ckpt: Path, kind, modality, metric, cfg: dict, meta: 
         )
     lines += ["", "## Validation"]
     lines += [f"- {k}: {v:.6g}" for k, v in m.items() if isinstance(v, float)]
-    lines += ["", "| epoch | train | val | time s |", "|---|---|---|---|"]
-    lines += [f"| {h['epoch']} | {h['train']:.6g} | {h['val']:.6g} | {h['time_s']:.0f} |"
-              for h in meta["history"]]
+    lines += ["", "| epoch | loss | train | val | time s |", "|---|---|---|---|---|"]
+    lines += [f"| {h['epoch']} | {h.get('loss', '')} | {h['train']:.6g} | {h['val']:.6g} "
+              f"| {h['time_s']:.0f} |" for h in meta["history"]]
     if tried:
         lines += ["", "## Sizes tried", tried]
     path.write_text("\n".join(lines) + "\n")

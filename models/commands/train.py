@@ -19,9 +19,10 @@ def add_arguments(parser) -> None:
     parser.add_argument("--time-budget-s", type=float, default=None,
                         help="stop training a network after this many seconds")
     parser.add_argument("--lr", type=float, default=None, help="Adam learning rate (2e-3)")
-    parser.add_argument("--extra-greedy", type=int, default=0, metavar="N",
+    parser.add_argument("--extra-greedy", type=int, default=None, metavar="N",
                         help="also train on N greedy searches from seed S+1 (generated and "
-                        "cached like the rest; validation set unchanged)")
+                        "cached like the rest; validation set unchanged; default 4800 for "
+                        "bearing, 1500 for fov, 0 to leave them out)")
     parser.add_argument("--weight-decay", type=float, default=None,
                         help="Adam weight decay (default 0)")
     parser.add_argument("--controllers", default=None,
@@ -41,7 +42,7 @@ def run(args) -> int:
     from dataclasses import replace
     from pathlib import Path
 
-    from models.train import default_settings, train_case
+    from models.train import EXTRA_GREEDY, default_settings, train_case
     from onboard.config import load_config
 
     log = logging.getLogger("onboard.train")
@@ -70,7 +71,9 @@ def run(args) -> int:
             grid, sensor, args.metric, kind, seed=args.seed, dry_run=args.dry_run, out_dir=out,
             workers=args.workers, settings=settings, r2_order=cfg.fourier.r2_order,
             se2_order=cfg.fourier.se2_order, progress=not args.no_progress,
-            init_from=args.init, extra_greedy=args.extra_greedy,
+            init_from=args.init,
+            extra_greedy=(EXTRA_GREEDY[args.modality] if args.extra_greedy is None
+                          else args.extra_greedy),
         )
         m = summary["metrics"]
         log.info("%s: %s, %.0f s", summary["path"],

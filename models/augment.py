@@ -1,0 +1,114 @@
+"""Training-data augmentation by the square field's symmetries (the dihedral group D4).
+
+Both sensor models are equivariant under the eight rotations and reflections of the field
+about its centre: the bearing noise is isotropic and its 36 bins map onto themselves under
+quarter turns and mirror images; the FOV sectors are symmetric about the boresight and the
+``H`` headings map onto themselves when ``H`` is divisible by 4. The step action set (8
+directions, +-20 degree turns) is symmetric too, so a transformed search is as likely as the
+original one. Hence for every element ``g`` of D4
+
+    map(g . belief) = g . map(belief),        coef(g . belief) = g . coef(belief),
+
+and one search gives eight. ``tests/models/test_augment.py`` checks every element against the
+exact maps and coefficients recomputed from the transformed belief (agreement to 1e-12).
+
+An element is ``(t, k)``: transpose the grid if ``t``, then ``np.rot90`` it ``k`` times. How it
+acts on each tensor, derived from the conventions of ``onboard.geometry`` and
+``onboard.fourier`` and pinned by that test:
+
+- beliefs, input features, bearing maps: the same transpose and rotations of the grid axes;
+- FOV maps ``(.., n, n, H)``: also move the heading index, ``h -> H/4 - h`` for the transpose
+  and ``h -> h + H/4`` for a quarter turn;
+- cosine coefficients ``c[k1, k2]``: the transpose transposes ``c``; a quarter turn transposes
+  ``c`` and flips the sign of odd ``k1``;
+- SE(2) coefficients ``c[q, l, s]``: the transpose conjugates ``c`` and multiplies it by
+  ``exp(-i (q + l) pi / 2)``; a quarter turn multiplies by the same phase.
+
+Coefficient networks see normalised vectors (``(c - mean) / scale``), so their targets are
+un-normalised, transformed and normalised again.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+ELEMENTS = tuple((t, k) for t in (0, 1) for k in range(4))
+
+
+def _grid(x: torch.Tensor, element, dims: tuple[int, int]) -> torch.Tensor:
+    t, k = element
+    if t:
+        x = x.transpose(*dims)
+    return torch.rot90(x, k, dims=dims) if k else x
+
+
+def _fov_map(y: torch.Tensor, element) -> torch.Tensor:
+    """``(B, n, n, H)`` distributions over (cell, heading)."""
+    t, k = element
+    H = y.shape[-1]
+    if H % 4:
+        raise ValueError(f"D4 augmentation needs headings divisible by 4, got {H}")
+    y = _grid(y, element, (1, 2))
+    if t:  # new[.., (H/4 - h) % H] = old[.., h]
+        idx = (H // 4 - torch.arange(H)) % H
+        y = y[..., idx]
+    return torch.roll(y, k * (H // 4), dims=-1)
+
+
+def _cosine(c: torch.Tensor, element) -> torch.Tensor:
+    """``(B, K+1, K+1)`` cosine coefficients."""
+    t, k = element
+    sign = (-1.0) ** torch.arange(c.shape[1], dtype=c.dtype)
+    if t:
+        c = c.transpose(1, 2)
+    for _ in range(k):
+        c = c.transpose(1, 2) * sign[None, :, None]
+    return c
+
+
+def _se2_half(c: torch.Tensor, element, order: int) -> torch.Tensor:
+    """``(B, 2, K+1, 2K+1, K)`` real/imaginary parts of the ``q >= 0`` half."""
+    t, k = element
+    K = order
+    re, im = c[:, 0], c[:, 1]
+    if t:
+        im = -im
+    turns = t + k
+    if turns % 4:
+        q = torch.arange(K + 1, dtype=c.dtype)[:, None, None]
+        ell = torch.arange(-K, K + 1, dtype=c.dtype)[None, :, None]
+        theta = -(q + ell) * (turns % 4) * (math.pi / 2)
+        cos, sin = torch.cos(theta), torch.sin(theta)
+        re, im = re * cos - im * sin, re * sin + im * cos
+    return torch.stack([re, im], dim=1)
+
+
+def transform_maps(y: torch.Tensor, element, modality: str) -> torch.Tensor:
+    """Map targets ``(B, n, n)`` (bearing) or ``(B, n, n, H)`` (FOV)."""
+    if modality == "bearing":
+        return _grid(y, element, (1, 2))
+    return _fov_map(y, element)
+
+
+def transform_coefficients(y: torch.Tensor, element, modality: str, order: int,
+                           mean: torch.Tensor | None = None,
+                           scale: float = 1.0) -> torch.Tensor:
+    """Flat coefficient vectors ``(B, D)`` in ``models.coefs.to_vectors`` layout.
+
+    With ``mean`` and ``scale`` the vectors are normalised ones (``(c - mean) / scale``).
+    """
+    raw = y * scale + mean if mean is not None else y
+    B, K = raw.shape[0], order
+    if modality == "bearing":
+        out = _cosine(raw.view(B, K + 1, K + 1), element)
+    else:
+        out = _se2_half(raw.view(B, 2, K + 1, 2 * K + 1, K), element, K)
+    out = out.reshape(B, -1)
+    return (out - mean) / scale if mean is not None else out
+
+
+def transform_features(x: torch.Tensor, element) -> torch.Tensor:
+    """Beliefs ``(B, n, n)`` or input features ``(B, C, n, n)``: the grid axes are the last two."""
+    return _grid(x, element, (x.dim() - 2, x.dim() - 1))
