@@ -42,7 +42,7 @@ def to_vectors(coefs: np.ndarray, modality: str) -> np.ndarray:
     if modality == "bearing":
         return c.reshape(len(c), -1).astype(np.float32)
     flat = c.reshape(len(c), -1)
-    return np.concatenate([flat.real, flat.imag], axis=1).astype(np.float32)
+    return np.concatenate([flat.real, flat.imag], axis=1).astype(np.float32, copy=False)
 
 
 def from_vector(y: np.ndarray, modality: str, order: int) -> np.ndarray:

@@ -53,7 +53,10 @@ def default_net(kind: str, modality: str, grid: Grid, order: int) -> MapNetConfi
         out = 1 if modality == "bearing" else grid.headings
         return MapNetConfig(n=grid.n, out_channels=out)
     if modality == "bearing":
-        return CoefNetConfig(n=grid.n, out_dim=vector_size(modality, order))
+        # Twice the default encoder: with augmentation it learned a little faster per epoch
+        # (validation D(phi~ || phi~_nn) 0.0121 against 0.0128 in 5 minutes) at 0.25 ms.
+        return CoefNetConfig(n=grid.n, out_dim=vector_size(modality, order), c1=16, c2=32,
+                             c3=64, hidden=256, hidden2=128)
     return CoefNetConfig(n=grid.n, out_dim=vector_size(modality, order), hidden=128, hidden2=48)
 
 
@@ -70,6 +73,7 @@ class TrainSettings:
     # reconstruction KL learns slowly from a random start, the plain losses quickly.
     warmup_epochs: int = 0
     warmup_loss: str = "l1"
+    warmup_lr: float = 2e-3
     augment: bool = True  # a random D4 element per batch (models/augment.py)
     threads: int = 2
     val_fraction: float = 0.1
@@ -83,9 +87,10 @@ def default_settings(kind: str, modality: str) -> TrainSettings:
     if modality == "fov" and kind == "map":
         return TrainSettings(lr=5e-4)
     if modality == "fov" and kind == "coef":
-        return TrainSettings(coef_loss="kl", warmup_loss="mse", warmup_epochs=12, lr=5e-4)
-    if kind == "coef":
-        return TrainSettings(coef_loss="kl", warmup_loss="l1", warmup_epochs=4)
+        return TrainSettings(coef_loss="kl", warmup_loss="mse", warmup_epochs=12,
+                             warmup_lr=5e-4, lr=2e-4)
+    if kind == "coef":  # the KL phase diverged at 2e-3
+        return TrainSettings(coef_loss="kl", warmup_loss="l1", warmup_epochs=4, lr=3e-4)
     return TrainSettings()
 
 
@@ -255,6 +260,37 @@ def se2_reconstruction_kl_loss(basis, mean: np.ndarray, scale: float, l1_weight:
     return loss
 
 
+class _RowSource:
+    """Rows of several cached data sets, addressed by one global index (without loading whole
+    arrays: an FOV set with its maps and coefficients runs to gigabytes)."""
+
+    def __init__(self, parts: list[dict]):
+        self.parts = parts
+        self.starts = np.cumsum([0] + [len(p["search"]) for p in parts])
+        self.size = int(self.starts[-1])
+
+    def column(self, key: str) -> np.ndarray:
+        return np.concatenate([np.asarray(p[key]) for p in self.parts])
+
+    def gather(self, key: str, idx: np.ndarray) -> np.ndarray:
+        """Rows ``idx`` (increasing) of ``key``, in memory."""
+        idx = np.asarray(idx)
+        if np.any(np.diff(idx) <= 0):
+            raise ValueError("row indices must be strictly increasing")
+        out = []
+        for p, lo, hi in zip(self.parts, self.starts[:-1], self.starts[1:], strict=True):
+            out.append(np.asarray(p[key][idx[(idx >= lo) & (idx < hi)] - lo]))
+        return np.concatenate(out)
+
+
+def _normalise(vec: np.ndarray, mean: np.ndarray, scale: float) -> np.ndarray:
+    """``(vec - mean) / scale`` in place, in chunks (no second copy of a large array)."""
+    for chunk in np.array_split(np.arange(len(vec)), max(1, len(vec) // 4096)):
+        vec[chunk] -= mean
+        vec[chunk] /= scale
+    return vec
+
+
 def coefficient_loss(name: str, basis, mean: np.ndarray, scale: float):
     """The coefficient network's loss ``name`` on normalised vectors: l1, mse or kl."""
     if name == "l1":
@@ -290,48 +326,51 @@ def train_case(grid: Grid, sensor: Sensor, metric: str, kind: str, *, seed: int 
     rng = np.random.default_rng(np.random.SeedSequence([seed, 7]))
     train_idx, val_idx = split_by_search(np.asarray(data["search"]), settings.val_fraction, rng)
     extra_key = None
+    parts = [data]
     if extra_greedy and not dry_run:
         # More greedy searches from the next seed's stream, all for training: the validation
         # set stays the one above, so figures compare with runs without them.
         extra = DataSpec.make(grid, sensor, seed=seed + 1, counts={"greedy": extra_greedy},
                               steps=steps, r2_order=r2_order, se2_order=se2_order)
-        more = load_or_generate(extra, workers=workers, progress=progress)
+        parts.append(load_or_generate(extra, workers=workers, progress=progress))
         extra_key = extra.key()
-        offset = int(np.asarray(data["search"]).max()) + 1
         first = len(data["search"])
-        data = {k: np.concatenate([np.asarray(data[k]),
-                                   np.asarray(more[k]) + (offset if k == "search" else 0)])
-                for k in data}
-        train_idx = np.concatenate([train_idx, np.arange(first, len(data["search"]))])
+        train_idx = np.concatenate([train_idx, first + np.arange(len(parts[1]["search"]))])
+    rows = _RowSource(parts)
     if settings.controllers:
         from models.data import CONTROLLERS
 
-        keep = np.isin(np.asarray(data["controller"]),
+        keep = np.isin(rows.column("controller"),
                        [CONTROLLERS.index(c) for c in settings.controllers])
         train_idx, val_idx = train_idx[keep[train_idx]], val_idx[keep[val_idx]]
-    beliefs = torch.from_numpy(np.array(data["belief"]))
+    beliefs = torch.from_numpy(rows.gather("belief", np.arange(rows.size)))
     features = BeliefFeatures()
     with torch.no_grad():
         x_all = torch.cat([features(beliefs[i : i + 4096]) for i in range(0, len(beliefs), 4096)])
+    del beliefs
 
     extras = {}
     if kind == "map":
-        y_all = torch.from_numpy(np.array(data[f"map_{metric}"]))
+        y_train = torch.from_numpy(rows.gather(f"map_{metric}", train_idx))
+        y_val = torch.from_numpy(rows.gather(f"map_{metric}", val_idx))
         losses = {"kl": kl_loss}
         phases = [("kl", settings)]
 
         def augment(xb, yb, g):
             return transform_features(xb, g), transform_maps(yb, g, modality)
     else:
-        vec = to_vectors(np.asarray(data[f"coef_{metric}"]), modality)
-        mean = vec[train_idx].mean(axis=0)
-        scale = float((vec[train_idx] - mean).std())
+        vec_train = to_vectors(rows.gather(f"coef_{metric}", train_idx), modality)
+        vec_val = to_vectors(rows.gather(f"coef_{metric}", val_idx), modality)
+        mean = vec_train.mean(axis=0)
+        scale = float(np.sqrt(sum(float(((v - mean) ** 2).sum())
+                                  for v in np.array_split(vec_train, 64)) / vec_train.size))
         extras = {"coef_mean": mean, "coef_scale": scale}
-        y_all = torch.from_numpy((vec - mean) / scale)
+        y_train = torch.from_numpy(_normalise(vec_train, mean, scale))
+        y_val = torch.from_numpy((vec_val - mean) / scale)
         basis = basis_for(grid, sensor, r2_order, se2_order)
         phases = [(settings.coef_loss, settings)]
         if settings.warmup_epochs and init_from is None:
-            warmup = replace(settings, epochs=settings.warmup_epochs)
+            warmup = replace(settings, epochs=settings.warmup_epochs, lr=settings.warmup_lr)
             phases.insert(0, (settings.warmup_loss, warmup))
         losses = {name: coefficient_loss(name, basis, mean, scale) for name, _ in phases}
         mean_t = torch.from_numpy(mean)
@@ -356,8 +395,7 @@ def train_case(grid: Grid, sensor: Sensor, metric: str, kind: str, *, seed: int 
     gen = torch.Generator().manual_seed(seed)
     label = f"{modality}/{metric}/{kind}"
     t0 = time.perf_counter()
-    x_train, y_train = x_all[train_idx], y_all[train_idx]
-    x_val, y_val = x_all[val_idx], y_all[val_idx]
+    x_train, x_val = x_all[train_idx], x_all[val_idx]
     history: list[dict] = []
     for name, phase in phases:
         spent = time.perf_counter() - t0
@@ -373,13 +411,13 @@ def train_case(grid: Grid, sensor: Sensor, metric: str, kind: str, *, seed: int 
     best = min((h for h in history if h["loss"] == final), key=lambda h: h["val"])
     metrics = {"val_loss": best["val"], "best_epoch": best["epoch"]}
     net.eval()
-    sub = val_idx[:: max(1, len(val_idx) // 400)]
+    sub = np.arange(0, len(val_idx), max(1, len(val_idx) // 400))  # positions in val_idx
     with torch.inference_mode():
-        out = net(x_all[sub]).numpy()
+        out = net(x_val[sub]).numpy()
     if kind == "coef":
         kls = []
-        for row, y in zip(sub, out, strict=True):
-            truth = from_vector(vec[row], modality, order)
+        for pos, y in zip(sub, out, strict=True):
+            truth = from_vector(vec_val[pos], modality, order)
             pred = from_vector(y * extras["coef_scale"] + extras["coef_mean"], modality, order)
             kls.append(reconstruction_kl(basis, truth, pred))
         metrics["val_kl_coef"] = float(np.mean(kls))

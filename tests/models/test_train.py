@@ -1,0 +1,30 @@
+"""Training helpers: rows gathered across data sets, in-place normalisation."""
+
+import numpy as np
+import pytest
+
+from models.train import _normalise, _RowSource
+
+
+def test_row_source_gathers_across_parts_like_a_concatenation():
+    rng = np.random.default_rng()
+    a = {"search": np.zeros(7), "x": rng.normal(size=(7, 3))}
+    b = {"search": np.zeros(5), "x": rng.normal(size=(5, 3))}
+    rows = _RowSource([a, b])
+    whole = np.concatenate([a["x"], b["x"]])
+    idx = np.sort(rng.choice(12, size=6, replace=False))
+    assert rows.size == 12
+    assert np.array_equal(rows.gather("x", idx), whole[idx])
+    assert np.array_equal(rows.column("x"), whole)
+    with pytest.raises(ValueError, match="increasing"):
+        rows.gather("x", idx[::-1])
+
+
+def test_normalise_in_place_matches_the_formula():
+    rng = np.random.default_rng()
+    vec = rng.normal(size=(9000, 4)).astype(np.float32)
+    mean, scale = vec.mean(axis=0), 2.5
+    expected = (vec - mean) / scale
+    out = _normalise(vec, mean, scale)
+    assert out is vec
+    assert np.allclose(out, expected, atol=1e-6)
