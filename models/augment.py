@@ -68,8 +68,9 @@ def _cosine(c: torch.Tensor, element) -> torch.Tensor:
     return c
 
 
-def _se2_half(c: torch.Tensor, element, order: int) -> torch.Tensor:
-    """``(B, 2, K+1, 2K+1, K)`` real/imaginary parts of the ``q >= 0`` half."""
+def _se2_half(c: torch.Tensor, element, order: int, q_step: int = 1) -> torch.Tensor:
+    """``(B, 2, Q, 2K+1, K)`` real/imaginary parts of the ``q >= 0`` half (rows ``q = 0,
+    q_step, ...``)."""
     t, k = element
     K = order
     re, im = c[:, 0], c[:, 1]
@@ -77,7 +78,7 @@ def _se2_half(c: torch.Tensor, element, order: int) -> torch.Tensor:
         im = -im
     turns = t + k
     if turns % 4:
-        q = torch.arange(K + 1, dtype=c.dtype)[:, None, None]
+        q = torch.arange(0, K + 1, q_step, dtype=c.dtype)[:, None, None]
         ell = torch.arange(-K, K + 1, dtype=c.dtype)[None, :, None]
         theta = -(q + ell) * (turns % 4) * (math.pi / 2)
         cos, sin = torch.cos(theta), torch.sin(theta)
@@ -93,9 +94,10 @@ def transform_maps(y: torch.Tensor, element, modality: str) -> torch.Tensor:
 
 
 def transform_coefficients(y: torch.Tensor, element, modality: str, order: int,
-                           mean: torch.Tensor | None = None,
-                           scale: float = 1.0) -> torch.Tensor:
-    """Flat coefficient vectors ``(B, D)`` in ``models.coefs.to_vectors`` layout.
+                           mean: torch.Tensor | None = None, scale: float = 1.0,
+                           q_step: int = 1) -> torch.Tensor:
+    """Flat coefficient vectors ``(B, D)`` in ``models.coefs.to_vectors`` layout (``q_step``
+    likewise).
 
     With ``mean`` and ``scale`` the vectors are normalised ones (``(c - mean) / scale``).
     """
@@ -104,7 +106,8 @@ def transform_coefficients(y: torch.Tensor, element, modality: str, order: int,
     if modality == "bearing":
         out = _cosine(raw.view(B, K + 1, K + 1), element)
     else:
-        out = _se2_half(raw.view(B, 2, K + 1, 2 * K + 1, K), element, K)
+        rows = len(range(0, K + 1, q_step))
+        out = _se2_half(raw.view(B, 2, rows, 2 * K + 1, K), element, K, q_step)
     out = out.reshape(B, -1)
     return (out - mean) / scale if mean is not None else out
 

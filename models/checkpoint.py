@@ -65,7 +65,7 @@ def check_compatible(ckpt: dict, grid: Grid, sensor: Sensor, metric: str | None 
 def save_checkpoint(path: Path, net: torch.nn.Module, *, kind: str, modality: str, metric: str,
                     grid: Grid, sensor: Sensor, features: BeliefFeatures, fourier_order: int,
                     coef_mean: np.ndarray | None = None, coef_scale: float | None = None,
-                    meta: dict | None = None) -> None:
+                    coef_q_step: int = 1, meta: dict | None = None) -> None:
     from dataclasses import asdict
 
     ckpt = {
@@ -81,6 +81,7 @@ def save_checkpoint(path: Path, net: torch.nn.Module, *, kind: str, modality: st
         "fourier_order": int(fourier_order),
         "coef_mean": None if coef_mean is None else torch.as_tensor(coef_mean, dtype=torch.float32),
         "coef_scale": None if coef_scale is None else float(coef_scale),
+        "coef_q_step": int(coef_q_step),
         "meta": meta or {},
     }
     path = Path(path)
@@ -122,6 +123,7 @@ class Inference:
         if self.kind == "coef":
             self._mean = ckpt["coef_mean"]
             self._scale = ckpt["coef_scale"]
+            self.q_step = int(ckpt.get("coef_q_step", 1))  # absent before even-q networks
 
     @classmethod
     def load(cls, path: Path, grid: Grid, sensor: Sensor, metric: str | None = None,
@@ -158,4 +160,4 @@ class Inference:
 
     def decode(self, y: np.ndarray) -> np.ndarray:
         """Denormalised flat network output -> the basis' coefficient array."""
-        return from_vector(y, self.modality, self.order)
+        return from_vector(y, self.modality, self.order, self.q_step)

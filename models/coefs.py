@@ -3,6 +3,10 @@
 - bearing: the cosine array ``(K+1, K+1)`` flattened.
 - fov: the ``q >= 0`` half of the SE(2) array, ``coef[K:]`` of shape ``(K+1, 2K+1, K)``, as
   real then imaginary parts; the ``q < 0`` half follows from ``phi_{-q,-l,s} = conj(phi_{q,l,s})``.
+  With ``q_step = 2`` only the even ``q`` rows: when every map is periodic in heading with
+  period 180 degrees (the default FOV sensor: its aft antenna at heading ``h + 180`` is the
+  forward one at ``h`` with ``z`` flipped, and MI does not see the flip) the odd rows are zero,
+  and the network predicts half as many numbers.
 """
 
 from __future__ import annotations
@@ -31,28 +35,49 @@ def full_coefficients(half: np.ndarray, order: int) -> np.ndarray:
     return full
 
 
-def vector_size(modality: str, order: int) -> int:
+def q_rows(order: int, q_step: int = 1) -> np.ndarray:
+    """The ``q`` of the SE(2) rows a vector holds: ``0, q_step, 2 q_step, ... <= K``."""
+    if q_step not in (1, 2):
+        raise ValueError(f"q_step must be 1 or 2, got {q_step!r}")
+    return np.arange(0, order + 1, q_step)
+
+
+def odd_q_negligible(coefs: np.ndarray, tol: float = 1e-5) -> bool:
+    """True when the odd-``q`` rows of SE(2) halves ``(N, K+1, 2K+1, K)`` are zero to ``tol``
+    of the largest coefficient (float32 storage leaves about 1e-8)."""
+    c = np.asarray(coefs)
+    return float(np.abs(c[:, 1::2]).max()) <= tol * float(np.abs(c).max())
+
+
+def vector_size(modality: str, order: int, q_step: int = 1) -> int:
     K = order
-    return (K + 1) ** 2 if modality == "bearing" else 2 * (K + 1) * (2 * K + 1) * K
+    if modality == "bearing":
+        return (K + 1) ** 2
+    return 2 * len(q_rows(K, q_step)) * (2 * K + 1) * K
 
 
-def to_vectors(coefs: np.ndarray, modality: str) -> np.ndarray:
+def to_vectors(coefs: np.ndarray, modality: str, q_step: int = 1) -> np.ndarray:
     """Stored coefficients ``(N, ...)`` (cosine arrays, or SE(2) halves) -> ``(N, D)`` float32."""
     c = np.asarray(coefs)
     if modality == "bearing":
         return c.reshape(len(c), -1).astype(np.float32)
+    if q_step != 1:
+        c = c[:, :: q_step]
     flat = c.reshape(len(c), -1)
     return np.concatenate([flat.real, flat.imag], axis=1).astype(np.float32, copy=False)
 
 
-def from_vector(y: np.ndarray, modality: str, order: int) -> np.ndarray:
+def from_vector(y: np.ndarray, modality: str, order: int, q_step: int = 1) -> np.ndarray:
     """One flat vector -> the basis' coefficient array (float64 or complex128)."""
     K = order
     y = np.asarray(y, dtype=np.float64)
     if modality == "bearing":
         return y.reshape(K + 1, K + 1)
-    half = y.reshape(2, K + 1, 2 * K + 1, K)
-    return full_coefficients(half[0] + 1j * half[1], K)
+    rows = q_rows(K, q_step)
+    part = y.reshape(2, len(rows), 2 * K + 1, K)
+    half = np.zeros((K + 1, 2 * K + 1, K), dtype=np.complex128)
+    half[rows] = part[0] + 1j * part[1]
+    return full_coefficients(half, K)
 
 
 def reconstruction_kl(basis, coef_true: np.ndarray, coef_approx: np.ndarray) -> float:

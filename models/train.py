@@ -26,7 +26,14 @@ import torch
 
 from models.augment import transform_coefficients, transform_features, transform_maps
 from models.checkpoint import MODELS_DIR, checkpoint_path, save_checkpoint
-from models.coefs import from_vector, reconstruction_kl, to_vectors, vector_size
+from models.coefs import (
+    from_vector,
+    odd_q_negligible,
+    q_rows,
+    reconstruction_kl,
+    to_vectors,
+    vector_size,
+)
 from models.data import DataSpec, load_or_generate
 from models.nets import BeliefFeatures, CoefNetConfig, MapNetConfig, build, kl_loss
 from onboard.geometry import Grid
@@ -48,7 +55,8 @@ EXTRA_GREEDY = {"bearing": 4800, "fov": 1500}
 DRY_RUN_COUNTS = {"greedy": 2, "random": 1, "lawnmower": 1}
 
 
-def default_net(kind: str, modality: str, grid: Grid, order: int) -> MapNetConfig | CoefNetConfig:
+def default_net(kind: str, modality: str, grid: Grid, order: int,
+                q_step: int = 1) -> MapNetConfig | CoefNetConfig:
     if kind == "map":
         out = 1 if modality == "bearing" else grid.headings
         return MapNetConfig(n=grid.n, out_channels=out)
@@ -57,7 +65,10 @@ def default_net(kind: str, modality: str, grid: Grid, order: int) -> MapNetConfi
         # (validation D(phi~ || phi~_nn) 0.0121 against 0.0128 in 5 minutes) at 0.25 ms.
         return CoefNetConfig(n=grid.n, out_dim=vector_size(modality, order), c1=16, c2=32,
                              c3=64, hidden=256, hidden2=128)
-    return CoefNetConfig(n=grid.n, out_dim=vector_size(modality, order), hidden=128, hidden2=48)
+    # FOV: the output layer (hidden2 x 21 420, or x 10 710 for even q only) is the cost; even
+    # q buys a bottleneck twice as wide for the same time.
+    return CoefNetConfig(n=grid.n, out_dim=vector_size(modality, order, q_step), hidden=128,
+                         hidden2=96 if q_step == 2 else 48)
 
 
 @dataclass(frozen=True)
@@ -75,6 +86,7 @@ class TrainSettings:
     warmup_loss: str = "l1"
     warmup_lr: float = 2e-3
     augment: bool = True  # a random D4 element per batch (models/augment.py)
+    even_q: bool = True  # FOV: predict only the even-q rows when the odd ones are zero
     threads: int = 2
     val_fraction: float = 0.1
     controllers: tuple[str, ...] | None = None  # train on these controllers' beliefs only
@@ -175,7 +187,7 @@ def fit(net, loss_fn, x, y, x_val, y_val, settings: TrainSettings, gen: torch.Ge
 
 
 def reconstruction_kl_loss(basis, mean: np.ndarray, scale: float, l1_weight: float = 0.1,
-                           rel_floor: float = 1e-6):
+                           rel_floor: float = 1e-6, q_step: int = 1):
     """``D(phi~ || phi~_nn)`` on clipped reconstructions plus ``l1_weight`` times the L1 loss.
 
     The evaluation's coefficient metric, made a loss: reconstruction is linear, so one matrix
@@ -185,7 +197,7 @@ def reconstruction_kl_loss(basis, mean: np.ndarray, scale: float, l1_weight: flo
     factorises it.
     """
     if len(basis.shape) == 3:
-        return se2_reconstruction_kl_loss(basis, mean, scale, l1_weight, rel_floor)
+        return se2_reconstruction_kl_loss(basis, mean, scale, l1_weight, rel_floor, q_step)
     if np.iscomplexobj(basis.reconstruct(np.zeros(basis.shape))) or len(basis.shape) != 2:
         raise ValueError("the 'kl' coefficient loss needs a cosine or SE(2) basis")
     eye = np.eye(mean.size).reshape((mean.size,) + basis.shape)
@@ -210,7 +222,7 @@ def reconstruction_kl_loss(basis, mean: np.ndarray, scale: float, l1_weight: flo
 
 
 def se2_reconstruction_kl_loss(basis, mean: np.ndarray, scale: float, l1_weight: float = 0.1,
-                               rel_floor: float = 1e-6):
+                               rel_floor: float = 1e-6, q_step: int = 1):
     """The SE(2) version of ``reconstruction_kl_loss`` (FOV coefficients, ``q >= 0`` half).
 
     ``basis.reconstruct`` in torch, real arithmetic, float32: the ``q = 0`` row is made
@@ -227,22 +239,23 @@ def se2_reconstruction_kl_loss(basis, mean: np.ndarray, scale: float, l1_weight:
     P = np.block([[pos.real.T, pos.imag.T], [-pos.imag.T, pos.real.T]])
     P_t = torch.tensor(P, dtype=torch.float32)
     z = 2 * np.pi * np.arange(H) / H
-    q = np.arange(K + 1)
+    q = q_rows(K, q_step)  # the rows the vectors hold; the others are zero
+    Q = len(q)
     w = np.where(q == 0, 1.0, 2.0)[:, None]
-    C = torch.tensor(w * np.cos(np.outer(q, z)) * basis._volume, dtype=torch.float32)  # (K+1, H)
+    C = torch.tensor(w * np.cos(np.outer(q, z)) * basis._volume, dtype=torch.float32)  # (Q, H)
     S = torch.tensor(-w * np.sin(np.outer(q, z)) * basis._volume, dtype=torch.float32)
     mean_t = torch.as_tensor(mean, dtype=torch.float32)
     rev = torch.arange(L - 1, -1, -1)
 
     def clipped(y):
         B = y.shape[0]
-        c = (y * scale + mean_t).view(B, 2, K + 1, L, K)
+        c = (y * scale + mean_t).view(B, 2, Q, L, K)
         re, im = c[:, 0], c[:, 1]
         re0 = 0.5 * (re[:, 0] + re[:, 0, rev])
         im0 = 0.5 * (im[:, 0] - im[:, 0, rev])
-        re = torch.cat([re0[:, None], re[:, 1:]], 1).reshape(B, K + 1, L * K)
-        im = torch.cat([im0[:, None], im[:, 1:]], 1).reshape(B, K + 1, L * K)
-        g = torch.cat([re, im], 2) @ P_t  # (B, K+1, 2 n^2)
+        re = torch.cat([re0[:, None], re[:, 1:]], 1).reshape(B, Q, L * K)
+        im = torch.cat([im0[:, None], im[:, 1:]], 1).reshape(B, Q, L * K)
+        g = torch.cat([re, im], 2) @ P_t  # (B, Q, 2 n^2)
         g_re, g_im = g[..., :n2], g[..., n2:]
         rec = g_re.transpose(1, 2) @ C + g_im.transpose(1, 2) @ S  # (B, n^2, H)
         rec = rec.reshape(B, -1)
@@ -291,14 +304,14 @@ def _normalise(vec: np.ndarray, mean: np.ndarray, scale: float) -> np.ndarray:
     return vec
 
 
-def coefficient_loss(name: str, basis, mean: np.ndarray, scale: float):
+def coefficient_loss(name: str, basis, mean: np.ndarray, scale: float, q_step: int = 1):
     """The coefficient network's loss ``name`` on normalised vectors: l1, mse or kl."""
     if name == "l1":
         return lambda pred, target: (pred - target).abs().mean()
     if name == "mse":
         return lambda pred, target: ((pred - target) ** 2).mean()
     if name == "kl":
-        return reconstruction_kl_loss(basis, mean, scale)
+        return reconstruction_kl_loss(basis, mean, scale, q_step=q_step)
     raise ValueError(f"coef_loss must be 'l1', 'mse' or 'kl', got {name!r}")
 
 
@@ -350,6 +363,8 @@ def train_case(grid: Grid, sensor: Sensor, metric: str, kind: str, *, seed: int 
     del beliefs
 
     extras = {}
+    label = f"{modality}/{metric}/{kind}"
+    q_step = 1
     if kind == "map":
         y_train = torch.from_numpy(rows.gather(f"map_{metric}", train_idx))
         y_val = torch.from_numpy(rows.gather(f"map_{metric}", val_idx))
@@ -359,12 +374,22 @@ def train_case(grid: Grid, sensor: Sensor, metric: str, kind: str, *, seed: int 
         def augment(xb, yb, g):
             return transform_features(xb, g), transform_maps(yb, g, modality)
     else:
-        vec_train = to_vectors(rows.gather(f"coef_{metric}", train_idx), modality)
-        vec_val = to_vectors(rows.gather(f"coef_{metric}", val_idx), modality)
+        coef_val = rows.gather(f"coef_{metric}", val_idx)
+        if init_from is not None:  # a fine-tune keeps its checkpoint's layout
+            from models.checkpoint import read_checkpoint
+
+            q_step = int(read_checkpoint(init_from).get("coef_q_step", 1))
+        elif modality == "fov" and settings.even_q and odd_q_negligible(coef_val):
+            q_step = 2
+            log.info("%s: odd-q coefficients are zero (maps of period 180 deg in heading); "
+                     "predicting the even rows only", label)
+        vec_val = to_vectors(coef_val, modality, q_step)
+        del coef_val
+        vec_train = to_vectors(rows.gather(f"coef_{metric}", train_idx), modality, q_step)
         mean = vec_train.mean(axis=0)
         scale = float(np.sqrt(sum(float(((v - mean) ** 2).sum())
                                   for v in np.array_split(vec_train, 64)) / vec_train.size))
-        extras = {"coef_mean": mean, "coef_scale": scale}
+        extras = {"coef_mean": mean, "coef_scale": scale, "coef_q_step": q_step}
         y_train = torch.from_numpy(_normalise(vec_train, mean, scale))
         y_val = torch.from_numpy((vec_val - mean) / scale)
         basis = basis_for(grid, sensor, r2_order, se2_order)
@@ -372,14 +397,14 @@ def train_case(grid: Grid, sensor: Sensor, metric: str, kind: str, *, seed: int 
         if settings.warmup_epochs and init_from is None:
             warmup = replace(settings, epochs=settings.warmup_epochs, lr=settings.warmup_lr)
             phases.insert(0, (settings.warmup_loss, warmup))
-        losses = {name: coefficient_loss(name, basis, mean, scale) for name, _ in phases}
+        losses = {name: coefficient_loss(name, basis, mean, scale, q_step) for name, _ in phases}
         mean_t = torch.from_numpy(mean)
 
         def augment(xb, yb, g):
             return (transform_features(xb, g),
-                    transform_coefficients(yb, g, modality, order, mean_t, scale))
+                    transform_coefficients(yb, g, modality, order, mean_t, scale, q_step))
 
-    cfg = net_config or default_net(kind, modality, grid, order)
+    cfg = net_config or default_net(kind, modality, grid, order, q_step)
     init = None
     if init_from is not None:
         from models.checkpoint import check_compatible, read_checkpoint
@@ -393,7 +418,6 @@ def train_case(grid: Grid, sensor: Sensor, metric: str, kind: str, *, seed: int 
     if init is not None:
         net.load_state_dict(init["state_dict"])
     gen = torch.Generator().manual_seed(seed)
-    label = f"{modality}/{metric}/{kind}"
     t0 = time.perf_counter()
     x_train, x_val = x_all[train_idx], x_all[val_idx]
     history: list[dict] = []
@@ -417,8 +441,9 @@ def train_case(grid: Grid, sensor: Sensor, metric: str, kind: str, *, seed: int 
     if kind == "coef":
         kls = []
         for pos, y in zip(sub, out, strict=True):
-            truth = from_vector(vec_val[pos], modality, order)
-            pred = from_vector(y * extras["coef_scale"] + extras["coef_mean"], modality, order)
+            truth = from_vector(vec_val[pos], modality, order, q_step)
+            pred = from_vector(y * extras["coef_scale"] + extras["coef_mean"], modality, order,
+                               q_step)
             kls.append(reconstruction_kl(basis, truth, pred))
         metrics["val_kl_coef"] = float(np.mean(kls))
     else:

@@ -84,6 +84,23 @@ def test_elements_are_distinct_and_the_group_is_closed():
             assert any(torch.equal(gh, im) for im in images)
 
 
+def test_even_q_vectors_transform_like_the_full_ones():
+    sensor = SENSORS["fov"]
+    order = CFG.fourier.se2_order
+    maps = ExactMaps(GRID, sensor)
+    basis = basis_for(GRID, sensor, CFG.fourier.r2_order, order)
+    rng = np.random.default_rng()
+    belief = rng.dirichlet(np.full(GRID.n**2, 0.3)).reshape(GRID.n, GRID.n)
+    half = half_coefficients(basis.coefficients(maps.distribution(belief, "mutual")), order)
+    full = torch.from_numpy(to_vectors(half[None], "fov").astype(np.float64))
+    even = torch.from_numpy(to_vectors(half[None], "fov", q_step=2).astype(np.float64))
+    for element in ELEMENTS:
+        want = transform_coefficients(full, element, "fov", order).view(2, order + 1, -1)
+        got = transform_coefficients(even, element, "fov", order, q_step=2).view(2, -1,
+                                                                                 want.shape[-1])
+        assert torch.allclose(got, want[:, ::2], atol=1e-6 * float(full.abs().max()))
+
+
 def test_fov_headings_must_divide_by_four():
     with pytest.raises(ValueError, match="divisible by 4"):
         transform_maps(torch.zeros(1, 4, 4, 6), (0, 1), "fov")

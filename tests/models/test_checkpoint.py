@@ -24,6 +24,12 @@ def test_round_trip_rebuilds_the_same_network(dry_models, config, modality, metr
     fa = a.map if kind == "map" else a.coefficients
     fb = b.map if kind == "map" else b.coefficients
     np.testing.assert_array_equal(fa(belief), fb(belief))
+    if kind == "coef":  # the default FOV sensor's maps have no odd-q coefficients
+        assert ckpt["coef_q_step"] == (2 if modality == "fov" else 1)
+        coef = fa(belief)
+        if modality == "fov":
+            K = ckpt["fourier_order"]
+            assert not np.any(coef[K + 1 :: 2]) and np.any(coef[K + 2 :: 2])
 
 
 def test_refuses_other_grid(dry_models, config):

@@ -66,7 +66,29 @@ def test_se2_half_round_trip(config, rng):
     np.testing.assert_allclose(full_coefficients(coef[K:], K), coef, atol=1e-12)
 
 
-def test_se2_reconstruction_kl_loss_matches_the_metric(config, rng):
+def test_even_q_layout_round_trip_and_the_odd_rows_vanish(config, rng):
+    """The default FOV sensor's maps have period 180 degrees in heading: odd-q rows are zero,
+    and the even-q vectors (half the size) lose nothing."""
+    from models.coefs import odd_q_negligible, vector_size
+
+    grid, sensor = config.grid_geometry, config.sensor_for("fov")
+    basis = basis_for(grid, sensor)
+    K = basis.order
+    coef = ExactMapper(grid, sensor, "mutual", basis).coefficients(random_belief(rng, grid.n))
+    assert odd_q_negligible(coef[None, K:], tol=1e-12)
+    vec = to_vectors(coef[None, K:], "fov", q_step=2)[0]
+    assert vec.size == vector_size("fov", K, q_step=2) == vector_size("fov", K) // 2  # K = 17
+    np.testing.assert_allclose(from_vector(vec, "fov", K, q_step=2), coef, atol=1e-6)
+    # An asymmetric sensor has odd rows, and the check says so.
+    from onboard.sensors import FovSensor
+
+    odd = FovSensor(p_front=0.8, p_side=0.5, p_back=0.3, front_deg=40.0, back_deg=150.0)
+    c2 = ExactMapper(grid, odd, "mutual", basis).coefficients(random_belief(rng, grid.n))
+    assert not odd_q_negligible(c2[None, K:])
+
+
+@pytest.mark.parametrize("q_step", [1, 2])
+def test_se2_reconstruction_kl_loss_matches_the_metric(config, rng, q_step):
     """The FOV 'kl' training loss (torch, float32) is the evaluation's reconstruction KL."""
     from models.coefs import reconstruction_kl
     from models.train import reconstruction_kl_loss
@@ -76,12 +98,13 @@ def test_se2_reconstruction_kl_loss_matches_the_metric(config, rng):
     K = basis.order
     exact = ExactMapper(grid, sensor, "mutual", basis)
     coefs = np.stack([exact.coefficients(random_belief(rng, grid.n))[K:] for _ in range(3)])
-    vec = to_vectors(coefs, "fov").astype(np.float64)
+    vec = to_vectors(coefs, "fov", q_step).astype(np.float64)
     noisy = vec + 0.1 * vec.std() * rng.standard_normal(vec.shape)
     mean, scale = vec.mean(0), float(vec.std())
-    loss = reconstruction_kl_loss(basis, mean, scale, l1_weight=0.0)
+    loss = reconstruction_kl_loss(basis, mean, scale, l1_weight=0.0, q_step=q_step)
     got = float(loss(torch.tensor((noisy - mean) / scale, dtype=torch.float32),
                      torch.tensor((vec - mean) / scale, dtype=torch.float32)))
-    want = np.mean([reconstruction_kl(basis, from_vector(a, "fov", K), from_vector(b, "fov", K))
+    want = np.mean([reconstruction_kl(basis, from_vector(a, "fov", K, q_step),
+                                      from_vector(b, "fov", K, q_step))
                     for a, b in zip(vec, noisy, strict=True)])
     assert got == pytest.approx(want, rel=1e-3)
