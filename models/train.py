@@ -507,45 +507,42 @@ ARCH_NOTES = {
 
 
 SIZES_TRIED = """\
-Measured on the 2-core development machine (shared with other jobs, so times are upper bounds):
+Third round (the shipped networks): each network is one `onboard train` run from scratch
+(default settings, `--threads 1`, two runs at a time on the 2-core machine), at most 840 s of
+training, with D4 augmentation (a random rotation or reflection of the field per batch;
+`models/augment.py`) and 4 800 (bearing) / 1 500 (FOV) more greedy searches for training.
+What decided the settings (validation figures; A/B runs in the same minutes, side by side):
+
+- Augmentation, bearing MI map, 6 minutes: without 0.0387, with 0.0334 (KL). A wider map
+  network (c1 12, c2 24, c3 48, hidden 96; 0.50 ms) reached 0.0368 in 3 epochs in the same
+  time; not taken.
+- Bearing coefficients from scratch: L1 for 4 epochs, then the reconstruction KL (+ 0.1 L1).
+  The KL phase at lr 2e-3 diverged (0.06 -> 0.11); at 3e-4 it learns. In 5 minutes the
+  default network reached D(phi~ || phi~_nn) 0.0128, one with twice the encoder and hidden
+  256 / 128 reached 0.0121 (0.25 ms a vector): shipped.
+- FOV coefficients: the default sensor's maps have period 180 degrees in heading, so the
+  odd-q coefficients are zero (checked on the data at training time); predicting only the
+  even rows halves the output layer and pays for a bottleneck of 96 instead of 48 at the same
+  0.22 ms. The full-layout network trained from scratch in 14 minutes reached only 0.065
+  (validation), against 0.033 for the second round's 40-minute chain of fine-tunes.
+
+Earlier rounds (fine-tuning chains; their checkpoints are in the git history):
 
 - Map network, first design (c1 16, c2 32, c3 32, hidden 128, 5x5 first convolution,
   concatenated skips; 467 k parameters): 4.1 ms a map single-threaded, over the 1 ms budget.
-  Shipped: c1 8, c2 16, c3 32, hidden 64, 3x3 first convolution, additive skips (219 k).
-- FOV coefficient network: hidden 256 / 64 (1.8 M parameters, 2.0 ms), 256 / 128 (3.2 M, 7.9 ms);
-  shipped 128 / 48 (1.26 M): the 21 420-wide output layer dominates both size and time.
+  Shipped since: c1 8, c2 16, c3 32, hidden 64, 3x3 first convolution, additive skips (219 k).
+- FOV coefficient network: hidden 256 / 64 (1.8 M parameters, 2.0 ms), 256 / 128 (3.2 M,
+  7.9 ms); then 128 / 48 (1.26 M): the 21 420-wide output layer dominates size and time.
 - FOV map network: a randomly initialised output layer stalled at the uniform map
   (validation KL 0.33; uniform 0.28); a zero-initialised one learns at once.
 - FOV coefficients with the L1 loss stalled at the mean (validation 0.124 for 3 epochs); MSE
   learns (Parseval: it is the L2 error of the reconstruction).
 - Bearing coefficients: L1 alone gave validation D(phi~ || phi~_nn) 0.057 (Fisher) and
-  0.045 (MI); fine-tuning with the reconstruction-KL loss (+ 0.1 L1) brought both to 0.023.
-  Projecting the map network's output on the cosine basis gave 0.016 (Fisher) but costs a
-  map inference; not shipped.
-
-Second round, on the quiet machine (epochs 3-5 times faster than in the first round), each a
-fine-tune of the checkpoint shipped before it; validation figures, then the evaluation's
-(`onboard evaluate`, 100 greedy searches), before -> after:
-
-- FOV coefficients: 40 more MSE epochs (lr 5e-4, 251 s): D(phi~ || phi~_nn) 0.062 -> 0.057;
-  then the reconstruction-KL loss on the SE(2) basis (`--coef-loss kl`, factorised in torch,
-  about 60 s an epoch), lr 2e-4 for 10 epochs (675 s), then lr 1e-4 for 7 (573 s): 0.057 ->
-  0.035 -> 0.033; evaluation 0.111 -> 0.062. Shipped.
-- Bearing Fisher coefficients, KL loss, lr 1e-4, 40 epochs (240 s): 0.023 -> 0.017;
-  evaluation 0.034 -> 0.028. Shipped.
-- Bearing MI coefficients overfit at once (train 0.033, validation 0.062 with lr 1e-4); lr
-  3e-5 with weight decay 1e-4 (101 s): 0.0234 -> 0.0225; evaluation 0.0546 -> 0.0535. Shipped.
-- Bearing MI map, lr 2.5e-4 (202 s): 0.0410 -> 0.0397; evaluation 0.0529 -> 0.0517. Shipped.
-- FOV map, lr 1.5e-4 (465 s): 0.0448 -> 0.0407; evaluation 0.0576 -> 0.0524. Shipped.
-- Bearing Fisher map, lr 2.5e-4 (134 s): validation 0.0766 -> 0.0759 but evaluation 0.0918 ->
-  0.0925; on greedy beliefs only (lr 1e-4, 61 s) evaluation 0.0929. Neither shipped.
-- More greedy data (`--extra-greedy 1200`: 1 200 more greedy searches from seed 1, for
-  training only, generated in under 3 minutes on 2 cores; validation set unchanged), one more
-  fine-tune each of the four bearing networks: Fisher map (lr 2.5e-4, 295 s) validation
-  0.0766 -> 0.0655, evaluation 0.0918 -> 0.0777; MI map (lr 2.5e-4, 335 s) 0.0397 -> 0.0350,
-  evaluation 0.0517 -> 0.0450; Fisher coefficients (KL, lr 1e-4, 273 s) 0.0166 -> 0.0142,
-  evaluation 0.0285 -> 0.0235; MI coefficients (KL, lr 3e-5, weight decay 1e-4, 197 s)
-  0.0225 -> 0.0166, evaluation 0.0535 -> 0.0429. All shipped: data, not epochs, was the limit.
+  0.045 (MI); fine-tuning with the reconstruction-KL loss brought both to 0.023.
+- Second round: fine-tunes of the first round's checkpoints at lower rates, the FOV
+  coefficients on the SE(2) reconstruction KL (evaluation 0.111 -> 0.062), and 1 200 more
+  greedy bearing searches (bearing maps 0.092 -> 0.078 Fisher, 0.053 -> 0.045 MI): data, not
+  epochs, was the limit, which the third round acted on.
 """
 
 
