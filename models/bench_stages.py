@@ -38,7 +38,8 @@ def network_stages(config):
         def setup():
             sensor = config.sensor_for(modality)
             basis = basis_for(grid, sensor, config.fourier.r2_order, config.fourier.se2_order)
-            return NetworkMapper(grid, sensor, metric, basis, threads=1), example_belief(grid)
+            mapper = NetworkMapper(grid, sensor, metric, basis, threads=1, coefficients="network")
+            return mapper, example_belief(grid)
 
         return setup
 

@@ -53,7 +53,8 @@ def evaluate_case(data: dict, grid, sensor, metric: str, *, models_dir=None, r2_
     """KL figures and times for one case over every recorded belief."""
     basis = basis_for(grid, sensor, r2_order, se2_order)
     exact = ExactMapper(grid, sensor, metric, basis)
-    net = NetworkMapper(grid, sensor, metric, basis, folder=models_dir, threads=1)
+    net = NetworkMapper(grid, sensor, metric, basis, folder=models_dir, threads=1,
+                        coefficients="network")  # the coefficient network itself
     beliefs = np.asarray(data["belief"])
     kl_map, kl_coef, kl_trunc = [], [], []
     times = {"map_exact": [], "map_network": [], "coef_exact": [], "coef_network": []}

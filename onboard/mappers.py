@@ -60,8 +60,21 @@ class ExactMapper:
         return self.basis.coefficients(self.map(belief))
 
 
+# Where NetworkMapper's coefficients come from, per modality: the coefficient network, or the
+# map network's output projected on the basis (exact, 2 ms for SE(2)). Measured with
+# `onboard evaluate-search --modality fov --searches 50 --seed 0`, ergodic planner: median time
+# to a 10 m radius 38.5 s with the FOV coefficient network, 36.5 s with projected network maps
+# (exact maps 33.0 s); p90 error 6.4 m -> 4.6 m. Bearing planning is at parity with exact maps
+# either way (18.0 s), so it keeps the 0.3 ms coefficient network.
+NETWORK_COEFFICIENTS = {"bearing": "network", "fov": "projected"}
+
+
 class NetworkMapper:
     """Network maps and coefficients from the shipped checkpoints (``models/*.pt``).
+
+    ``coefficients="network"`` runs the coefficient network; ``"projected"`` projects the map
+    network's output on the basis (``basis.coefficients(map)``); default per modality from
+    ``NETWORK_COEFFICIENTS``.
 
     Loading refuses a checkpoint whose grid, sensor parameters, metric or Fourier order differ
     from the ones given (``models.checkpoint.CheckpointMismatch``, a ``ValueError``); a missing
@@ -71,7 +84,7 @@ class NetworkMapper:
     name = "network"
 
     def __init__(self, grid: Grid, sensor: Sensor, metric: str, basis=None,
-                 folder=None, threads: int | None = 1):
+                 folder=None, threads: int | None = 1, coefficients: str | None = None):
         # models.checkpoint holds only network definitions and inference, never training code.
         import torch
 
@@ -92,11 +105,17 @@ class NetworkMapper:
         m, k = sensor.modality, metric
         self._map = Inference.load(checkpoint_path(m, k, "map", folder), grid, sensor, k, order)
         self._coef = Inference.load(checkpoint_path(m, k, "coef", folder), grid, sensor, k, order)
+        self.coefficient_source = coefficients or NETWORK_COEFFICIENTS[m]
+        if self.coefficient_source not in ("network", "projected"):
+            raise ValueError("coefficients must be 'network' or 'projected', got "
+                             f"{self.coefficient_source!r}")
 
     def map(self, belief: np.ndarray) -> np.ndarray:
         return self._map.map(belief)
 
     def coefficients(self, belief: np.ndarray) -> np.ndarray:
+        if self.coefficient_source == "projected":
+            return self.basis.coefficients(self._map.map(belief))
         return self._coef.coefficients(belief)
 
 

@@ -56,6 +56,28 @@ def test_network_mapper_contract(dry_models, config, modality, metric, rng):
     assert rec.shape == phi.shape and np.isrealobj(rec)
 
 
+@pytest.mark.parametrize(("modality", "metric"), CASES, ids=lambda v: str(v))
+def test_network_mapper_coefficient_sources(dry_models, config, modality, metric, rng):
+    """'projected' is the map network's output on the basis; 'network' the coefficient net."""
+    from models.checkpoint import Inference, checkpoint_path
+    from onboard.mappers import NETWORK_COEFFICIENTS
+
+    grid, sensor = config.grid_geometry, config.sensor_for(modality)
+    basis = basis_for(grid, sensor)
+    belief = random_belief(rng, grid.n, "peaked")
+    proj = NetworkMapper(grid, sensor, metric, basis, folder=dry_models, coefficients="projected")
+    np.testing.assert_allclose(proj.coefficients(belief),
+                               basis.coefficients(proj.map(belief)), rtol=0, atol=1e-15)
+    net = NetworkMapper(grid, sensor, metric, basis, folder=dry_models, coefficients="network")
+    coef_net = Inference.load(checkpoint_path(modality, metric, "coef", dry_models), grid,
+                              sensor, metric, basis.order)
+    np.testing.assert_array_equal(net.coefficients(belief), coef_net.coefficients(belief))
+    default = NetworkMapper(grid, sensor, metric, basis, folder=dry_models)
+    assert default.coefficient_source == NETWORK_COEFFICIENTS[modality]
+    with pytest.raises(ValueError, match="'network' or 'projected'"):
+        NetworkMapper(grid, sensor, metric, basis, folder=dry_models, coefficients="exact")
+
+
 def test_se2_half_round_trip(config, rng):
     grid, sensor = config.grid_geometry, config.sensor_for("fov")
     basis = basis_for(grid, sensor)
