@@ -1,16 +1,19 @@
 """Training: data -> network -> checkpoint and model card (a trainer that knows no model).
 
-``train_case`` loads (or generates) the case's search data, splits it by search (10 % of the
-searches held out), fits one network with Adam, reports the validation loss every epoch, stops
-early when it has not improved for ``patience`` epochs or when the time budget is spent, keeps
-the best epoch's weights, and writes ``models/<modality>_<metric>_<kind>.pt`` plus a card
-``.md`` beside it.
+``train_case`` loads (or generates) the case's search data (plus ``extra_greedy`` greedy
+searches from the next seed, for training only), splits it by search (10 % of the searches
+held out), fits one network with Adam on batches moved by a random symmetry of the field
+(``models.augment``), reports the validation loss every epoch, stops early when it has not
+improved for ``patience`` epochs or before an epoch would end past the time budget, keeps the
+best epoch's weights, and writes ``models/<modality>_<metric>_<kind>.pt`` plus a card ``.md``
+beside it.
 
 Losses: map networks minimise ``D(phi || phi_nn)`` (the evaluation metric itself; the
 log-softmax output keeps the very peaky Fisher maps representable). Coefficient networks
-minimise the mean absolute error of the normalised coefficients (``--coef-loss l1``, the
-paper's), the squared error (``mse``) or the reconstruction KL (``kl``, the evaluation's
-``D(phi~ || phi~_nn)`` plus 0.1 L1); the card records which.
+minimise, after ``warmup_epochs`` of ``warmup_loss``, one of the mean absolute error of the
+normalised coefficients (``l1``, the paper's), the squared error (``mse``) or the
+reconstruction KL (``kl``, the evaluation's ``D(phi~ || phi~_nn)`` plus 0.1 L1; the default,
+after L1 for bearing and MSE for FOV); the card records every epoch's loss.
 """
 
 from __future__ import annotations
