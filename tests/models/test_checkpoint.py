@@ -61,3 +61,15 @@ def test_shipped_checkpoints_match_the_default_config(config, modality, metric):
         pytest.skip("no shipped checkpoint")
     mapper = NetworkMapper(config.grid_geometry, config.sensor_for(modality), metric)
     assert mapper.name == "network"
+
+
+def test_checkpoint_without_q_step_reads_as_the_full_layout(dry_models, config, rng):
+    """Checkpoints written before the even-q layout have no ``coef_q_step``: full layout."""
+    ckpt = read_checkpoint(checkpoint_path("bearing", "mutual", "coef", dry_models))
+    del ckpt["coef_q_step"]
+    old = Inference(ckpt)
+    assert old.q_step == 1
+    new = Inference.load(checkpoint_path("bearing", "mutual", "coef", dry_models),
+                         config.grid_geometry, config.sensor_for("bearing"), "mutual")
+    belief = random_belief(rng, config.grid.n, "peaked")
+    np.testing.assert_array_equal(old.coefficients(belief), new.coefficients(belief))
