@@ -125,13 +125,15 @@ def _batches(n: int, batch: int, gen: torch.Generator | None):
 
 
 def fit(net, loss_fn, x, y, x_val, y_val, settings: TrainSettings, gen: torch.Generator,
-        progress: bool = True, label: str = "", augment=None, first_epoch: int = 1):
+        progress: bool = True, label: str = "", augment=None, first_epoch: int = 1,
+        time_offset_s: float = 0.0):
     """Adam with a plateau schedule and early stopping; returns the history (best weights kept).
 
     ``augment(x, y, element)`` transforms a training batch by a D4 element drawn from ``gen``
     (validation batches are left as they are). Stops after ``settings.epochs`` epochs, after
     ``patience`` epochs without improvement, or before an epoch that would end past
-    ``time_budget_s``.
+    ``time_budget_s`` (of this call). Epochs are numbered from ``first_epoch`` and timed from
+    ``time_offset_s``, so a second phase continues the first one's history.
     """
     from tqdm import tqdm
 
@@ -173,9 +175,11 @@ def fit(net, loss_fn, x, y, x_val, y_val, settings: TrainSettings, gen: torch.Ge
             best_state = {k: v.detach().clone() for k, v in net.state_dict().items()}
         else:
             since_best += 1
-        history.append({"epoch": epoch, "train": total / count, "val": val, "time_s": elapsed})
+        history.append({"epoch": epoch, "train": total / count, "val": val,
+                        "time_s": time_offset_s + elapsed})
+        lr = opt.param_groups[0]["lr"]
         msg = (f"{label} epoch {epoch:3d}  train {total / count:.5f}  val {val:.5f}"
-               f"{'  *' if improved else ''}  lr {opt.param_groups[0]['lr']:.1e}  {elapsed:.0f} s")
+               f"{'  *' if improved else ''}  lr {lr:.1e}  {time_offset_s + elapsed:.0f} s")
         log.info(msg)
         if since_best >= settings.patience:
             log.info("%s early stop: no improvement for %d epochs", label, settings.patience)
@@ -430,8 +434,8 @@ def train_case(grid: Grid, sensor: Sensor, metric: str, kind: str, *, seed: int 
         part = fit(net, losses[name], x_train, y_train, x_val, y_val, phase, gen,
                    progress=progress, label=f"{label} [{name}]",
                    augment=augment if settings.augment else None,
-                   first_epoch=len(history) + 1)
-        history += [{**h, "loss": name, "time_s": h["time_s"] + spent} for h in part]
+                   first_epoch=len(history) + 1, time_offset_s=spent)
+        history += [{**h, "loss": name} for h in part]
     train_s = time.perf_counter() - t0
 
     final = phases[-1][0]

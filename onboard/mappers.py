@@ -104,11 +104,14 @@ class NetworkMapper:
         order = self.basis.order
         m, k = sensor.modality, metric
         self._map = Inference.load(checkpoint_path(m, k, "map", folder), grid, sensor, k, order)
-        self._coef = Inference.load(checkpoint_path(m, k, "coef", folder), grid, sensor, k, order)
         self.coefficient_source = coefficients or NETWORK_COEFFICIENTS[m]
         if self.coefficient_source not in ("network", "projected"):
             raise ValueError("coefficients must be 'network' or 'projected', got "
                              f"{self.coefficient_source!r}")
+        self._coef = None  # the coefficient network, loaded only when it is used
+        if self.coefficient_source == "network":
+            self._coef = Inference.load(checkpoint_path(m, k, "coef", folder), grid, sensor, k,
+                                        order)
 
     def map(self, belief: np.ndarray) -> np.ndarray:
         return self._map.map(belief)
