@@ -26,6 +26,11 @@ acts on each tensor, derived from the conventions of ``onboard.geometry`` and
 
 Coefficient networks see normalised vectors (``(c - mean) / scale``), so their targets are
 un-normalised, transformed and normalised again.
+
+The same symmetry serves at inference (``symmetrised_*``): run the network on all eight
+transformed beliefs in one batch, move each output back by the inverse element and average.
+The result is exactly equivariant whatever the network learned, and averaging eight views
+removes the part of the network's error that is not itself symmetric.
 """
 
 from __future__ import annotations
@@ -35,6 +40,13 @@ import math
 import torch
 
 ELEMENTS = tuple((t, k) for t in (0, 1) for k in range(4))
+
+
+def inverse(element):
+    """The element undoing ``element``: reflections are their own inverse, a turn by ``k``
+    quarter turns is undone by ``-k``."""
+    t, k = element
+    return element if t else (0, (-k) % 4)
 
 
 def _grid(x: torch.Tensor, element, dims: tuple[int, int]) -> torch.Tensor:
@@ -115,3 +127,26 @@ def transform_coefficients(y: torch.Tensor, element, modality: str, order: int,
 def transform_features(x: torch.Tensor, element) -> torch.Tensor:
     """Beliefs ``(B, n, n)`` or input features ``(B, C, n, n)``: the grid axes are the last two."""
     return _grid(x, element, (x.dim() - 2, x.dim() - 1))
+
+
+def symmetrised_log_maps(net, features: torch.Tensor, modality: str) -> torch.Tensor:
+    """A map network averaged over D4: ``features`` ``(1, C, n, n)`` -> log-map of the
+    normalised geometric mean of the eight back-transformed outputs (``(n, n)`` or
+    ``(n, n, H)``)."""
+    y = net(torch.cat([transform_features(features, g) for g in ELEMENTS]))
+    back = torch.cat([transform_maps(y[i : i + 1], inverse(g), modality)
+                      for i, g in enumerate(ELEMENTS)])
+    mean = back.mean(dim=0)
+    return mean - torch.logsumexp(mean.reshape(-1), dim=0)
+
+
+def symmetrised_vectors(net, features: torch.Tensor, modality: str, order: int,
+                        mean: torch.Tensor, scale: float, q_step: int = 1) -> torch.Tensor:
+    """A coefficient network averaged over D4: ``features`` ``(1, C, n, n)`` -> one
+    normalised vector ``(D,)``, the mean of the eight back-transformed predictions."""
+    y = net(torch.cat([transform_features(features, g) for g in ELEMENTS]))
+    back = torch.cat([
+        transform_coefficients(y[i : i + 1], inverse(g), modality, order, mean, scale, q_step)
+        for i, g in enumerate(ELEMENTS)
+    ])
+    return back.mean(dim=0)

@@ -27,18 +27,20 @@ def _available(grid, sensor, metric) -> bool:
 
 
 def network_stages(config):
-    """``map.<modality>.<metric>.network`` and ``coef.<modality>.<metric>.network``."""
+    """``map.<modality>.<metric>.network`` and ``coef.<modality>.<metric>.network``, and the
+    same averaged over the field's eight symmetries (``...network.d4``)."""
     from onboard.examples import example_belief
     from onboard.mappers import NetworkMapper, basis_for
 
     grid = config.grid_geometry
     stages = {}
 
-    def setup_for(modality, metric):
+    def setup_for(modality, metric, symmetry):
         def setup():
             sensor = config.sensor_for(modality)
             basis = basis_for(grid, sensor, config.fourier.r2_order, config.fourier.se2_order)
-            mapper = NetworkMapper(grid, sensor, metric, basis, threads=1, coefficients="network")
+            mapper = NetworkMapper(grid, sensor, metric, basis, threads=1, coefficients="network",
+                                   symmetry=symmetry)
             return mapper, example_belief(grid)
 
         return setup
@@ -46,9 +48,12 @@ def network_stages(config):
     for modality, metric in CASES:
         if not _available(grid, config.sensor_for(modality), metric):
             continue
-        setup = setup_for(modality, metric)
-        stages[f"map.{modality}.{metric}.network"] = (setup, lambda inp: inp[0].map(inp[1]))
-        stages[f"coef.{modality}.{metric}.network"] = (
-            setup, lambda inp: inp[0].coefficients(inp[1])
-        )
+        for symmetry, suffix in (("none", ""), ("d4", ".d4")):
+            setup = setup_for(modality, metric, symmetry)
+            stages[f"map.{modality}.{metric}.network{suffix}"] = (
+                setup, lambda inp: inp[0].map(inp[1])
+            )
+            stages[f"coef.{modality}.{metric}.network{suffix}"] = (
+                setup, lambda inp: inp[0].coefficients(inp[1])
+            )
     return stages

@@ -15,12 +15,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from models.augment import symmetrised_log_maps, symmetrised_vectors
 from models.coefs import from_vector
 from models.nets import BeliefFeatures, build
 from onboard.geometry import Grid
 from onboard.sensors import Sensor
 
 MODELS_DIR = Path(__file__).resolve().parent
+SYMMETRIES = ("none", "d4")  # Inference: the network as trained, or averaged over D4
 
 
 class CheckpointMismatch(ValueError):
@@ -104,11 +106,18 @@ class Inference:
     Maps come back as float64 distributions ``(n, n)`` / ``(n, n, H)``; coefficients as the
     basis' own array (cosine ``(K+1, K+1)`` real; SE(2) ``(2K+1, 2K+1, K)`` complex, rebuilt from
     the predicted ``q >= 0`` half by conjugate symmetry).
+
+    ``symmetry="d4"`` averages the network over the field's eight rotations and reflections
+    (``models.augment.symmetrised_log_maps`` / ``symmetrised_vectors``): one batch of eight,
+    more accurate, about 3x the time of a single inference.
     """
 
-    def __init__(self, ckpt: dict, source: str = "checkpoint"):
+    def __init__(self, ckpt: dict, source: str = "checkpoint", symmetry: str = "none"):
+        if symmetry not in SYMMETRIES:
+            raise ValueError(f"symmetry must be one of {SYMMETRIES}, got {symmetry!r}")
         self.ckpt = ckpt
         self.source = source
+        self.symmetry = symmetry
         self.kind = ckpt["kind"]
         self.modality = ckpt["modality"]
         self.metric = ckpt["metric"]
@@ -127,10 +136,10 @@ class Inference:
 
     @classmethod
     def load(cls, path: Path, grid: Grid, sensor: Sensor, metric: str | None = None,
-             fourier_order: int | None = None) -> Inference:
+             fourier_order: int | None = None, symmetry: str = "none") -> Inference:
         ckpt = read_checkpoint(path)
         check_compatible(ckpt, grid, sensor, metric, fourier_order, source=str(path))
-        return cls(ckpt, source=str(path))
+        return cls(ckpt, source=str(path), symmetry=symmetry)
 
     def _input(self, belief: np.ndarray) -> torch.Tensor:
         b = np.array(belief, dtype=np.float32)  # a copy: torch wants writable memory
@@ -147,7 +156,10 @@ class Inference:
         if self.kind != "map":
             raise ValueError(f"{self.source} is a coefficient network, not a map network")
         with torch.inference_mode():
-            log_q = self.net(self._input(belief))[0]
+            if self.symmetry == "d4":
+                log_q = symmetrised_log_maps(self.net, self._input(belief), self.modality)
+            else:
+                log_q = self.net(self._input(belief))[0]
         q = np.exp(log_q.numpy().astype(np.float64))
         return q / q.sum()
 
@@ -155,7 +167,12 @@ class Inference:
         if self.kind != "coef":
             raise ValueError(f"{self.source} is a map network, not a coefficient network")
         with torch.inference_mode():
-            y = self.net(self._input(belief))[0] * self._scale + self._mean
+            if self.symmetry == "d4":
+                y = symmetrised_vectors(self.net, self._input(belief), self.modality,
+                                        self.order, self._mean, self._scale, self.q_step)
+            else:
+                y = self.net(self._input(belief))[0]
+            y = y * self._scale + self._mean
         return self.decode(y.numpy())
 
     def decode(self, y: np.ndarray) -> np.ndarray:

@@ -12,6 +12,11 @@ construction, see ``models.data``), and at every step compare:
 
 and the median single-threaded times in ms of the exact map, the network map, the exact
 coefficients (including making the exact map) and the network coefficients.
+
+Each case also reports, under ``"symmetrised"``, the same network figures with the networks
+averaged over the field's eight symmetries (``symmetry="d4"``, ``models.augment``), and
+``kl_coef_projected``: the coefficients of the network map projected on the basis (what
+``NetworkMapper`` plans on for FOV), for both.
 """
 
 from __future__ import annotations
@@ -53,11 +58,15 @@ def evaluate_case(data: dict, grid, sensor, metric: str, *, models_dir=None, r2_
     """KL figures and times for one case over every recorded belief."""
     basis = basis_for(grid, sensor, r2_order, se2_order)
     exact = ExactMapper(grid, sensor, metric, basis)
-    net = NetworkMapper(grid, sensor, metric, basis, folder=models_dir, threads=1,
-                        coefficients="network")  # the coefficient network itself
+    nets = {symmetry: NetworkMapper(grid, sensor, metric, basis, folder=models_dir, threads=1,
+                                    coefficients="network",  # the coefficient network itself
+                                    symmetry=symmetry)
+            for symmetry in ("none", "d4")}
     beliefs = np.asarray(data["belief"])
-    kl_map, kl_coef, kl_trunc = [], [], []
-    times = {"map_exact": [], "map_network": [], "coef_exact": [], "coef_network": []}
+    kl_trunc = []
+    kl = {s: {"kl_map": [], "kl_coef": [], "kl_coef_projected": []} for s in nets}
+    times = {"map_exact": [], "coef_exact": []}
+    times.update({s: {"map_network": [], "coef_network": []} for s in nets})
     examples = []
     for k, b32 in enumerate(beliefs):
         b = b32.astype(np.float64)
@@ -66,23 +75,42 @@ def evaluate_case(data: dict, grid, sensor, metric: str, *, models_dir=None, r2_
         times["map_exact"].append(t)
         coef, t = _timed(exact.coefficients, b)
         times["coef_exact"].append(t)
-        phi_nn, t = _timed(net.map, b32)
-        times["map_network"].append(t)
-        coef_nn, t = _timed(net.coefficients, b32)
-        times["coef_network"].append(t)
-        kl_map.append(kl_divergence(phi, phi_nn))
-        kl_coef.append(reconstruction_kl(basis, coef, coef_nn))
         kl_trunc.append(clipped_kl(phi, basis.reconstruct(coef)))
-        if k < keep_examples:
-            examples.append({"belief": b, "phi": phi, "phi_nn": phi_nn,
-                             "rec": basis.reconstruct(coef), "rec_nn": basis.reconstruct(coef_nn)})
+        for symmetry, net in nets.items():
+            phi_nn, t = _timed(net.map, b32)
+            times[symmetry]["map_network"].append(t)
+            coef_nn, t = _timed(net.coefficients, b32)
+            times[symmetry]["coef_network"].append(t)
+            kl[symmetry]["kl_map"].append(kl_divergence(phi, phi_nn))
+            kl[symmetry]["kl_coef"].append(reconstruction_kl(basis, coef, coef_nn))
+            kl[symmetry]["kl_coef_projected"].append(
+                reconstruction_kl(basis, coef, basis.coefficients(phi_nn)))
+            if k < keep_examples and symmetry == "none":
+                examples.append({"belief": b, "phi": phi, "phi_nn": phi_nn,
+                                 "rec": basis.reconstruct(coef),
+                                 "rec_nn": basis.reconstruct(coef_nn)})
+
+    def figures(symmetry):
+        out = {name: float(np.mean(v)) for name, v in kl[symmetry].items()}
+        out["time_ms"] = {name: float(statistics.median(v))
+                          for name, v in times[symmetry].items()}
+        return out
+
+    plain = figures("none")
     result = {
         "modality": sensor.modality,
         "metric": metric,
-        "kl_map": float(np.mean(kl_map)),
-        "kl_coef": float(np.mean(kl_coef)),
+        "kl_map": plain["kl_map"],
+        "kl_coef": plain["kl_coef"],
         "kl_truncation": float(np.mean(kl_trunc)),
-        "time_ms": {k: float(statistics.median(v)) for k, v in times.items()},
+        "kl_coef_projected": plain["kl_coef_projected"],
+        "time_ms": {
+            "map_exact": float(statistics.median(times["map_exact"])),
+            "map_network": plain["time_ms"]["map_network"],
+            "coef_exact": float(statistics.median(times["coef_exact"])),
+            "coef_network": plain["time_ms"]["coef_network"],
+        },
+        "symmetrised": figures("d4"),
     }
     return result, examples
 
@@ -150,7 +178,30 @@ def markdown_report(results: dict, *, simulations: int, steps: int, seed: int,
                 f"{p[method][0] * 1e3:.3g} | {t['coef_' + method]:.3g} | "
                 f"{p[method][1] * 1e3:.3g} |"
             )
-    lines += ["", "Exact coefficient times include making the exact map.", ""]
+    lines += [
+        "",
+        "Exact coefficient times include making the exact map.",
+        "",
+        "## Networks averaged over the field's symmetries",
+        "",
+        "`symmetry=\"d4\"`: each network run on the belief's eight rotations and reflections in",
+        "one batch, outputs moved back and averaged (exactly equivariant). \"projected\": the",
+        "network map's own coefficients, `basis.coefficients(phi_nn)`, instead of the",
+        "coefficient network's.",
+        "",
+        "| modality | metric | symmetry | D(phi, phi_nn) | D(phi~, phi~_nn) | projected "
+        "| map ms | coefficients ms |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for c in results["cases"]:
+        rows = [("none", c), ("d4", c["symmetrised"])] if "symmetrised" in c else []
+        for name, r in rows:
+            lines.append(
+                f"| {c['modality']} | {c['metric']} | {name} | {r['kl_map']:.4g} | "
+                f"{r['kl_coef']:.4g} | {r['kl_coef_projected']:.4g} | "
+                f"{r['time_ms']['map_network']:.3g} | {r['time_ms']['coef_network']:.3g} |"
+            )
+    lines.append("")
     return "\n".join(lines)
 
 

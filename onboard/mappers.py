@@ -68,13 +68,21 @@ class ExactMapper:
 # either way (18.0 s), so it keeps the 0.3 ms coefficient network.
 NETWORK_COEFFICIENTS = {"bearing": "network", "fov": "projected"}
 
+# Whether NetworkMapper averages its networks over the field's eight symmetries (D4, see
+# models.augment): about 3x the inference time (8 in one batch), and better flying. Measured
+# with `onboard evaluate-search --searches 50 --seed 0`, ergodic planner, median time to a 10 m
+# radius with network maps, single pass -> d4 (exact maps): FOV 36.5 -> 33.5 s (33.0), p90
+# error 4.59 -> 4.16 m (4.45); bearing 18.0 -> 17.0 s (18.0), p90 4.90 -> 4.79 m (4.29).
+NETWORK_SYMMETRY = {"bearing": "d4", "fov": "d4"}
+
 
 class NetworkMapper:
     """Network maps and coefficients from the shipped checkpoints (``models/*.pt``).
 
     ``coefficients="network"`` runs the coefficient network; ``"projected"`` projects the map
     network's output on the basis (``basis.coefficients(map)``); default per modality from
-    ``NETWORK_COEFFICIENTS``.
+    ``NETWORK_COEFFICIENTS``. ``symmetry="d4"`` averages each network over the field's eight
+    rotations and reflections, ``"none"`` runs it once; default from ``NETWORK_SYMMETRY``.
 
     Loading refuses a checkpoint whose grid, sensor parameters, metric or Fourier order differ
     from the ones given (``models.checkpoint.CheckpointMismatch``, a ``ValueError``); a missing
@@ -84,7 +92,8 @@ class NetworkMapper:
     name = "network"
 
     def __init__(self, grid: Grid, sensor: Sensor, metric: str, basis=None,
-                 folder=None, threads: int | None = 1, coefficients: str | None = None):
+                 folder=None, threads: int | None = 1, coefficients: str | None = None,
+                 symmetry: str | None = None):
         # models.checkpoint holds only network definitions and inference, never training code.
         import torch
 
@@ -103,7 +112,9 @@ class NetworkMapper:
         self.basis = basis if basis is not None else basis_for(grid, sensor)
         order = self.basis.order
         m, k = sensor.modality, metric
-        self._map = Inference.load(checkpoint_path(m, k, "map", folder), grid, sensor, k, order)
+        self.symmetry = symmetry or NETWORK_SYMMETRY[m]
+        self._map = Inference.load(checkpoint_path(m, k, "map", folder), grid, sensor, k, order,
+                                   self.symmetry)
         self.coefficient_source = coefficients or NETWORK_COEFFICIENTS[m]
         if self.coefficient_source not in ("network", "projected"):
             raise ValueError("coefficients must be 'network' or 'projected', got "
@@ -111,7 +122,7 @@ class NetworkMapper:
         self._coef = None  # the coefficient network, loaded only when it is used
         if self.coefficient_source == "network":
             self._coef = Inference.load(checkpoint_path(m, k, "coef", folder), grid, sensor, k,
-                                        order)
+                                        order, self.symmetry)
 
     def map(self, belief: np.ndarray) -> np.ndarray:
         return self._map.map(belief)
@@ -122,10 +133,12 @@ class NetworkMapper:
         return self._coef.coefficients(belief)
 
 
-def make_mapper(method: str, grid: Grid, sensor: Sensor, metric: str, basis=None) -> MapProvider:
-    """``"exact"`` -> ``ExactMapper``; ``"network"`` -> ``NetworkMapper`` on the shipped weights."""
+def make_mapper(method: str, grid: Grid, sensor: Sensor, metric: str, basis=None,
+                symmetry: str | None = None) -> MapProvider:
+    """``"exact"`` -> ``ExactMapper``; ``"network"`` -> ``NetworkMapper`` on the shipped weights
+    (``symmetry`` as there; exact maps are symmetric already)."""
     if method == "exact":
         return ExactMapper(grid, sensor, metric, basis)
     if method == "network":
-        return NetworkMapper(grid, sensor, metric, basis)
+        return NetworkMapper(grid, sensor, metric, basis, symmetry=symmetry)
     raise ValueError(f"map method must be 'exact' or 'network', got {method!r}")

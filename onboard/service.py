@@ -40,7 +40,8 @@ def build_mapper(config: Config):
     basis = mappers.basis_for(grid, sensor, config.fourier.r2_order, config.fourier.se2_order)
     if config.maps.provider == "network":
         try:
-            return mappers.make_mapper("network", grid, sensor, config.maps.metric, basis)
+            return mappers.make_mapper("network", grid, sensor, config.maps.metric, basis,
+                                       symmetry=config.maps.symmetry)
         except (ValueError, FileNotFoundError, OSError, RuntimeError) as e:
             log.warning("network maps unusable (%s); using exact maps", e)
     return mappers.ExactMapper(grid, sensor, config.maps.metric, basis)

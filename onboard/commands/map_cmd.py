@@ -22,6 +22,12 @@ def add_arguments(p):
         "FOV complex (2K+1, 2K+1, K) [q+K, l+K, s-1] (README, 'Coefficient layout')",
     )
     p.add_argument("--method", choices=["exact", "network"], default="exact")
+    p.add_argument(
+        "--symmetry",
+        choices=["d4", "none"],
+        help="network maps: averaged over the field's 8 symmetries (d4) or one pass (none); "
+        "default: the configuration's maps.symmetry (d4)",
+    )
     p.add_argument("--config", help="YAML configuration (grid, sensor parameters, orders)")
     p.add_argument("--png", help="also draw the belief and the map to this PNG")
 
@@ -62,7 +68,8 @@ def run(args) -> int:
         raw = _load_belief(args.belief) if args.belief else example_belief(grid)
         belief = validate_belief(raw, grid.n)
         basis = mappers.basis_for(grid, sensor, config.fourier.r2_order, config.fourier.se2_order)
-        mapper = mappers.make_mapper(args.method, grid, sensor, args.metric, basis)
+        mapper = mappers.make_mapper(args.method, grid, sensor, args.metric, basis,
+                                     symmetry=args.symmetry or config.maps.symmetry)
         phi = mapper.map(belief)
     except (ConfigError, ValueError, FileNotFoundError) as e:
         return _fail(str(e).splitlines()[0])

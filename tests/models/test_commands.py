@@ -32,11 +32,17 @@ def test_evaluate_json_shape(dry_models, data_dir, capsys, tmp_path):
     assert [(c["modality"], c["metric"]) for c in out["cases"]] == [
         ("bearing", "fisher"), ("bearing", "mutual"), ("fov", "mutual")]
     for c in out["cases"]:
-        assert set(c) == {"modality", "metric", "kl_map", "kl_coef", "kl_truncation", "time_ms"}
+        assert set(c) == {"modality", "metric", "kl_map", "kl_coef", "kl_truncation", "time_ms",
+                          "kl_coef_projected", "symmetrised"}
         assert set(c["time_ms"]) == {"map_exact", "map_network", "coef_exact", "coef_network"}
-        assert all(v >= 0 for v in (c["kl_map"], c["kl_coef"], c["kl_truncation"]))
+        assert all(v >= 0 for v in (c["kl_map"], c["kl_coef"], c["kl_truncation"],
+                                    c["kl_coef_projected"]))
+        sym = c["symmetrised"]
+        assert set(sym) == {"kl_map", "kl_coef", "kl_coef_projected", "time_ms"}
+        assert set(sym["time_ms"]) == {"map_network", "coef_network"}
     report = (tmp_path / "rep" / "report.md").read_text()
     assert "0.069" in report  # the paper's figure beside ours
+    assert "| fov | mutual | d4 |" in report
     assert (tmp_path / "rep" / "figure_fov_mutual.png").is_file()
 
 
@@ -64,6 +70,25 @@ def test_map_command_with_network(dry_models, monkeypatch, tmp_path, modality, m
     assert c.shape == ((6, 6) if modality == "bearing" else (35, 35, 17))
 
 
+def test_map_command_symmetry_option(dry_models, monkeypatch, tmp_path, config):
+    import models.checkpoint
+    from models.checkpoint import Inference, checkpoint_path
+    from onboard.examples import example_belief
+
+    monkeypatch.setattr(models.checkpoint, "MODELS_DIR", dry_models)
+    path = checkpoint_path("bearing", "mutual", "map", dry_models)
+    belief = example_belief(config.grid_geometry)
+    for symmetry in ("d4", "none"):
+        out = tmp_path / f"{symmetry}.npy"
+        rc = main(["map", "--modality", "bearing", "--metric", "mutual", "--method", "network",
+                   "--symmetry", symmetry, "--out", str(out)])
+        assert rc == 0
+        want = Inference.load(path, config.grid_geometry, config.sensor_for("bearing"),
+                              "mutual", symmetry=symmetry).map(belief)
+        np.testing.assert_array_equal(np.load(out), want)
+    assert not np.array_equal(np.load(tmp_path / "d4.npy"), np.load(tmp_path / "none.npy"))
+
+
 def test_map_command_network_missing_checkpoint(monkeypatch, tmp_path, capsys):
     import models.checkpoint
 
@@ -79,5 +104,5 @@ def test_network_bench_stage_names():
     from onboard.config import Config
 
     names = set(network_stages(Config()))
-    assert names == {f"{k}.{m}.{x}.network" for k in ("map", "coef")
+    assert names == {f"{k}.{m}.{x}.network{d4}" for k in ("map", "coef") for d4 in ("", ".d4")
                      for m, x in [("bearing", "fisher"), ("bearing", "mutual"), ("fov", "mutual")]}
