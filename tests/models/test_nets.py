@@ -70,7 +70,7 @@ def test_network_mapper_coefficient_sources(dry_models, config, modality, metric
                                basis.coefficients(proj.map(belief)), rtol=0, atol=1e-15)
     net = NetworkMapper(grid, sensor, metric, basis, folder=dry_models, coefficients="network")
     coef_net = Inference.load(checkpoint_path(modality, metric, "coef", dry_models), grid,
-                              sensor, metric, basis.order)
+                              sensor, metric, basis.order, symmetry=net.symmetry)
     np.testing.assert_array_equal(net.coefficients(belief), coef_net.coefficients(belief))
     default = NetworkMapper(grid, sensor, metric, basis, folder=dry_models)
     assert default.coefficient_source == NETWORK_COEFFICIENTS[modality]
