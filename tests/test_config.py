@@ -26,6 +26,7 @@ def test_defaults_and_empty_file(tmp_path):
         ),
         ({"field": {"origin": {"lat_deg": 95}}}, "field.origin: origin lat_deg"),
         ({"field": []}, "field: must be a mapping"),
+        ({"maps": {"symmetry": "c4"}}, "maps.symmetry: must be one of"),
     ],
 )
 def test_bad_values_name_the_key(data, message):

@@ -122,3 +122,16 @@ def test_network_mapper_passes_symmetry_to_both_networks(dry_models, config):
     belief = random_belief(np.random.default_rng(), grid.n, "peaked")
     ref = _load(dry_models, config, "bearing", "mutual", "map", "d4")
     np.testing.assert_array_equal(mapper.map(belief), ref.map(belief))
+
+
+@pytest.mark.parametrize("symmetry", ["d4", "none"])
+def test_service_mapper_follows_the_maps_symmetry_key(dry_models, monkeypatch, symmetry):
+    import models.checkpoint
+    from onboard.config import Config, build
+    from onboard.service import build_mapper
+
+    monkeypatch.setattr(models.checkpoint, "MODELS_DIR", dry_models)
+    config = build(Config, {"sensor": {"modality": "bearing"}, "maps": {"symmetry": symmetry}})
+    mapper = build_mapper(config)
+    assert isinstance(mapper, NetworkMapper) and mapper.symmetry == symmetry
+    assert Config().maps.symmetry == "d4"
