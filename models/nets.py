@@ -61,6 +61,19 @@ class CoefNetConfig:
     c3: int = 32
     hidden: int = 128
     hidden2: int = 64
+    # > 0: also feed the belief's own low-order cosine coefficients (``belief_order + 1``
+    # squared numbers, a fixed DCT of the linear input channel) to the first fully connected
+    # layer and, linearly, to the output.
+    belief_order: int = 0
+
+
+def dct_matrix(n: int, order: int) -> torch.Tensor:
+    """``(order + 1, n)`` orthonormal DCT-II rows: ``D[k, i] = a_k cos(pi k (i + 1/2) / n)``."""
+    k = torch.arange(order + 1, dtype=torch.float64)[:, None]
+    i = torch.arange(n, dtype=torch.float64)[None, :]
+    d = torch.cos(math.pi * k * (i + 0.5) / n) * math.sqrt(2.0 / n)
+    d[0] /= math.sqrt(2.0)
+    return d.float()
 
 
 class _Encoder(nn.Module):
@@ -124,12 +137,27 @@ class CoefNet(nn.Module):
         self.cfg = cfg
         m = cfg.n // 4
         self.enc = _Encoder(cfg.n, cfg.c1, cfg.c2, cfg.c3)
-        self.fc1 = nn.Linear(cfg.c3 * m * m, cfg.hidden)
+        extra = (cfg.belief_order + 1) ** 2 if cfg.belief_order else 0
+        self.fc1 = nn.Linear(cfg.c3 * m * m + extra, cfg.hidden)
         self.fc2 = nn.Linear(cfg.hidden, cfg.hidden2)
         self.fc3 = nn.Linear(cfg.hidden2, cfg.out_dim)
+        if extra:
+            # Derived from the config, so not stored in checkpoints.
+            self.register_buffer("dct", dct_matrix(cfg.n, cfg.belief_order), persistent=False)
+            self.skip = nn.Linear(extra, cfg.out_dim, bias=False)
+            nn.init.zeros_(self.skip.weight)
+
+    def belief_coefficients(self, x):
+        """``(B, (K+1)^2)``: the DCT of the linear channel ``b n^2`` (``x[:, 0]``), over ``n``
+        (so the constant term of a uniform belief is 1)."""
+        return (self.dct @ x[:, 0] @ self.dct.T).flatten(1) / self.cfg.n
 
     def forward(self, x):
         h = self.enc(x)[-1].flatten(1)
+        if self.cfg.belief_order:
+            c = self.belief_coefficients(x)
+            h = F.relu(self.fc1(torch.cat([h, c], dim=1)))
+            return self.fc3(F.relu(self.fc2(h))) + self.skip(c)
         h = F.relu(self.fc1(h))
         h = F.relu(self.fc2(h))
         return self.fc3(h)

@@ -93,6 +93,10 @@ class TrainSettings:
     threads: int = 2
     val_fraction: float = 0.1
     controllers: tuple[str, ...] | None = None  # train on these controllers' beliefs only
+    # Greedy beliefs from step ``late_step`` on (concentrated, the hardest) appear this many
+    # times per epoch.
+    late_repeat: int = 1
+    late_step: int = 10
 
 
 def default_settings(kind: str, modality: str) -> TrainSettings:
@@ -303,6 +307,14 @@ class _RowSource:
         return np.concatenate(out)
 
 
+def search_steps(search: np.ndarray) -> np.ndarray:
+    """Step of each row within its search (rows of one search are stored consecutively)."""
+    search = np.asarray(search)
+    start = np.r_[True, search[1:] != search[:-1]]
+    first = np.maximum.accumulate(np.where(start, np.arange(len(search)), 0))
+    return np.arange(len(search)) - first
+
+
 def _normalise(vec: np.ndarray, mean: np.ndarray, scale: float) -> np.ndarray:
     """``(vec - mean) / scale`` in place, in chunks (no second copy of a large array)."""
     for chunk in np.array_split(np.arange(len(vec)), max(1, len(vec) // 4096)):
@@ -363,6 +375,15 @@ def train_case(grid: Grid, sensor: Sensor, metric: str, kind: str, *, seed: int 
         keep = np.isin(rows.column("controller"),
                        [CONTROLLERS.index(c) for c in settings.controllers])
         train_idx, val_idx = train_idx[keep[train_idx]], val_idx[keep[val_idx]]
+    # Positions in train_idx that an epoch visits: all once, late greedy ones late_repeat times.
+    visits = np.arange(len(train_idx))
+    if settings.late_repeat > 1:
+        from models.data import CONTROLLERS
+
+        step = search_steps(rows.column("search"))[train_idx]
+        greedy = rows.column("controller")[train_idx] == CONTROLLERS.index("greedy")
+        late = np.flatnonzero(greedy & (step >= settings.late_step))
+        visits = np.concatenate([visits] + [late] * (settings.late_repeat - 1))
     beliefs = torch.from_numpy(rows.gather("belief", np.arange(rows.size)))
     features = BeliefFeatures()
     with torch.no_grad():
@@ -426,7 +447,9 @@ def train_case(grid: Grid, sensor: Sensor, metric: str, kind: str, *, seed: int 
         net.load_state_dict(init["state_dict"])
     gen = torch.Generator().manual_seed(seed)
     t0 = time.perf_counter()
-    x_train, x_val = x_all[train_idx], x_all[val_idx]
+    x_train, x_val = x_all[train_idx[visits]], x_all[val_idx]
+    if len(visits) > len(train_idx):
+        y_train = y_train[torch.from_numpy(visits)]
     history: list[dict] = []
     for name, phase in phases:
         spent = time.perf_counter() - t0

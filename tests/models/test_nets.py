@@ -130,3 +130,36 @@ def test_se2_reconstruction_kl_loss_matches_the_metric(config, rng, q_step):
                                       from_vector(b, "fov", K, q_step))
                     for a, b in zip(vec, noisy, strict=True)])
     assert got == pytest.approx(want, rel=1e-3)
+
+
+def test_coef_net_belief_coefficients_match_the_dct_sum():
+    """The fixed DCT input of ``CoefNetConfig(belief_order=K)`` against the double sum
+    ``c[k, l] = sum_ij a_k a_l cos(pi k (i + 1/2) / n) cos(pi l (j + 1/2) / n) x[i, j] / n``."""
+    import math
+
+    from models.nets import dct_matrix
+
+    n, K = 12, 3
+    net = build("coef", {"n": n, "out_dim": 7, "belief_order": K})
+    x = torch.from_numpy(np.random.default_rng().random((2, 2, n, n))).float()
+    got = net.belief_coefficients(x).view(2, K + 1, K + 1).double()
+
+    def a(k):
+        return math.sqrt((1.0 if k else 0.5) * 2.0 / n)
+
+    for b in range(2):
+        for k in range(K + 1):
+            for ell in range(K + 1):
+                want = sum(a(k) * a(ell) * math.cos(math.pi * k * (i + 0.5) / n)
+                           * math.cos(math.pi * ell * (j + 0.5) / n) * float(x[b, 0, i, j])
+                           for i in range(n) for j in range(n))
+                want /= n  # scaled so that a uniform belief's constant term is 1
+                assert abs(float(got[b, k, ell]) - want) < 1e-4 * (1 + abs(want))
+    d = dct_matrix(n, n - 1).double()
+    assert torch.allclose(d @ d.T, torch.eye(n, dtype=torch.float64), atol=1e-5)
+    # The skip starts at zero and the buffer is not part of the checkpoint.
+    assert "dct" not in net.state_dict()
+    assert net(x).shape == (2, 7)
+    rebuilt = build("coef", {"n": n, "out_dim": 7, "belief_order": K})
+    rebuilt.load_state_dict(net.state_dict())
+    assert torch.equal(rebuilt(x), net(x))

@@ -28,3 +28,16 @@ def test_normalise_in_place_matches_the_formula():
     out = _normalise(vec, mean, scale)
     assert out is vec
     assert np.allclose(out, expected, atol=1e-6)
+
+
+def test_search_steps_count_from_each_search_start():
+    from models.train import search_steps
+
+    rng = np.random.default_rng()
+    lengths = rng.integers(1, 6, size=12)
+    ids = rng.permutation(100)[: len(lengths)]
+    search = np.concatenate([np.full(L, i) for L, i in zip(lengths, ids, strict=True)])
+    want = []
+    for L in lengths:
+        want += list(range(L))
+    assert np.array_equal(search_steps(search), want)
