@@ -59,15 +59,18 @@ DRY_RUN_COUNTS = {"greedy": 2, "random": 1, "lawnmower": 1}
 
 
 def default_net(kind: str, modality: str, grid: Grid, order: int,
-                q_step: int = 1) -> MapNetConfig | CoefNetConfig:
+                q_step: int = 1, metric: str | None = None) -> MapNetConfig | CoefNetConfig:
     if kind == "map":
         out = 1 if modality == "bearing" else grid.headings
         return MapNetConfig(n=grid.n, out_channels=out)
     if modality == "bearing":
         # Twice the default encoder: with augmentation it learned a little faster per epoch
         # (validation D(phi~ || phi~_nn) 0.0121 against 0.0128 in 5 minutes) at 0.25 ms.
+        # Fisher also reads the belief's own cosine coefficients: with them (and late_repeat)
+        # greedy-evaluation D(phi~ || phi~_nn) 0.0137 -> 0.0110 in the same 840 s.
         return CoefNetConfig(n=grid.n, out_dim=vector_size(modality, order), c1=16, c2=32,
-                             c3=64, hidden=256, hidden2=128)
+                             c3=64, hidden=256, hidden2=128,
+                             belief_order=order if metric == "fisher" else 0)
     # FOV: the output layer (hidden2 x 21 420, or x 10 710 for even q only) is the cost; even
     # q buys a bottleneck twice as wide for the same time.
     return CoefNetConfig(n=grid.n, out_dim=vector_size(modality, order, q_step), hidden=128,
@@ -108,8 +111,9 @@ def default_settings(kind: str, modality: str) -> TrainSettings:
     if modality == "fov" and kind == "coef":
         return TrainSettings(coef_loss="kl", warmup_loss="mse", warmup_epochs=12,
                              warmup_lr=5e-4, lr=2e-4)
-    if kind == "coef":  # the KL phase diverged at 2e-3
-        return TrainSettings(coef_loss="kl", warmup_loss="l1", warmup_epochs=4, lr=3e-4)
+    if kind == "coef":  # the KL phase diverged at 2e-3; late greedy beliefs twice per epoch
+        return TrainSettings(coef_loss="kl", warmup_loss="l1", warmup_epochs=4, lr=3e-4,
+                             late_repeat=2)
     return TrainSettings()
 
 
@@ -432,7 +436,7 @@ def train_case(grid: Grid, sensor: Sensor, metric: str, kind: str, *, seed: int 
             return (transform_features(xb, g),
                     transform_coefficients(yb, g, modality, order, mean_t, scale, q_step))
 
-    cfg = net_config or default_net(kind, modality, grid, order, q_step)
+    cfg = net_config or default_net(kind, modality, grid, order, q_step, metric)
     init = None
     if init_from is not None:
         from models.checkpoint import check_compatible, read_checkpoint
@@ -532,12 +536,30 @@ ARCH_NOTES = {
             "conv out_kernel out_channels (zero-initialised) -> log-softmax over all states; "
             "ReLU throughout"),
     "coef": ("input 2 x n x n (b n^2, log) -> conv3 c1 -> conv3/2 c2 -> conv3/2 c3 -> FC hidden -> "
-             "FC hidden2 -> FC out (normalised coefficients); ReLU throughout"),
+             "FC hidden2 -> FC out (normalised coefficients); ReLU throughout; with belief_order "
+             "K > 0 the belief's (K+1)^2 cosine coefficients (fixed DCT of b n^2, over n) join "
+             "the first FC input and reach the output through a linear skip (zero-initialised)"),
 }
 
 
 SIZES_TRIED = """\
-Third round (the shipped networks): each network is one `onboard train` run from scratch
+Fourth round (the two bearing coefficient networks; the other four are the third round's):
+one `onboard train` run from scratch each, same protocol as below. Late greedy beliefs
+(step >= 10, the concentrated ones that dominate the error) visited twice per epoch
+(`late_repeat=2`), and for Fisher the belief's own 6 x 6 cosine coefficients fed to the
+bottleneck and linearly to the output (`belief_order=5`). Single A/B runs of 840 s, one thread,
+two at a time; D(phi~ || phi~_nn) on the 2 000 beliefs of the 100 greedy evaluation searches,
+single pass / D4-averaged:
+
+- MI: third round 0.0214 / 0.0175; late_repeat 0.0196 / 0.0147 (shipped); belief_order
+  0.0196 / 0.0168; both 0.0254 / 0.0195 (fewer epochs in the time).
+- Fisher: third round 0.0137 / 0.0084; both 0.0110 / 0.0072 (shipped); late_repeat alone
+  worse (validation 0.026 against 0.017).
+- late_repeat on the bearing MI map network: validation 0.020 against 0.017; not taken.
+
+Run-to-run scatter of one recipe is not measured; differences of 10 % may be within it.
+
+Third round: each network is one `onboard train` run from scratch
 (default settings, `--threads 1`, two runs at a time on the 2-core machine), at most 840 s of
 training, with D4 augmentation (a random rotation or reflection of the field per batch;
 `models/augment.py`) and 4 800 (bearing) / 1 500 (FOV) more greedy searches for training.
