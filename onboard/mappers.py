@@ -72,7 +72,8 @@ NETWORK_COEFFICIENTS = {"bearing": "network", "fov": "projected"}
 # models.augment): about 3x the inference time (8 in one batch), and better flying. Measured
 # with `onboard evaluate-search --searches 50 --seed 0`, ergodic planner, median time to a 10 m
 # radius with network maps, single pass -> d4 (exact maps): FOV 36.5 -> 33.5 s (33.0), p90
-# error 4.59 -> 4.16 m (4.45); bearing 18.0 -> 17.0 s (18.0), p90 4.90 -> 4.79 m (4.29).
+# error 4.59 -> 4.16 m (4.45); bearing 18.0 -> 17.0 s (18.0), p90 4.90 -> 4.79 m (4.29), and
+# with the fourth-round bearing coefficient networks 18.0 s, p90 4.45 m.
 NETWORK_SYMMETRY = {"bearing": "d4", "fov": "d4"}
 
 
