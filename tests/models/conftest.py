@@ -1,10 +1,20 @@
 """Shared fixtures: dry-run checkpoints for every case, trained once per test session."""
 
+import numpy as np
 import pytest
 
 from onboard.config import Config
 
 CASES = [("bearing", "fisher"), ("bearing", "mutual"), ("fov", "mutual")]
+
+
+def grid_np(a, element):
+    """A D4 element ``(t, k)`` on the first two axes, in numpy: transpose if ``t``, then
+    ``k`` quarter turns (the reference the torch transforms are checked against)."""
+    t, k = element
+    if t:
+        a = np.swapaxes(a, 0, 1)
+    return np.ascontiguousarray(np.rot90(a, k, axes=(0, 1)))
 
 
 @pytest.fixture(scope="session")

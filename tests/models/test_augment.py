@@ -11,6 +11,7 @@ from onboard.config import Config
 from onboard.infomaps import ExactMaps
 from onboard.mappers import basis_for
 from onboard.sensors import FovSensor
+from tests.models.conftest import grid_np
 
 CFG = Config()
 GRID = CFG.grid_geometry
@@ -22,13 +23,6 @@ SENSORS = {
     "fov-asymmetric": FovSensor(p_front=0.8, p_side=0.5, p_back=0.3, front_deg=40.0,
                                 back_deg=150.0),
 }
-
-
-def _grid_np(a, element):
-    t, k = element
-    if t:
-        a = np.swapaxes(a, 0, 1)
-    return np.ascontiguousarray(np.rot90(a, k, axes=(0, 1)))
 
 
 def _targets(maps, basis, belief, metric, modality, order):
@@ -57,7 +51,7 @@ def test_every_element_matches_the_exact_recomputation(name):
         vec_t = torch.from_numpy(vec)[None]
         mean = torch.from_numpy(rng.normal(size=vec.size))
         for element in ELEMENTS:
-            moved = _grid_np(belief, element)
+            moved = grid_np(belief, element)
             phi_g, vec_g = _targets(maps, basis, moved, metric, modality, order)
             got_map = transform_maps(phi_t, element, modality)[0].numpy()
             assert np.abs(got_map - phi_g).max() <= 1e-12 * phi.max(), (element, metric)

@@ -16,14 +16,7 @@ from models.checkpoint import Inference, checkpoint_path
 from models.coefs import half_coefficients, to_vectors
 from onboard.mappers import NetworkMapper
 from tests.conftest import random_belief
-from tests.models.conftest import CASES
-
-
-def _grid_np(a, element):
-    t, k = element
-    if t:
-        a = np.swapaxes(a, 0, 1)
-    return np.ascontiguousarray(np.rot90(a, k, axes=(0, 1)))
+from tests.models.conftest import CASES, grid_np
 
 
 def _load(dry_models, config, modality, metric, kind, symmetry):
@@ -71,12 +64,12 @@ def test_symmetrised_inference_is_exactly_equivariant(dry_models, config, modali
     broken = 0
     for g in ELEMENTS:
         want = _moved_output(net, out, g)
-        got = _as_array(net, run(_grid_np(belief, g)))
+        got = _as_array(net, run(grid_np(belief, g)))
         assert np.abs(got - want).max() <= 2e-5 * scale, g
         # The plain network is not equivariant (which is why averaging helps).
         plain_run = plain.map if kind == "map" else plain.coefficients
         plain_out = plain_run(belief)
-        plain_moved = _as_array(plain, plain_run(_grid_np(belief, g)))
+        plain_moved = _as_array(plain, plain_run(grid_np(belief, g)))
         broken += np.abs(plain_moved - _moved_output(plain, plain_out, g)).max() > 1e-3 * scale
     assert broken >= 1
 
@@ -90,7 +83,7 @@ def test_symmetrised_inference_equals_the_loop_over_elements(dry_models, config,
     belief = random_belief(np.random.default_rng(), config.grid.n, "dirichlet")
     backs = []
     for g in ELEMENTS:
-        moved = _grid_np(belief, g)
+        moved = grid_np(belief, g)
         if kind == "map":
             back = _moved_output(plain, plain.map(moved), inverse(g))
             backs.append(np.log(back))
