@@ -30,7 +30,7 @@ maps:
   metric: mutual               # with a warning, when a checkpoint is missing or mismatched
                                # mutual, or fisher (bearing only)
   symmetry: d4                 # network maps averaged over the field's 8 symmetries (d4,
-                               # about 3x the inference time, flies better) or once (none)
+                               # 3-5x the inference time, flies better) or once (none)
 planner:
   name: default                # default (best measured), ergodic, greedy or lawnmower
   replan_s: 1.0                # vehicle seconds between plans (measured best: every step)

@@ -109,7 +109,7 @@ class Inference:
 
     ``symmetry="d4"`` averages the network over the field's eight rotations and reflections
     (``models.augment.symmetrised_log_maps`` / ``symmetrised_vectors``): one batch of eight,
-    more accurate, about 3x the time of a single inference.
+    more accurate, 3-5 times the time of a single inference.
     """
 
     def __init__(self, ckpt: dict, source: str = "checkpoint", symmetry: str = "none"):
@@ -129,6 +129,9 @@ class Inference:
         self.features = BeliefFeatures(**ckpt["features"])
         self.n = ckpt["grid"]["n"]
         self.headings = ckpt["grid"]["headings"]
+        if symmetry == "d4" and self.modality == "fov" and self.headings % 4:
+            raise ValueError(f"symmetry 'd4' needs FOV headings divisible by 4, {self.source} "
+                             f"has {self.headings} (use symmetry 'none')")
         if self.kind == "coef":
             self._mean = ckpt["coef_mean"]
             self._scale = ckpt["coef_scale"]

@@ -85,7 +85,7 @@ class MapsConfig:
     provider: Literal["network", "exact"] = "network"
     metric: Literal["mutual", "fisher"] = "mutual"
     # Network maps: average each network over the field's eight symmetries (d4; more accurate,
-    # about 3x the inference time) or run it once (none).
+    # 3-5 times the inference time) or run it once (none).
     symmetry: Literal["d4", "none"] = "d4"
 
 

@@ -69,7 +69,7 @@ class ExactMapper:
 NETWORK_COEFFICIENTS = {"bearing": "network", "fov": "projected"}
 
 # Whether NetworkMapper averages its networks over the field's eight symmetries (D4, see
-# models.augment): about 3x the inference time (8 in one batch), and better flying. Measured
+# models.augment): 3-5 times the inference time (8 in one batch), and better flying. Measured
 # with `onboard evaluate-search --searches 50 --seed 0`, ergodic planner, median time to a 10 m
 # radius with network maps, single pass -> d4 (exact maps): FOV 36.5 -> 33.5 s (33.0), p90
 # error 4.59 -> 4.16 m (4.45); bearing 18.0 -> 17.0 s (18.0), p90 4.90 -> 4.79 m (4.29), and

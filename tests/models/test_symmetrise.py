@@ -128,3 +128,13 @@ def test_service_mapper_follows_the_maps_symmetry_key(dry_models, monkeypatch, s
     mapper = build_mapper(config)
     assert isinstance(mapper, NetworkMapper) and mapper.symmetry == symmetry
     assert Config().maps.symmetry == "d4"
+
+
+def test_d4_is_refused_at_load_for_headings_not_divisible_by_four(dry_models):
+    from models.checkpoint import read_checkpoint
+
+    ckpt = read_checkpoint(checkpoint_path("fov", "mutual", "map", dry_models))
+    ckpt["grid"] = {**ckpt["grid"], "headings": 30}
+    with pytest.raises(ValueError, match="divisible by 4"):
+        Inference(ckpt, symmetry="d4")
+    assert Inference(ckpt, symmetry="none").symmetry == "none"
