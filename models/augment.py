@@ -36,6 +36,7 @@ removes the part of the network's error that is not itself symmetric.
 from __future__ import annotations
 
 import math
+from functools import lru_cache
 
 import torch
 
@@ -88,14 +89,21 @@ def _se2_half(c: torch.Tensor, element, order: int, q_step: int = 1) -> torch.Te
     re, im = c[:, 0], c[:, 1]
     if t:
         im = -im
-    turns = t + k
-    if turns % 4:
-        q = torch.arange(0, K + 1, q_step, dtype=c.dtype)[:, None, None]
-        ell = torch.arange(-K, K + 1, dtype=c.dtype)[None, :, None]
-        theta = -(q + ell) * (turns % 4) * (math.pi / 2)
-        cos, sin = torch.cos(theta), torch.sin(theta)
+    turns = (t + k) % 4
+    if turns:
+        cos, sin = _phase(K, q_step, turns, c.dtype)
         re, im = re * cos - im * sin, re * sin + im * cos
     return torch.stack([re, im], dim=1)
+
+
+@lru_cache(maxsize=64)
+def _phase(order: int, q_step: int, turns: int, dtype: torch.dtype):
+    """``cos`` and ``sin`` of ``-(q + l) turns pi / 2`` on the ``(q, l, 1)`` grid (cached: the
+    D4-averaged inference applies it eight times a call)."""
+    q = torch.arange(0, order + 1, q_step, dtype=dtype)[:, None, None]
+    ell = torch.arange(-order, order + 1, dtype=dtype)[None, :, None]
+    theta = -(q + ell) * turns * (math.pi / 2)
+    return torch.cos(theta), torch.sin(theta)
 
 
 def transform_maps(y: torch.Tensor, element, modality: str) -> torch.Tensor:

@@ -384,7 +384,7 @@ def train_case(grid: Grid, sensor: Sensor, metric: str, kind: str, *, seed: int 
     if settings.late_repeat > 1:
         from models.data import CONTROLLERS
 
-        step = search_steps(rows.column("search"))[train_idx]
+        step = np.concatenate([search_steps(p["search"]) for p in rows.parts])[train_idx]
         greedy = rows.column("controller")[train_idx] == CONTROLLERS.index("greedy")
         late = np.flatnonzero(greedy & (step >= settings.late_step))
         visits = np.concatenate([visits] + [late] * (settings.late_repeat - 1))

@@ -68,13 +68,6 @@ class ExactMapper:
 # either way (18.0 s), so it keeps the 0.3 ms coefficient network.
 NETWORK_COEFFICIENTS = {"bearing": "network", "fov": "projected"}
 
-# Whether NetworkMapper averages its networks over the field's eight symmetries (D4, see
-# models.augment): 3-5 times the inference time (8 in one batch), and better flying. Measured
-# with `onboard evaluate-search --searches 50 --seed 0`, ergodic planner, median time to a 10 m
-# radius with network maps, single pass -> d4 (exact maps): FOV 36.5 -> 33.5 s (33.0), p90
-# error 4.59 -> 4.16 m (4.45); bearing 18.0 -> 17.0 s (18.0), p90 4.90 -> 4.79 m (4.29), and
-# with the fourth-round bearing coefficient networks 18.0 s, p90 4.45 m.
-NETWORK_SYMMETRY = {"bearing": "d4", "fov": "d4"}
 
 
 class NetworkMapper:
@@ -83,7 +76,8 @@ class NetworkMapper:
     ``coefficients="network"`` runs the coefficient network; ``"projected"`` projects the map
     network's output on the basis (``basis.coefficients(map)``); default per modality from
     ``NETWORK_COEFFICIENTS``. ``symmetry="d4"`` averages each network over the field's eight
-    rotations and reflections, ``"none"`` runs it once; default from ``NETWORK_SYMMETRY``.
+    rotations and reflections, ``"none"`` runs it once (the service takes it from
+    ``maps.symmetry``, where the measurements behind the default are).
 
     Loading refuses a checkpoint whose grid, sensor parameters, metric or Fourier order differ
     from the ones given (``models.checkpoint.CheckpointMismatch``, a ``ValueError``); a missing
@@ -94,7 +88,7 @@ class NetworkMapper:
 
     def __init__(self, grid: Grid, sensor: Sensor, metric: str, basis=None,
                  folder=None, threads: int | None = 1, coefficients: str | None = None,
-                 symmetry: str | None = None):
+                 symmetry: str = "d4"):
         # models.checkpoint holds only network definitions and inference, never training code.
         import torch
 
@@ -113,7 +107,7 @@ class NetworkMapper:
         self.basis = basis if basis is not None else basis_for(grid, sensor)
         order = self.basis.order
         m, k = sensor.modality, metric
-        self.symmetry = symmetry or NETWORK_SYMMETRY[m]
+        self.symmetry = symmetry
         self._map = Inference.load(checkpoint_path(m, k, "map", folder), grid, sensor, k, order,
                                    self.symmetry)
         self.coefficient_source = coefficients or NETWORK_COEFFICIENTS[m]
@@ -135,7 +129,7 @@ class NetworkMapper:
 
 
 def make_mapper(method: str, grid: Grid, sensor: Sensor, metric: str, basis=None,
-                symmetry: str | None = None) -> MapProvider:
+                symmetry: str = "d4") -> MapProvider:
     """``"exact"`` -> ``ExactMapper``; ``"network"`` -> ``NetworkMapper`` on the shipped weights
     (``symmetry`` as there; exact maps are symmetric already)."""
     if method == "exact":

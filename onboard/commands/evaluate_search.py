@@ -40,7 +40,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="information map for the bearing sensor (FOV: always mutual)",
     )
     p.add_argument("--processes", type=int, default=2, help="worker processes (2)")
-    p.add_argument("--config", help="YAML configuration (field, grid, sensors)")
+    p.add_argument("--config", help="YAML configuration (field, grid, sensors, maps.symmetry)")
     p.add_argument("--json", action="store_true", help="print JSON, one object per modality")
     p.add_argument("--report", metavar="DIR", help="write Markdown tables and trajectory PNGs")
     p.add_argument(
@@ -97,18 +97,16 @@ def _basis(grid, sensor):
     return _BASES[key]
 
 
-def build_mapper(maps: str, grid, sensor, metric: str):
+def build_mapper(maps: str, grid, sensor, metric: str, symmetry: str = "d4"):
     """The map provider of a row, or raise RuntimeError saying why it is unavailable."""
     from onboard import mappers
 
     if maps == "exact":
         return mappers.ExactMapper(grid, sensor, metric, _basis(grid, sensor))
     if maps == "network":
-        make_mapper = getattr(mappers, "make_mapper", None)
-        if make_mapper is None:
-            raise RuntimeError("onboard.mappers has no make_mapper (network maps not built yet)")
         try:
-            return make_mapper("network", grid, sensor, metric, _basis(grid, sensor))
+            return mappers.make_mapper("network", grid, sensor, metric, _basis(grid, sensor),
+                                       symmetry=symmetry)
         except (FileNotFoundError, ValueError, ImportError) as e:
             raise RuntimeError(f"network maps unavailable: {e}") from e
     return None
@@ -116,11 +114,13 @@ def build_mapper(maps: str, grid, sensor, metric: str):
 
 def _setup(key):
     if key not in _CACHE:
+        from onboard.config import load_config
         from onboard.planning import make_planner
 
         modality, planner, maps, metric, options, config = key
-        grid, sensor = _geometry(config, modality)
-        mapper = build_mapper(maps, grid, sensor, metric)
+        cfg = load_config(config)
+        grid, sensor = cfg.grid_geometry, cfg.sensor_for(modality)
+        mapper = build_mapper(maps, grid, sensor, metric, cfg.maps.symmetry)
         kw = dict(options) if planner == "ergodic" else {}
         _CACHE[key] = (grid, sensor, mapper, make_planner(planner, grid, sensor, mapper, **kw))
     return _CACHE[key]

@@ -92,3 +92,15 @@ def test_report_writes_markdown_and_png(tmp_path, capsys):
 def test_bad_planner_option():
     with pytest.raises(ValueError, match="KEY=VALUE"):
         es.parse_options(["horizon"])
+
+
+@pytest.mark.parametrize("symmetry", ["d4", "none"])
+def test_network_rows_follow_the_configs_maps_symmetry(tmp_path, symmetry):
+    path = tmp_path / "c.yaml"
+    path.write_text(f"maps: {{symmetry: {symmetry}}}\n")
+    key = ("bearing", "ergodic", "network", "mutual", (), str(path))
+    try:
+        _, _, mapper, _ = es._setup(key)
+    finally:
+        es._CACHE.pop(key, None)
+    assert mapper.symmetry == symmetry
