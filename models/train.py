@@ -491,6 +491,7 @@ def train_case(grid: Grid, sensor: Sensor, metric: str, kind: str, *, seed: int 
         "searches": dict(spec.counts),
         "steps": steps,
         "samples_train": int(len(train_idx)),
+        "samples_visited_per_epoch": int(len(visits)),
         "samples_val": int(len(val_idx)),
         "settings": asdict(settings),
         "history": history,

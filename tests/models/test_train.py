@@ -41,3 +41,21 @@ def test_search_steps_count_from_each_search_start():
     for L in lengths:
         want += list(range(L))
     assert np.array_equal(search_steps(search), want)
+
+
+@pytest.mark.parametrize("repeat", [1, 3])
+def test_late_repeat_visits_late_greedy_beliefs_more_often(tmp_path, repeat):
+    from models.train import TrainSettings, train_case
+    from onboard.config import Config
+
+    cfg = Config()
+    settings = TrainSettings(epochs=1, threads=1, late_repeat=repeat, late_step=2)
+    summary = train_case(cfg.grid_geometry, cfg.sensor_for("bearing"), "mutual", "coef",
+                         dry_run=True, out_dir=tmp_path, settings=settings, progress=False)
+    # Dry runs fly 5 steps from 2 greedy searches: steps 2-4 of each one in the training split
+    # come back ``repeat - 1`` more times.
+    extra = summary["samples_visited_per_epoch"] - summary["samples_train"]
+    if repeat == 1:
+        assert extra == 0
+    else:
+        assert extra in {(repeat - 1) * 3 * k for k in (1, 2)}
