@@ -10,6 +10,7 @@ normalisation), ``fourier_order``, ``coef_mean`` / ``coef_scale`` (coefficient n
 
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -23,6 +24,40 @@ from onboard.sensors import Sensor
 
 MODELS_DIR = Path(__file__).resolve().parent
 SYMMETRIES = ("none", "d4")  # Inference: the network as trained, or averaged over D4
+
+
+class _Featurised(torch.nn.Module):
+    """Input features then the network: one module, so that one frozen graph holds both."""
+
+    def __init__(self, features: BeliefFeatures, net: torch.nn.Module):
+        super().__init__()
+        self.features = features
+        self.net = net
+
+    def forward(self, beliefs: torch.Tensor) -> torch.Tensor:
+        return self.net(self.features(beliefs))
+
+
+def frozen(module: torch.nn.Module, example: torch.Tensor) -> torch.nn.Module:
+    """``module`` traced on ``example`` and frozen (weights folded in as constants).
+
+    The same kernels on the same numbers as eager mode (``tests/models/test_inference.py``
+    checks bit-equality) without the Python between the layers: a single-belief inference
+    costs about 0.8 of the eager one (measured on the six shipped networks, interleaved in one
+    process). The networks have no data-dependent control flow, so the trace is the whole
+    computation.
+
+    TorchScript is deprecated in favour of ``torch.compile``, which on the CPU needs a C++
+    toolchain on the vehicle and seconds per network at start, and ``torch.export``'s graphs
+    ran slower than eager here (about 1.35x). So the warning is silenced, and a torch without
+    TorchScript gets the eager module back.
+    """
+    jit = getattr(torch, "jit", None)
+    if not (hasattr(jit, "trace") and hasattr(jit, "freeze")):
+        return module.eval()
+    with warnings.catch_warnings(), torch.inference_mode(False), torch.no_grad():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        return jit.freeze(jit.trace(module.eval(), example))
 
 
 class CheckpointMismatch(ValueError):
@@ -132,6 +167,13 @@ class Inference:
         if symmetry == "d4" and self.modality == "fov" and self.headings % 4:
             raise ValueError(f"symmetry 'd4' needs FOV headings divisible by 4, {self.source} "
                              f"has {self.headings} (use symmetry 'none')")
+        # The inference paths run frozen graphs: belief -> output for one belief, features ->
+        # output for the batch of eight D4 views (``raw`` keeps the eager network for batches).
+        one = torch.full((1, self.n, self.n), 1.0 / self.n**2)
+        self._single = frozen(_Featurised(self.features, self.net), one)
+        self._views = None
+        if symmetry == "d4":
+            self._views = frozen(self.net, self.features(one).expand(8, -1, -1, -1).contiguous())
         if self.kind == "coef":
             self._mean = ckpt["coef_mean"]
             self._scale = ckpt["coef_scale"]
@@ -144,11 +186,15 @@ class Inference:
         check_compatible(ckpt, grid, sensor, metric, fourier_order, source=str(path))
         return cls(ckpt, source=str(path), symmetry=symmetry)
 
-    def _input(self, belief: np.ndarray) -> torch.Tensor:
+    def _belief(self, belief: np.ndarray) -> torch.Tensor:
+        """``(1, n, n)`` float32 tensor of one belief."""
         b = np.array(belief, dtype=np.float32)  # a copy: torch wants writable memory
         if b.shape != (self.n, self.n):
             raise ValueError(f"belief must have shape ({self.n}, {self.n}), got {b.shape}")
-        return self.features(torch.from_numpy(b)[None])
+        return torch.from_numpy(b)[None]
+
+    def _input(self, belief: np.ndarray) -> torch.Tensor:
+        return self.features(self._belief(belief))
 
     def raw(self, beliefs: torch.Tensor) -> torch.Tensor:
         """Batch forward on ``(B, n, n)`` float32 beliefs (log-map or normalised coefficients)."""
@@ -160,9 +206,9 @@ class Inference:
             raise ValueError(f"{self.source} is a coefficient network, not a map network")
         with torch.inference_mode():
             if self.symmetry == "d4":
-                log_q = symmetrised_log_maps(self.net, self._input(belief), self.modality)
+                log_q = symmetrised_log_maps(self._views, self._input(belief), self.modality)
             else:
-                log_q = self.net(self._input(belief))[0]
+                log_q = self._single(self._belief(belief))[0]
         q = np.exp(log_q.numpy().astype(np.float64))
         return q / q.sum()
 
@@ -171,10 +217,10 @@ class Inference:
             raise ValueError(f"{self.source} is a map network, not a coefficient network")
         with torch.inference_mode():
             if self.symmetry == "d4":
-                y = symmetrised_vectors(self.net, self._input(belief), self.modality,
+                y = symmetrised_vectors(self._views, self._input(belief), self.modality,
                                         self.order, self._mean, self._scale, self.q_step)
             else:
-                y = self.net(self._input(belief))[0]
+                y = self._single(self._belief(belief))[0]
             y = y * self._scale + self._mean
         return self.decode(y.numpy())
 

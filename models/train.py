@@ -56,6 +56,7 @@ TRAIN_COUNTS = {
 # the first networks.
 EXTRA_GREEDY = {"bearing": 4800, "fov": 1500}
 DRY_RUN_COUNTS = {"greedy": 2, "random": 1, "lawnmower": 1}
+SCHEDULES = ("plateau", "cosine")  # TrainSettings.schedule
 
 
 def default_net(kind: str, modality: str, grid: Grid, order: int,
@@ -100,6 +101,11 @@ class TrainSettings:
     # times per epoch.
     late_repeat: int = 1
     late_step: int = 10
+    # "plateau": halve the rate after two epochs without a better validation loss, stop early
+    # after ``patience``. "cosine": anneal the rate from ``lr`` to zero along a half cosine of
+    # the phase's time budget (or its epochs, whichever runs out first), every batch, and train
+    # to the end of it; the best validation epoch is still the one kept.
+    schedule: str = "plateau"
 
 
 def default_settings(kind: str, modality: str) -> TrainSettings:
@@ -135,7 +141,8 @@ def _batches(n: int, batch: int, gen: torch.Generator | None):
 def fit(net, loss_fn, x, y, x_val, y_val, settings: TrainSettings, gen: torch.Generator,
         progress: bool = True, label: str = "", augment=None, first_epoch: int = 1,
         time_offset_s: float = 0.0):
-    """Adam with a plateau schedule and early stopping; returns the history (best weights kept).
+    """Adam with ``settings.schedule`` (plateau and early stopping, or a cosine anneal over the
+    time budget); returns the history (best weights kept).
 
     ``augment(x, y, element)`` transforms a training batch by a D4 element drawn from ``gen``
     (validation batches are left as they are). Stops after ``settings.epochs`` epochs, after
@@ -147,18 +154,30 @@ def fit(net, loss_fn, x, y, x_val, y_val, settings: TrainSettings, gen: torch.Ge
 
     from models.augment import ELEMENTS
 
+    if settings.schedule not in SCHEDULES:
+        raise ValueError(f"schedule must be one of {SCHEDULES}, got {settings.schedule!r}")
+    cosine = settings.schedule == "cosine"
     opt = torch.optim.Adam(net.parameters(), lr=settings.lr, weight_decay=settings.weight_decay)
     sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, factor=0.5, patience=1)
+    steps = math.ceil(len(x) / settings.batch)
+
+    def anneal(epoch_done: float) -> None:
+        """Cosine rate at the larger of the time and epoch fractions of the phase done."""
+        frac = max((time.perf_counter() - t0) / settings.time_budget_s,
+                   epoch_done / settings.epochs) if settings.time_budget_s > 0 else 1.0
+        for group in opt.param_groups:
+            group["lr"] = settings.lr * 0.5 * (1.0 + math.cos(math.pi * min(frac, 1.0)))
     best, best_state, since_best = math.inf, None, 0
     history = []
     t0 = time.perf_counter()
     for epoch in range(first_epoch, first_epoch + settings.epochs):
         net.train()
         total, count = 0.0, 0
-        steps = math.ceil(len(x) / settings.batch)
         bar = tqdm(_batches(len(x), settings.batch, gen), total=steps, leave=False,
                    desc=f"{label} epoch {epoch}", disable=not progress)
-        for idx in bar:
+        for step, idx in enumerate(bar):
+            if cosine:
+                anneal(epoch - first_epoch + step / steps)
             xb, yb = x[idx], y[idx]
             if augment is not None:
                 g = ELEMENTS[int(torch.randint(len(ELEMENTS), (1,), generator=gen))]
@@ -175,7 +194,8 @@ def fit(net, loss_fn, x, y, x_val, y_val, settings: TrainSettings, gen: torch.Ge
                 float(loss_fn(net(x_val[i]), y_val[i])) * len(i)
                 for i in _batches(len(x_val), 512, None)
             ) / len(x_val)
-        sched.step(val)
+        if not cosine:
+            sched.step(val)
         elapsed = time.perf_counter() - t0
         improved = val < best
         if improved:
@@ -183,13 +203,13 @@ def fit(net, loss_fn, x, y, x_val, y_val, settings: TrainSettings, gen: torch.Ge
             best_state = {k: v.detach().clone() for k, v in net.state_dict().items()}
         else:
             since_best += 1
-        history.append({"epoch": epoch, "train": total / count, "val": val,
-                        "time_s": time_offset_s + elapsed})
         lr = opt.param_groups[0]["lr"]
+        history.append({"epoch": epoch, "train": total / count, "val": val,
+                        "time_s": time_offset_s + elapsed, "lr": lr})
         msg = (f"{label} epoch {epoch:3d}  train {total / count:.5f}  val {val:.5f}"
                f"{'  *' if improved else ''}  lr {lr:.1e}  {time_offset_s + elapsed:.0f} s")
         log.info(msg)
-        if since_best >= settings.patience:
+        if since_best >= settings.patience and not cosine:
             log.info("%s early stop: no improvement for %d epochs", label, settings.patience)
             break
         done = epoch - first_epoch + 1
@@ -427,7 +447,8 @@ def train_case(grid: Grid, sensor: Sensor, metric: str, kind: str, *, seed: int 
         basis = basis_for(grid, sensor, r2_order, se2_order)
         phases = [(settings.coef_loss, settings)]
         if settings.warmup_epochs and init_from is None:
-            warmup = replace(settings, epochs=settings.warmup_epochs, lr=settings.warmup_lr)
+            warmup = replace(settings, epochs=settings.warmup_epochs, lr=settings.warmup_lr,
+                             schedule="plateau")  # the anneal is the main phase's
             phases.insert(0, (settings.warmup_loss, warmup))
         losses = {name: coefficient_loss(name, basis, mean, scale, q_step) for name, _ in phases}
         mean_t = torch.from_numpy(mean)

@@ -32,6 +32,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--coef-loss", default=None, choices=["l1", "mse", "kl"],
                         help="coefficient loss: l1 (paper), mse, or kl "
                         "(reconstruction KL + 0.1 L1; cosine or SE(2) basis)")
+    parser.add_argument("--schedule", default=None, choices=["plateau", "cosine"],
+                        help="learning rate: halve on a validation plateau and stop early, or "
+                        "anneal along a half cosine of the time budget")
     parser.add_argument("--init", default=None, metavar="CKPT",
                         help="fine-tune: start from this checkpoint's weights")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
@@ -54,7 +57,8 @@ def run(args) -> int:
         return 2
     overrides = {k: v for k, v in (("epochs", args.epochs), ("time_budget_s", args.time_budget_s),
                                    ("coef_loss", args.coef_loss), ("threads", args.threads),
-                                   ("lr", args.lr), ("weight_decay", args.weight_decay))
+                                   ("lr", args.lr), ("weight_decay", args.weight_decay),
+                                   ("schedule", args.schedule))
                  if v is not None}
     if args.controllers:
         overrides["controllers"] = tuple(args.controllers.split(","))

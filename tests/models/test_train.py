@@ -1,7 +1,10 @@
-"""Training helpers: rows gathered across data sets, in-place normalisation."""
+"""Training helpers: rows gathered across data sets, in-place normalisation, schedules."""
+
+import math
 
 import numpy as np
 import pytest
+import torch
 
 from models.train import _normalise, _RowSource
 
@@ -59,3 +62,30 @@ def test_late_repeat_visits_late_greedy_beliefs_more_often(tmp_path, repeat):
         assert extra == 0
     else:
         assert extra in {(repeat - 1) * 3 * k for k in (1, 2)}
+
+
+@pytest.mark.parametrize("schedule", ["cosine", "plateau"])
+def test_fit_schedules(schedule):
+    """cosine: the rate follows ``lr (1 + cos(pi f)) / 2``, ``f`` the fraction of the epochs
+    done at the epoch's last batch (the time budget here is too long to bind), and training
+    runs every epoch even when validation only gets worse. plateau: the rate halves after two
+    epochs without improvement, and training stops after ``patience``."""
+    from models.train import TrainSettings, fit
+
+    gen = torch.Generator().manual_seed(0)
+    x = torch.randn(40, 3)
+    net = torch.nn.Linear(3, 1)
+    # Validation targets the training cannot reach: after the first epoch it only worsens.
+    y, y_val = x.sum(1, keepdim=True), -100.0 * x[:8].sum(1, keepdim=True)
+    settings = TrainSettings(epochs=6, batch=10, lr=1e-2, patience=3, time_budget_s=1e9,
+                             schedule=schedule)
+    history = fit(net, lambda p, t: ((p - t) ** 2).mean(), x, y, x[:8], y_val, settings, gen,
+                  progress=False)
+    lrs = [h["lr"] for h in history]
+    if schedule == "cosine":
+        assert len(history) == 6
+        want = [1e-2 * 0.5 * (1 + math.cos(math.pi * (e + 3 / 4) / 6)) for e in range(6)]
+        np.testing.assert_allclose(lrs, want, rtol=1e-6)
+    else:
+        assert len(history) < 6
+        assert lrs[0] == 1e-2 and min(lrs) < 1e-2
