@@ -106,6 +106,9 @@ class TrainSettings:
     # the phase's time budget (or its epochs, whichever runs out first), every batch, and train
     # to the end of it; the best validation epoch is still the one kept.
     schedule: str = "plateau"
+    # Seed of the initial weights, the batch order and the augmentation; None: the data seed.
+    # Another value on the same data measures a recipe's run-to-run scatter.
+    init_seed: int | None = None
 
 
 def default_settings(kind: str, modality: str) -> TrainSettings:
@@ -465,12 +468,13 @@ def train_case(grid: Grid, sensor: Sensor, metric: str, kind: str, *, seed: int 
         init = read_checkpoint(init_from)
         check_compatible(init, grid, sensor, metric, order, source=str(init_from))
         cfg = type(cfg)(**init["net_config"])
+    run_seed = seed if settings.init_seed is None else settings.init_seed
     with torch.random.fork_rng():
-        torch.manual_seed(seed)
+        torch.manual_seed(run_seed)
         net = build(kind, asdict(cfg))
     if init is not None:
         net.load_state_dict(init["state_dict"])
-    gen = torch.Generator().manual_seed(seed)
+    gen = torch.Generator().manual_seed(run_seed)
     t0 = time.perf_counter()
     x_train, x_val = x_all[train_idx[visits]], x_all[val_idx]
     if len(visits) > len(train_idx):
@@ -678,9 +682,12 @@ def write_card(path: Path, ckpt: Path, kind, modality, metric, cfg: dict, meta: 
         )
     lines += ["", "## Validation"]
     lines += [f"- {k}: {v:.6g}" for k, v in m.items() if isinstance(v, float)]
-    lines += ["", "| epoch | loss | train | val | time s |", "|---|---|---|---|---|"]
-    lines += [f"| {h['epoch']} | {h.get('loss', '')} | {h['train']:.6g} | {h['val']:.6g} "
-              f"| {h['time_s']:.0f} |" for h in meta["history"]]
+    lines += ["", "| epoch | loss | train | val | time s | lr at its end |",
+              "|---|---|---|---|---|---|"]
+    for h in meta["history"]:
+        lr = f"{h['lr']:.2g}" if "lr" in h else ""  # recorded since the cosine schedule
+        lines.append(f"| {h['epoch']} | {h.get('loss', '')} | {h['train']:.6g} | "
+                     f"{h['val']:.6g} | {h['time_s']:.0f} | {lr} |")
     if tried:
         lines += ["", "## Sizes tried", tried]
     path.write_text("\n".join(lines) + "\n")

@@ -35,6 +35,10 @@ def add_arguments(parser) -> None:
     parser.add_argument("--schedule", default=None, choices=["plateau", "cosine"],
                         help="learning rate: halve on a validation plateau and stop early, or "
                         "anneal along a half cosine of the time budget")
+    parser.add_argument("--init-seed", type=int, default=None,
+                        help="seed of the initial weights, batch order and augmentation "
+                        "(default: --seed); another value on the same data measures the "
+                        "run-to-run scatter")
     parser.add_argument("--init", default=None, metavar="CKPT",
                         help="fine-tune: start from this checkpoint's weights")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
@@ -58,7 +62,7 @@ def run(args) -> int:
     overrides = {k: v for k, v in (("epochs", args.epochs), ("time_budget_s", args.time_budget_s),
                                    ("coef_loss", args.coef_loss), ("threads", args.threads),
                                    ("lr", args.lr), ("weight_decay", args.weight_decay),
-                                   ("schedule", args.schedule))
+                                   ("schedule", args.schedule), ("init_seed", args.init_seed))
                  if v is not None}
     if args.controllers:
         overrides["controllers"] = tuple(args.controllers.split(","))

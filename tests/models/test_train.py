@@ -89,3 +89,23 @@ def test_fit_schedules(schedule):
     else:
         assert len(history) < 6
         assert lrs[0] == 1e-2 and min(lrs) < 1e-2
+
+
+def test_init_seed_changes_the_run_not_the_data(tmp_path):
+    """The same ``init_seed`` trains the same weights; another one, on the same data and
+    split, other weights."""
+    from models.checkpoint import read_checkpoint
+    from models.train import TrainSettings, train_case
+    from onboard.config import Config
+
+    cfg = Config()
+    runs = {}
+    for name, init_seed in (("a", None), ("b", 0), ("c", 5)):
+        summary = train_case(cfg.grid_geometry, cfg.sensor_for("bearing"), "mutual", "map",
+                             dry_run=True, out_dir=tmp_path / name, progress=False,
+                             settings=TrainSettings(epochs=1, threads=1, init_seed=init_seed))
+        runs[name] = (summary, read_checkpoint(summary["path"])["state_dict"])
+    (a, wa), (_, wb), (c, wc) = runs["a"], runs["b"], runs["c"]
+    assert a["data_key"] == c["data_key"] and a["samples_val"] == c["samples_val"]
+    assert all(torch.equal(wa[k], wb[k]) for k in wa)
+    assert not all(torch.equal(wa[k], wc[k]) for k in wa)
