@@ -114,15 +114,17 @@ class TrainSettings:
 def default_settings(kind: str, modality: str) -> TrainSettings:
     """Per-case defaults that worked: the FOV map needs a gentler rate; coefficient networks
     warm up on L1 (bearing) or MSE (FOV, which stalls on L1), then train on the evaluation's
-    reconstruction KL."""
+    reconstruction KL with the rate annealed over the time that is left (all three were still
+    improving when the 840 s ran out; the anneal lowered their validation reconstruction KL by
+    12-22 %, see the cards)."""
     if modality == "fov" and kind == "map":
         return TrainSettings(lr=5e-4)
     if modality == "fov" and kind == "coef":
         return TrainSettings(coef_loss="kl", warmup_loss="mse", warmup_epochs=12,
-                             warmup_lr=5e-4, lr=2e-4)
+                             warmup_lr=5e-4, lr=2e-4, schedule="cosine")
     if kind == "coef":  # the KL phase diverged at 2e-3; late greedy beliefs twice per epoch
         return TrainSettings(coef_loss="kl", warmup_loss="l1", warmup_epochs=4, lr=3e-4,
-                             late_repeat=2)
+                             late_repeat=2, schedule="cosine")
     return TrainSettings()
 
 
@@ -569,6 +571,24 @@ ARCH_NOTES = {
 
 
 SIZES_TRIED = """\
+Fifth round (the three coefficient networks; the maps are the third round's): the same
+recipes as the fourth round with the rate of the KL phase annealed along a half cosine of the
+time left (`schedule="cosine"`) instead of halved on validation plateaus; every earlier run was
+still improving when its 840 s ran out. One run each from scratch on a slower machine than the
+earlier rounds' (one thread, two at a time for bearing; FOV alone on two threads). D(phi~ ||
+phi~_nn) on the 2 000 beliefs of the 100 greedy evaluation searches, single pass / D4-averaged,
+and the validation reconstruction KL:
+
+- Fisher: fourth round 0.0110 / 0.0072 (validation 0.0086); cosine 0.0092 / 0.0064 (0.0068,
+  shipped); the same recipe with another initialisation, batch order and augmentation
+  (`--init-seed 1`) 0.0100 / 0.0067 (0.0072). That pair is the one measured run-to-run
+  scatter: 8 % on the evaluation, 6 % on validation.
+- MI: fourth round 0.0196 / 0.0147 (0.0064); cosine 0.0188 / 0.0149 (0.0053, shipped).
+- FOV: third round 0.0581 / 0.0505 (0.033); cosine 0.0538 / 0.0492 (0.029, shipped).
+- Map networks with the cosine schedule: bearing MI 0.0252 / 0.0204 -> 0.0238 / 0.0188
+  (kl_map), bearing Fisher 0.0410 / 0.0325 -> 0.0421 / 0.0356, FOV validation 0.0272 ->
+  0.0319 (17 epochs in the time against 20). Within the scatter or worse: not taken.
+
 Fourth round (the two bearing coefficient networks; the other four are the third round's):
 one `onboard train` run from scratch each, same protocol as below. Late greedy beliefs
 (step >= 10, the concentrated ones that dominate the error) visited twice per epoch
