@@ -89,7 +89,8 @@ class MapsConfig:
     # d4 flies better: `onboard evaluate-search --searches 50 --seed 0`, ergodic planner,
     # median time to a 10 m radius with network maps, none -> d4 (exact maps): FOV 36.5 ->
     # 33.5 s (33.0), p90 error 4.59 -> 4.16 m (4.45); bearing 18.0 -> 17.0 s (18.0), and with
-    # the fourth-round bearing coefficient networks 18.0 s, p90 4.45 m (4.29).
+    # the fourth-round bearing coefficient networks 18.0 s, p90 4.45 m (4.29), the fifth-round
+    # ones 17.0 s, p90 4.52 m.
     symmetry: Literal["d4", "none"] = "d4"
 
 

@@ -65,7 +65,7 @@ class ExactMapper:
 # `onboard evaluate-search --modality fov --searches 50 --seed 0`, ergodic planner: median time
 # to a 10 m radius 38.5 s with the FOV coefficient network, 36.5 s with projected network maps
 # (exact maps 33.0 s); p90 error 6.4 m -> 4.6 m. Bearing planning is at parity with exact maps
-# either way (18.0 s), so it keeps the 0.3 ms coefficient network.
+# with its coefficient network (17.0-18.0 s against 18.0 s), so it keeps that cheaper one.
 NETWORK_COEFFICIENTS = {"bearing": "network", "fov": "projected"}
 
 
