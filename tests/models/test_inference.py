@@ -46,3 +46,12 @@ def test_frozen_inference_equals_the_eager_network(dry_models, config, modality,
             y = (want * net._scale + net._mean).numpy()
             np.testing.assert_array_equal(net.coefficients(belief), net.decode(y))
 
+
+
+def test_frozen_falls_back_to_the_eager_module_without_torchscript(monkeypatch):
+    from models.checkpoint import frozen
+
+    module = torch.nn.Linear(2, 2)
+    assert isinstance(frozen(module, torch.zeros(1, 2)), torch.jit.ScriptModule)
+    monkeypatch.delattr(torch.jit, "freeze")
+    assert frozen(module, torch.zeros(1, 2)) is module
