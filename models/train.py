@@ -588,6 +588,9 @@ and the validation reconstruction KL:
 - Map networks with the cosine schedule: bearing MI 0.0252 / 0.0204 -> 0.0238 / 0.0188
   (kl_map), bearing Fisher 0.0410 / 0.0325 -> 0.0421 / 0.0356, FOV validation 0.0272 ->
   0.0319 (17 epochs in the time against 20). Within the scatter or worse: not taken.
+- FOV coefficients with a 64-wide bottleneck (output layer 2.7 MB instead of 4.1 MB), for
+  the 0.5 ms budget: 0.42 against 0.47 ms a call (interleaved, one process), validation
+  0.061 against 0.047; not taken.
 
 Fourth round (the two bearing coefficient networks; the other four are the third round's):
 one `onboard train` run from scratch each, same protocol as below. Late greedy beliefs
