@@ -165,6 +165,9 @@ def fit(net, loss_fn, x, y, x_val, y_val, settings: TrainSettings, gen: torch.Ge
     opt = torch.optim.Adam(net.parameters(), lr=settings.lr, weight_decay=settings.weight_decay)
     sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, factor=0.5, patience=1)
     steps = math.ceil(len(x) / settings.batch)
+    best, best_state, since_best = math.inf, None, 0
+    history = []
+    t0 = time.perf_counter()
 
     def anneal(epoch_done: float) -> None:
         """Cosine rate at the larger of the time and epoch fractions of the phase done."""
@@ -172,9 +175,7 @@ def fit(net, loss_fn, x, y, x_val, y_val, settings: TrainSettings, gen: torch.Ge
                    epoch_done / settings.epochs) if settings.time_budget_s > 0 else 1.0
         for group in opt.param_groups:
             group["lr"] = settings.lr * 0.5 * (1.0 + math.cos(math.pi * min(frac, 1.0)))
-    best, best_state, since_best = math.inf, None, 0
-    history = []
-    t0 = time.perf_counter()
+
     for epoch in range(first_epoch, first_epoch + settings.epochs):
         net.train()
         total, count = 0.0, 0
