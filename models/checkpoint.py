@@ -167,13 +167,14 @@ class Inference:
         if symmetry == "d4" and self.modality == "fov" and self.headings % 4:
             raise ValueError(f"symmetry 'd4' needs FOV headings divisible by 4, {self.source} "
                              f"has {self.headings} (use symmetry 'none')")
-        # The inference paths run frozen graphs: belief -> output for one belief, features ->
-        # output for the batch of eight D4 views (``raw`` keeps the eager network for batches).
+        # The inference path runs one frozen graph: belief -> output for the single pass,
+        # features -> outputs for the batch of eight D4 views (``raw`` keeps the eager network
+        # for batches of any size).
         one = torch.full((1, self.n, self.n), 1.0 / self.n**2)
-        self._single = frozen(_Featurised(self.features, self.net), one)
-        self._views = None
         if symmetry == "d4":
             self._views = frozen(self.net, self.features(one).expand(8, -1, -1, -1).contiguous())
+        else:
+            self._single = frozen(_Featurised(self.features, self.net), one)
         if self.kind == "coef":
             self._mean = ckpt["coef_mean"]
             self._scale = ckpt["coef_scale"]
