@@ -158,3 +158,53 @@ def symmetrised_vectors(net, features: torch.Tensor, modality: str, order: int,
         for i, g in enumerate(ELEMENTS)
     ])
     return back.mean(dim=0)
+
+
+# --- Canonicalisation: one orientation per belief ------------------------------------------
+#
+# Instead of averaging over the eight views, move each belief to a canonical orientation
+# before the network and move the output back after it: the element ``g`` that puts the
+# belief's mean into one octant of the field (``2 m_row + m_col`` largest over the eight
+# images, ``m`` the mean's offset from the centre in cells, which picks
+# ``m_row >= m_col >= 0``). A network trained on canonical beliefs only has to learn an eighth
+# of the input space, and ``g^-1 . net(g . belief)`` is exactly equivariant (up to the choice
+# on the octant's edges) at the cost of one inference.
+
+
+@lru_cache(maxsize=8)
+def _moment_weights(n: int) -> torch.Tensor:
+    """``(8, 2, n * n)`` float64: row ``e`` gives the mean's (row, column) offset of
+    ``ELEMENTS[e] . b`` as a dot product with ``b`` (``<g . b, R> = <b, g^-1 . R>``, the grid
+    transform being a permutation)."""
+    centre = (n - 1) / 2.0
+    idx = torch.arange(n, dtype=torch.float64) - centre
+    rows, cols = idx[:, None].expand(n, n), idx[None, :].expand(n, n)
+    out = []
+    for g in ELEMENTS:
+        back = inverse(g)
+        out.append(torch.stack([transform_features(rows, back).reshape(-1),
+                                transform_features(cols, back).reshape(-1)]))
+    return torch.stack(out)
+
+
+def canonical_elements(beliefs: torch.Tensor) -> torch.Tensor:
+    """``(B, n, n)`` beliefs (any positive scale) -> ``(B,)`` indices into ``ELEMENTS`` of the
+    element that moves each belief to its canonical orientation."""
+    b = beliefs.to(torch.float64).reshape(beliefs.shape[0], -1)
+    b = b / b.sum(dim=1, keepdim=True)
+    m = torch.einsum("bx,eix->bei", b, _moment_weights(beliefs.shape[-1]))
+    return torch.argmax(2.0 * m[..., 0] + m[..., 1], dim=1)
+
+
+def per_element(x: torch.Tensor, elements: torch.Tensor, fn) -> torch.Tensor:
+    """``fn(x[rows], g)`` for each group of rows sharing an element, stacked back in order."""
+    out = None
+    for e, g in enumerate(ELEMENTS):
+        rows = torch.nonzero(elements == e).squeeze(1)
+        if len(rows) == 0:
+            continue
+        part = fn(x[rows], g)
+        if out is None:
+            out = x.new_empty((len(x), *part.shape[1:]))
+        out[rows] = part
+    return out if out is not None else x

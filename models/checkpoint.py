@@ -16,7 +16,17 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from models.augment import symmetrised_log_maps, symmetrised_vectors
+from models.augment import (
+    ELEMENTS,
+    canonical_elements,
+    inverse,
+    per_element,
+    symmetrised_log_maps,
+    symmetrised_vectors,
+    transform_coefficients,
+    transform_features,
+    transform_maps,
+)
 from models.coefs import from_vector
 from models.nets import BeliefFeatures, build
 from onboard.geometry import Grid
@@ -102,7 +112,8 @@ def check_compatible(ckpt: dict, grid: Grid, sensor: Sensor, metric: str | None 
 def save_checkpoint(path: Path, net: torch.nn.Module, *, kind: str, modality: str, metric: str,
                     grid: Grid, sensor: Sensor, features: BeliefFeatures, fourier_order: int,
                     coef_mean: np.ndarray | None = None, coef_scale: float | None = None,
-                    coef_q_step: int = 1, meta: dict | None = None) -> None:
+                    coef_q_step: int = 1, canonical: bool = False,
+                    meta: dict | None = None) -> None:
     from dataclasses import asdict
 
     ckpt = {
@@ -119,6 +130,7 @@ def save_checkpoint(path: Path, net: torch.nn.Module, *, kind: str, modality: st
         "coef_mean": None if coef_mean is None else torch.as_tensor(coef_mean, dtype=torch.float32),
         "coef_scale": None if coef_scale is None else float(coef_scale),
         "coef_q_step": int(coef_q_step),
+        "canonical": bool(canonical),
         "meta": meta or {},
     }
     path = Path(path)
@@ -145,6 +157,11 @@ class Inference:
     ``symmetry="d4"`` averages the network over the field's eight rotations and reflections
     (``models.augment.symmetrised_log_maps`` / ``symmetrised_vectors``): one batch of eight,
     more accurate, 3-5 times the time of a single inference.
+
+    A network trained on canonical beliefs (``canonical`` in the checkpoint,
+    ``TrainSettings.canonical``) is always run on the belief moved to its canonical orientation,
+    its output moved back (``models.augment.canonical_elements``). That is already exactly
+    equivariant, so ``"d4"`` runs it once too (the eight views would all give the same input).
     """
 
     def __init__(self, ckpt: dict, source: str = "checkpoint", symmetry: str = "none"):
@@ -171,7 +188,8 @@ class Inference:
         # features -> outputs for the batch of eight D4 views (``raw`` keeps the eager network
         # for batches of any size).
         one = torch.full((1, self.n, self.n), 1.0 / self.n**2)
-        if symmetry == "d4":
+        self.canonical = bool(ckpt.get("canonical", False))  # absent before canonical networks
+        if symmetry == "d4" and not self.canonical:
             self._views = frozen(self.net, self.features(one).expand(8, -1, -1, -1).contiguous())
         else:
             self._single = frozen(_Featurised(self.features, self.net), one)
@@ -198,15 +216,36 @@ class Inference:
         return self.features(self._belief(belief))
 
     def raw(self, beliefs: torch.Tensor) -> torch.Tensor:
-        """Batch forward on ``(B, n, n)`` float32 beliefs (log-map or normalised coefficients)."""
+        """Batch forward on ``(B, n, n)`` float32 beliefs (log-map or normalised coefficients,
+        in the beliefs' own orientation)."""
         with torch.inference_mode():
-            return self.net(self.features(beliefs))
+            if not self.canonical:
+                return self.net(self.features(beliefs))
+            elements = canonical_elements(beliefs)
+            y = self.net(self.features(per_element(beliefs, elements, transform_features)))
+            return per_element(y, elements, self._unmove)
+
+    def _unmove(self, y: torch.Tensor, g) -> torch.Tensor:
+        """Network outputs ``(B, ...)`` for beliefs moved by ``g``, moved back."""
+        back = inverse(g)
+        if self.kind == "map":
+            return transform_maps(y, back, self.modality)
+        return transform_coefficients(y, back, self.modality, self.order, self._mean,
+                                      self._scale, self.q_step)
+
+    def _run_canonical(self, belief: np.ndarray) -> torch.Tensor:
+        """One inference on the canonically oriented belief, the output moved back."""
+        b = self._belief(belief)
+        g = ELEMENTS[int(canonical_elements(b)[0])]
+        return self._unmove(self._single(transform_features(b, g).contiguous()), g)[0]
 
     def map(self, belief: np.ndarray) -> np.ndarray:
         if self.kind != "map":
             raise ValueError(f"{self.source} is a coefficient network, not a map network")
         with torch.inference_mode():
-            if self.symmetry == "d4":
+            if self.canonical:
+                log_q = self._run_canonical(belief)
+            elif self.symmetry == "d4":
                 log_q = symmetrised_log_maps(self._views, self._input(belief), self.modality)
             else:
                 log_q = self._single(self._belief(belief))[0]
@@ -217,7 +256,9 @@ class Inference:
         if self.kind != "coef":
             raise ValueError(f"{self.source} is a map network, not a coefficient network")
         with torch.inference_mode():
-            if self.symmetry == "d4":
+            if self.canonical:
+                y = self._run_canonical(belief)
+            elif self.symmetry == "d4":
                 y = symmetrised_vectors(self._views, self._input(belief), self.modality,
                                         self.order, self._mean, self._scale, self.q_step)
             else:

@@ -27,7 +27,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from models.augment import transform_coefficients, transform_features, transform_maps
+from models.augment import (
+    canonical_elements,
+    per_element,
+    transform_coefficients,
+    transform_features,
+    transform_maps,
+)
 from models.checkpoint import MODELS_DIR, checkpoint_path, save_checkpoint
 from models.coefs import (
     from_vector,
@@ -109,6 +115,10 @@ class TrainSettings:
     # Seed of the initial weights, the batch order and the augmentation; None: the data seed.
     # Another value on the same data measures a recipe's run-to-run scatter.
     init_seed: int | None = None
+    # Move every belief (and its target) to its canonical orientation
+    # (``models.augment.canonical_elements``) instead of augmenting: the network learns one
+    # octant of the input space, and inference canonicalises too (stored in the checkpoint).
+    canonical: bool = False
 
 
 def default_settings(kind: str, modality: str) -> TrainSettings:
@@ -418,7 +428,10 @@ def train_case(grid: Grid, sensor: Sensor, metric: str, kind: str, *, seed: int 
     features = BeliefFeatures()
     with torch.no_grad():
         x_all = torch.cat([features(beliefs[i : i + 4096]) for i in range(0, len(beliefs), 4096)])
+        elements = canonical_elements(beliefs) if settings.canonical else None
     del beliefs
+    if elements is not None:
+        x_all = per_element(x_all, elements, transform_features)
 
     extras = {}
     label = f"{modality}/{metric}/{kind}"
@@ -431,6 +444,9 @@ def train_case(grid: Grid, sensor: Sensor, metric: str, kind: str, *, seed: int 
 
         def augment(xb, yb, g):
             return transform_features(xb, g), transform_maps(yb, g, modality)
+
+        def move_targets(yb, g):
+            return transform_maps(yb, g, modality)
     else:
         coef_val = rows.gather(f"coef_{metric}", val_idx)
         if init_from is not None:  # a fine-tune keeps its checkpoint's layout
@@ -463,6 +479,13 @@ def train_case(grid: Grid, sensor: Sensor, metric: str, kind: str, *, seed: int 
             return (transform_features(xb, g),
                     transform_coefficients(yb, g, modality, order, mean_t, scale, q_step))
 
+        def move_targets(yb, g):
+            return transform_coefficients(yb, g, modality, order, mean_t, scale, q_step)
+
+    if elements is not None:
+        y_train = per_element(y_train, elements[train_idx], move_targets)
+        y_val = per_element(y_val, elements[val_idx], move_targets)
+
     cfg = net_config or default_net(kind, modality, grid, order, q_step, metric)
     init = None
     if init_from is not None:
@@ -471,6 +494,10 @@ def train_case(grid: Grid, sensor: Sensor, metric: str, kind: str, *, seed: int 
         init = read_checkpoint(init_from)
         check_compatible(init, grid, sensor, metric, order, source=str(init_from))
         cfg = type(cfg)(**init["net_config"])
+        was = bool(init.get("canonical", False))
+        if was != settings.canonical:
+            raise ValueError(f"{init_from} was trained with canonical={was}, this run has "
+                             f"canonical={settings.canonical}")
     run_seed = seed if settings.init_seed is None else settings.init_seed
     with torch.random.fork_rng():
         torch.manual_seed(run_seed)
@@ -488,7 +515,7 @@ def train_case(grid: Grid, sensor: Sensor, metric: str, kind: str, *, seed: int 
         phase = replace(phase, time_budget_s=max(settings.time_budget_s - spent, 0.0))
         part = fit(net, losses[name], x_train, y_train, x_val, y_val, phase, gen,
                    progress=progress, label=f"{label} [{name}]",
-                   augment=augment if settings.augment else None,
+                   augment=augment if settings.augment and not settings.canonical else None,
                    first_epoch=len(history) + 1, time_offset_s=spent)
         history += [{**h, "loss": name} for h in part]
     train_s = time.perf_counter() - t0
@@ -502,8 +529,9 @@ def train_case(grid: Grid, sensor: Sensor, metric: str, kind: str, *, seed: int 
         out = net(x_val[sub]).numpy()
     if kind == "coef":
         kls = []
-        for pos, y in zip(sub, out, strict=True):
-            truth = from_vector(vec_val[pos], modality, order, q_step)
+        truths = y_val[sub].numpy() * extras["coef_scale"] + extras["coef_mean"]  # as net sees
+        for truth_vec, y in zip(truths, out, strict=True):
+            truth = from_vector(truth_vec, modality, order, q_step)
             pred = from_vector(y * extras["coef_scale"] + extras["coef_mean"], modality, order,
                                q_step)
             kls.append(reconstruction_kl(basis, truth, pred))
@@ -534,7 +562,8 @@ def train_case(grid: Grid, sensor: Sensor, metric: str, kind: str, *, seed: int 
     folder = Path(out_dir) if out_dir is not None else MODELS_DIR
     path = checkpoint_path(modality, metric, kind, folder)
     save_checkpoint(path, net, kind=kind, modality=modality, metric=metric, grid=grid,
-                    sensor=sensor, features=features, fourier_order=order, meta=meta, **extras)
+                    sensor=sensor, features=features, fourier_order=order, meta=meta,
+                    canonical=settings.canonical, **extras)
     write_card(path.with_suffix(".md"), path, kind, modality, metric, asdict(cfg), meta)
     log.info("%s wrote %s (%d parameters, %.0f s)", label, path, n_params, train_s)
     return {"path": str(path), **meta}

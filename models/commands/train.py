@@ -39,6 +39,10 @@ def add_arguments(parser) -> None:
                         help="seed of the initial weights, batch order and augmentation "
                         "(default: --seed); another value on the same data measures the "
                         "run-to-run scatter")
+    parser.add_argument("--canonical", action="store_true", default=None,
+                        help="train on beliefs moved to their canonical orientation (one of "
+                        "the field's eight symmetries, by the belief's mean) instead of "
+                        "augmenting; inference canonicalises too")
     parser.add_argument("--init", default=None, metavar="CKPT",
                         help="fine-tune: start from this checkpoint's weights")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
@@ -62,7 +66,8 @@ def run(args) -> int:
     overrides = {k: v for k, v in (("epochs", args.epochs), ("time_budget_s", args.time_budget_s),
                                    ("coef_loss", args.coef_loss), ("threads", args.threads),
                                    ("lr", args.lr), ("weight_decay", args.weight_decay),
-                                   ("schedule", args.schedule), ("init_seed", args.init_seed))
+                                   ("schedule", args.schedule), ("init_seed", args.init_seed),
+                                   ("canonical", args.canonical))
                  if v is not None}
     if args.controllers:
         overrides["controllers"] = tuple(args.controllers.split(","))

@@ -1,0 +1,105 @@
+"""Canonicalised networks: each belief moved to one orientation of the field's eight before the
+network, the output moved back after it (``models.augment.canonical_elements``)."""
+
+import numpy as np
+import pytest
+import torch
+
+from models.augment import ELEMENTS, canonical_elements, per_element, transform_features
+from models.checkpoint import Inference, checkpoint_path, read_checkpoint
+from tests.conftest import random_belief
+from tests.models.conftest import CASES, grid_np
+from tests.models.test_symmetrise import _as_array, _moved_output
+
+
+def _mean_offset(belief: np.ndarray) -> tuple[float, float]:
+    """The belief's mean (row, column) minus the field's centre, in cells: a loop over cells."""
+    n = belief.shape[0]
+    total = row = col = 0.0
+    for i in range(n):
+        for j in range(n):
+            total += belief[i, j]
+            row += belief[i, j] * (i - (n - 1) / 2)
+            col += belief[i, j] * (j - (n - 1) / 2)
+    return row / total, col / total
+
+
+@pytest.mark.parametrize("n", [9, 21, 28])
+def test_canonical_element_puts_the_mean_in_the_octant(n):
+    rng = np.random.default_rng()
+    beliefs = np.stack([random_belief(rng, n, kind) for kind in ("dirichlet", "peaked", "sparse")
+                        for _ in range(4)])
+    elements = canonical_elements(torch.from_numpy(beliefs))
+    for b, e in zip(beliefs, elements.tolist(), strict=True):
+        row, col = _mean_offset(grid_np(b, ELEMENTS[e]))
+        assert row >= col - 1e-9 and col >= -1e-9, (row, col)
+        # The same canonical belief from every one of its eight views.
+        want = grid_np(b, ELEMENTS[e])
+        for g in ELEMENTS:
+            view = grid_np(b, g)
+            e2 = int(canonical_elements(torch.from_numpy(view)[None])[0])
+            np.testing.assert_allclose(grid_np(view, ELEMENTS[e2]), want, rtol=0, atol=0)
+
+
+def test_per_element_equals_the_loop_over_rows():
+    rng = np.random.default_rng()
+    x = torch.from_numpy(rng.normal(size=(20, 2, 7, 7)))
+    elements = torch.from_numpy(rng.integers(0, len(ELEMENTS), 20))
+    got = per_element(x, elements, transform_features)
+    for row in range(20):
+        want = transform_features(x[row : row + 1], ELEMENTS[int(elements[row])])[0]
+        assert torch.equal(got[row], want)
+
+
+def _canonical(dry_models, modality, metric, kind, symmetry="none"):
+    ckpt = read_checkpoint(checkpoint_path(modality, metric, kind, dry_models))
+    ckpt["canonical"] = True  # any weights: equivariance comes from the construction
+    return Inference(ckpt, symmetry=symmetry)
+
+
+@pytest.mark.parametrize("kind", ["map", "coef"])
+@pytest.mark.parametrize(("modality", "metric"), CASES, ids=lambda v: str(v))
+def test_canonical_inference_is_exactly_equivariant(dry_models, modality, metric, kind):
+    net = _canonical(dry_models, modality, metric, kind)
+    d4 = _canonical(dry_models, modality, metric, kind, "d4")
+    run = net.map if kind == "map" else net.coefficients
+    belief = random_belief(np.random.default_rng(), net.n, "peaked")
+    out = run(belief)
+    scale = np.abs(_as_array(net, out)).max()
+    for g in ELEMENTS:
+        got = _as_array(net, run(grid_np(belief, g)))
+        assert np.abs(got - _moved_output(net, out, g)).max() <= 2e-5 * scale, g
+    # "d4" on a canonical network is the single canonical pass.
+    np.testing.assert_array_equal(_as_array(net, (d4.map if kind == "map" else
+                                                  d4.coefficients)(belief)), _as_array(net, out))
+
+
+@pytest.mark.parametrize("kind", ["map", "coef"])
+def test_canonical_raw_batch_agrees_with_single_inference(dry_models, kind):
+    net = _canonical(dry_models, "bearing", "mutual", kind)
+    rng = np.random.default_rng()
+    beliefs = np.stack([random_belief(rng, net.n, "peaked") for _ in range(6)])
+    raw = net.raw(torch.from_numpy(beliefs.astype(np.float32))).numpy()
+    for b, y in zip(beliefs, raw, strict=True):
+        if kind == "map":
+            want = net.map(b)
+            got = np.exp(y.astype(np.float64))
+            np.testing.assert_allclose(got / got.sum(), want, rtol=1e-4, atol=1e-7 * want.max())
+        else:
+            want = _as_array(net, net.coefficients(b)).ravel()
+            got = y * net._scale + net._mean.numpy()
+            assert np.abs(got - want).max() <= 1e-5 * np.abs(want).max()
+
+
+def test_canonical_training_is_stored_and_kept_by_fine_tuning(tmp_path, config):
+    from models.train import TrainSettings, train_case
+
+    grid, sensor = config.grid_geometry, config.sensor_for("bearing")
+    settings = TrainSettings(epochs=1, canonical=True)
+    train_case(grid, sensor, "mutual", "coef", dry_run=True, out_dir=tmp_path / "a",
+               settings=settings, progress=False)
+    path = checkpoint_path("bearing", "mutual", "coef", tmp_path / "a")
+    assert read_checkpoint(path)["canonical"] is True
+    with pytest.raises(ValueError, match="canonical"):
+        train_case(grid, sensor, "mutual", "coef", dry_run=True, out_dir=tmp_path / "b",
+                   settings=TrainSettings(epochs=1), progress=False, init_from=path)
