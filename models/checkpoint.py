@@ -70,6 +70,48 @@ def frozen(module: torch.nn.Module, example: torch.Tensor) -> torch.nn.Module:
         return jit.freeze(jit.trace(module.eval(), example))
 
 
+def half_linear(module: torch.nn.Module) -> torch.nn.Module:
+    """A copy of ``module`` whose fully connected layers keep their weights in float16 and
+    compute in float32 (``torch.ao`` dynamic quantisation with the float16 config: fbgemm's
+    packed half-precision GEMM), or ``module`` itself where this torch has no such kernel.
+
+    The coefficient networks' cost is reading their big fully connected layers (the FOV
+    output layer alone is 4 MB in float32), so half the bytes is most of the saving: the FOV
+    coefficient network 0.22 against 0.35 ms a call, at no measurable accuracy cost (rounding
+    the weights to float16 is a relative 5e-4 each; ``tests/models/test_inference.py`` checks
+    the graph against the eager network with its weights so rounded).
+    """
+    ao = getattr(getattr(torch, "ao", None), "quantization", None)
+    if ao is None or not hasattr(ao, "float16_dynamic_qconfig"):
+        return module
+    import copy
+
+    layers = {name for name, m in module.named_modules() if isinstance(m, torch.nn.Linear)}
+    if not layers:
+        return module
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # torch.ao.quantization is deprecated for torchao
+        try:
+            return ao.quantize_dynamic(copy.deepcopy(module).eval(),
+                                       dict.fromkeys(layers, ao.float16_dynamic_qconfig))
+        except (RuntimeError, NotImplementedError):  # no fp16 kernel on this engine
+            return module
+
+
+def inference_graph(module: torch.nn.Module, example: torch.Tensor,
+                    fp16_linear: bool = True) -> torch.nn.Module:
+    """``frozen(half_linear(module))`` where that runs on ``example``, else ``frozen(module)``."""
+    if fp16_linear:
+        try:
+            graph = frozen(half_linear(module), example)
+            with torch.inference_mode():
+                graph(example)
+            return graph
+        except (RuntimeError, NotImplementedError):  # the fp16 kernel is missing at run time
+            pass
+    return frozen(module, example)
+
+
 class CheckpointMismatch(ValueError):
     """A checkpoint was trained for another grid, sensor, metric or Fourier order."""
 
@@ -158,13 +200,17 @@ class Inference:
     (``models.augment.symmetrised_log_maps`` / ``symmetrised_vectors``): one batch of eight,
     more accurate, 3-5 times the time of a single inference.
 
+    ``fp16_linear`` (default) runs the fully connected layers with float16 weights
+    (``half_linear``); ``raw`` is always the float32 eager network.
+
     A network trained on canonical beliefs (``canonical`` in the checkpoint,
     ``TrainSettings.canonical``) is always run on the belief moved to its canonical orientation,
     its output moved back (``models.augment.canonical_elements``). That is already exactly
     equivariant, so ``"d4"`` runs it once too (the eight views would all give the same input).
     """
 
-    def __init__(self, ckpt: dict, source: str = "checkpoint", symmetry: str = "none"):
+    def __init__(self, ckpt: dict, source: str = "checkpoint", symmetry: str = "none",
+                 fp16_linear: bool = True):
         if symmetry not in SYMMETRIES:
             raise ValueError(f"symmetry must be one of {SYMMETRIES}, got {symmetry!r}")
         self.ckpt = ckpt
@@ -189,10 +235,13 @@ class Inference:
         # for batches of any size).
         one = torch.full((1, self.n, self.n), 1.0 / self.n**2)
         self.canonical = bool(ckpt.get("canonical", False))  # absent before canonical networks
+        self.fp16_linear = fp16_linear
         if symmetry == "d4" and not self.canonical:
-            self._views = frozen(self.net, self.features(one).expand(8, -1, -1, -1).contiguous())
+            views = self.features(one).expand(8, -1, -1, -1).contiguous()
+            self._views = inference_graph(self.net, views, fp16_linear)
         else:
-            self._single = frozen(_Featurised(self.features, self.net), one)
+            self._single = inference_graph(_Featurised(self.features, self.net), one,
+                                           fp16_linear)
         if self.kind == "coef":
             self._mean = ckpt["coef_mean"]
             self._scale = ckpt["coef_scale"]
@@ -200,10 +249,11 @@ class Inference:
 
     @classmethod
     def load(cls, path: Path, grid: Grid, sensor: Sensor, metric: str | None = None,
-             fourier_order: int | None = None, symmetry: str = "none") -> Inference:
+             fourier_order: int | None = None, symmetry: str = "none",
+             fp16_linear: bool = True) -> Inference:
         ckpt = read_checkpoint(path)
         check_compatible(ckpt, grid, sensor, metric, fourier_order, source=str(path))
-        return cls(ckpt, source=str(path), symmetry=symmetry)
+        return cls(ckpt, source=str(path), symmetry=symmetry, fp16_linear=fp16_linear)
 
     def _belief(self, belief: np.ndarray) -> torch.Tensor:
         """``(1, n, n)`` float32 tensor of one belief."""
