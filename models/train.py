@@ -126,15 +126,17 @@ def default_settings(kind: str, modality: str) -> TrainSettings:
     warm up on L1 (bearing) or MSE (FOV, which stalls on L1), then train on the evaluation's
     reconstruction KL with the rate annealed over the time that is left (all three were still
     improving when the 840 s ran out; the anneal lowered their validation reconstruction KL by
-    12-22 %, see the cards)."""
-    if modality == "fov" and kind == "map":
-        return TrainSettings(lr=5e-4)
+    12-22 %, see the cards), on canonically oriented beliefs (``canonical``: validation
+    reconstruction KL 0.0068 -> 0.0029, 0.0053 -> 0.0043 and 0.029 -> 0.016 in the same
+    840 s)."""
+    if modality == "fov" and kind == "map":  # canonical: greedy kl_map 0.036 -> 0.020
+        return TrainSettings(lr=5e-4, canonical=True)
     if modality == "fov" and kind == "coef":
         return TrainSettings(coef_loss="kl", warmup_loss="mse", warmup_epochs=12,
-                             warmup_lr=5e-4, lr=2e-4, schedule="cosine")
+                             warmup_lr=5e-4, lr=2e-4, schedule="cosine", canonical=True)
     if kind == "coef":  # the KL phase diverged at 2e-3; late greedy beliefs twice per epoch
         return TrainSettings(coef_loss="kl", warmup_loss="l1", warmup_epochs=4, lr=3e-4,
-                             late_repeat=2, schedule="cosine")
+                             late_repeat=2, schedule="cosine", canonical=True)
     return TrainSettings()
 
 
@@ -601,7 +603,29 @@ ARCH_NOTES = {
 
 
 SIZES_TRIED = """\
-Fifth round (the three coefficient networks; the maps are the third round's): the same
+Sixth round (the three coefficient networks and the FOV map network; the bearing maps are the
+third round's): the fifth (third, for the FOV map) round's recipes on canonically oriented
+beliefs (`canonical=True`: each belief and its target moved by the one of the field's eight
+symmetries that puts the belief's mean in one octant, `models.augment.canonical_elements`,
+instead of a random symmetry per batch; inference does the same, so the network is exactly
+equivariant at the cost of one pass). One run each from scratch, same machine and protocol as
+the fifth round. D(phi~ || phi~_nn) on the 2 000 beliefs of the 100 greedy evaluation searches
+(single pass; D4 averaging is the same pass for a canonical network), and the validation
+reconstruction KL, against the fifth round's single / D4-averaged:
+
+- Fisher: 0.0063 (0.0029), against 0.0092 / 0.0064 (0.0068).
+- MI: 0.0173 (0.0043), against 0.0188 / 0.0149 (0.0053). Late greedy beliefs (step >= 10)
+  0.030 against 0.031: the canonical orientation helped the early ones only.
+- FOV: 0.0254 (0.016), against 0.0538 / 0.0492 (0.029); 18 KL epochs in the time against 24
+  (test runs shared the machine for about four of its minutes).
+- FOV map: D(phi || phi_nn) 0.0200 (validation 0.0153), against 0.036 / 0.030 (0.0272).
+- Bearing maps the same way (not taken: their D4 average, which the service flies on, stays
+  better): Fisher 0.0416 (validation 0.0340), against 0.041 / 0.032 (0.0362); MI 0.0231
+  (0.0158), against 0.025 / 0.020 (0.0169).
+- MI coefficients with the late greedy beliefs three times per epoch (`late_repeat=3`):
+  0.0180 (0.0050), 8 epochs in the time against 12; not taken.
+
+Fifth round (the three coefficient networks): the same
 recipes as the fourth round with the rate of the KL phase annealed along a half cosine of the
 time left (`schedule="cosine"`) instead of halved on validation plateaus; every earlier run was
 still improving when its 840 s ran out. One run each from scratch on a slower machine than the
@@ -712,6 +736,11 @@ def write_card(path: Path, ckpt: Path, kind, modality, metric, cfg: dict, meta: 
         "",
         "## Training",
         f"- settings: `{meta['settings']}`",
+        "- beliefs: " + ("moved to their canonical orientation, here and at inference "
+                         "(`models.augment.canonical_elements`)"
+                         if meta["settings"].get("canonical") else
+                         "a random rotation or reflection of the field per batch"
+                         if meta["settings"].get("augment", True) else "as recorded"),
         f"- time: {meta['train_time_s']:.0f} s on {meta['settings']['threads']} CPU threads, "
         f"best epoch {m['best_epoch']} of {len(meta['history'])}",
     ]

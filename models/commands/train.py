@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import argparse
+
 HELP = "train the neural information-map networks (map and/or coefficient) for one case"
 
 
@@ -39,10 +41,11 @@ def add_arguments(parser) -> None:
                         help="seed of the initial weights, batch order and augmentation "
                         "(default: --seed); another value on the same data measures the "
                         "run-to-run scatter")
-    parser.add_argument("--canonical", action="store_true", default=None,
+    parser.add_argument("--canonical", action=argparse.BooleanOptionalAction, default=None,
                         help="train on beliefs moved to their canonical orientation (one of "
                         "the field's eight symmetries, by the belief's mean) instead of "
-                        "augmenting; inference canonicalises too")
+                        "augmenting; inference canonicalises too (default: on for coefficient "
+                        "networks, off for maps)")
     parser.add_argument("--init", default=None, metavar="CKPT",
                         help="fine-tune: start from this checkpoint's weights")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
