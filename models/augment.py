@@ -208,3 +208,50 @@ def per_element(x: torch.Tensor, elements: torch.Tensor, fn) -> torch.Tensor:
             out = x.new_empty((len(x), *part.shape[1:]))
         out[rows] = part
     return out if out is not None else x
+
+
+def canonical_element(belief) -> int:
+    """``canonical_elements`` for one numpy belief ``(n, n)``, without torch and without the
+    ``(8, 2, n^2)`` weights (the per-call inference path: the belief's mean from its row and
+    column sums, then the eight images of that mean)."""
+    import numpy as np
+
+    b = np.asarray(belief, dtype=np.float64)
+    n = b.shape[-1]
+    idx = np.arange(n) - (n - 1) / 2.0
+    mean = np.array([b.sum(axis=1) @ idx, b.sum(axis=0) @ idx])  # times the belief's sum
+    m = _mean_images(n) @ mean  # (8, 2); the common positive scale cannot change the argmax
+    return int(np.argmax(2.0 * m[:, 0] + m[:, 1]))
+
+
+@lru_cache(maxsize=8)
+def _mean_images(n: int):
+    """``(8, 2, 2)``: the (row, column) mean of ``ELEMENTS[e] . b`` is ``A[e] @`` that of ``b``
+    (read off the moment weights, whose rows are the coordinate images, signed)."""
+    import numpy as np
+
+    w = _moment_weights(n).numpy()
+    idx = np.arange(n) - (n - 1) / 2.0
+    rows = np.repeat(idx, n)  # the row offset of each flat cell, row-major
+    cols = np.tile(idx, n)
+    basis = np.stack([rows, cols])  # (2, n^2)
+    return w @ basis.T / (rows @ rows)
+
+
+def signed_permutation(transform, shape: tuple[int, ...]):
+    """``(index, sign)`` with ``transform(v) == sign * v.reshape(-1)[index]`` (reshaped) for
+    every ``v`` of ``shape``, for a ``transform`` that only permutes entries and flips signs:
+    every D4 element on grids and maps, and on coefficient vectors (the SE(2) phases are
+    powers of ``i``). Read off the transform of ``1, 2, ..., size``; raises if ``transform``
+    is not such a map."""
+    import numpy as np
+
+    size = math.prod(shape)
+    probe = torch.arange(1, size + 1, dtype=torch.float64).reshape(shape)
+    out = transform(probe).reshape(-1).numpy()
+    index = np.rint(np.abs(out)).astype(np.int64) - 1
+    sign = np.sign(out)
+    if (np.abs(np.abs(out) - (index + 1)).max() > 1e-6 * size
+            or not np.array_equal(np.sort(index), np.arange(size))):
+        raise ValueError("transform is not a signed permutation")
+    return index, sign

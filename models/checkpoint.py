@@ -18,9 +18,11 @@ import torch
 
 from models.augment import (
     ELEMENTS,
+    canonical_element,
     canonical_elements,
     inverse,
     per_element,
+    signed_permutation,
     symmetrised_log_maps,
     symmetrised_vectors,
     transform_coefficients,
@@ -246,6 +248,7 @@ class Inference:
             self._mean = ckpt["coef_mean"]
             self._scale = ckpt["coef_scale"]
             self.q_step = int(ckpt.get("coef_q_step", 1))  # absent before even-q networks
+        self._back = self._move_back_tables() if self.canonical else None
 
     @classmethod
     def load(cls, path: Path, grid: Grid, sensor: Sensor, metric: str | None = None,
@@ -283,32 +286,58 @@ class Inference:
         return transform_coefficients(y, back, self.modality, self.order, self._mean,
                                       self._scale, self.q_step)
 
-    def _run_canonical(self, belief: np.ndarray) -> torch.Tensor:
-        """One inference on the canonically oriented belief, the output moved back."""
-        b = self._belief(belief)
-        g = ELEMENTS[int(canonical_elements(b)[0])]
-        return self._unmove(self._single(transform_features(b, g).contiguous()), g)[0]
+    def _move_back_tables(self) -> list:
+        """Per element index ``e``: the signed permutation (``models.augment.signed_permutation``)
+        that moves a denormalised output for a belief moved by ``ELEMENTS[e]`` back, so that the
+        per-call path is one numpy gather."""
+        if self.kind == "map":
+            shape = (1, self.n, self.n) + ((self.headings,) if self.modality == "fov" else ())
+            move = transform_maps
+        else:
+            shape = (1, len(self._mean))
+            move = lambda y, g, m: transform_coefficients(  # noqa: E731
+                y, g, m, self.order, q_step=self.q_step)
+        return [signed_permutation(lambda y, g=g: move(y, inverse(g), self.modality), shape)
+                for g in ELEMENTS]
+
+    def _run_canonical(self, belief: np.ndarray) -> np.ndarray:
+        """One inference on the canonically oriented belief; the denormalised output (log-map
+        or coefficient vector), moved back to the belief's own orientation."""
+        b = self._belief(belief)[0].numpy()
+        e = canonical_element(b)
+        t, k = ELEMENTS[e]
+        moved = np.ascontiguousarray(np.rot90(b.T if t else b, k))
+        with torch.inference_mode():
+            y = self._single(torch.from_numpy(moved)[None])[0]
+            if self.kind == "coef":
+                y = y * self._scale + self._mean
+        index, sign = self._back[e]
+        out = y.numpy().reshape(-1)[index]
+        return (out if self.kind == "map" else out * sign).reshape(y.shape)
 
     def map(self, belief: np.ndarray) -> np.ndarray:
         if self.kind != "map":
             raise ValueError(f"{self.source} is a coefficient network, not a map network")
-        with torch.inference_mode():
-            if self.canonical:
-                log_q = self._run_canonical(belief)
-            elif self.symmetry == "d4":
-                log_q = symmetrised_log_maps(self._views, self._input(belief), self.modality)
-            else:
-                log_q = self._single(self._belief(belief))[0]
-        q = np.exp(log_q.numpy().astype(np.float64))
+        if self.canonical:
+            log_q = self._run_canonical(belief)
+        else:
+            with torch.inference_mode():
+                if self.symmetry == "d4":
+                    log_q = symmetrised_log_maps(self._views, self._input(belief),
+                                                 self.modality)
+                else:
+                    log_q = self._single(self._belief(belief))[0]
+            log_q = log_q.numpy()
+        q = np.exp(log_q.astype(np.float64))
         return q / q.sum()
 
     def coefficients(self, belief: np.ndarray) -> np.ndarray:
         if self.kind != "coef":
             raise ValueError(f"{self.source} is a map network, not a coefficient network")
+        if self.canonical:
+            return self.decode(self._run_canonical(belief))
         with torch.inference_mode():
-            if self.canonical:
-                y = self._run_canonical(belief)
-            elif self.symmetry == "d4":
+            if self.symmetry == "d4":
                 y = symmetrised_vectors(self._views, self._input(belief), self.modality,
                                         self.order, self._mean, self._scale, self.q_step)
             else:

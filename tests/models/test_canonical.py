@@ -103,3 +103,46 @@ def test_canonical_training_is_stored_and_kept_by_fine_tuning(tmp_path, config):
     with pytest.raises(ValueError, match="canonical"):
         train_case(grid, sensor, "mutual", "coef", dry_run=True, out_dir=tmp_path / "b",
                    settings=TrainSettings(epochs=1), progress=False, init_from=path)
+
+
+def test_numpy_canonical_element_agrees_with_the_batched_one():
+    from models.augment import canonical_element
+
+    rng = np.random.default_rng()
+    beliefs = np.stack([random_belief(rng, 28, kind) for kind in ("dirichlet", "peaked", "sparse")
+                        for _ in range(10)])
+    batched = canonical_elements(torch.from_numpy(beliefs)).tolist()
+    assert [canonical_element(b) for b in beliefs] == batched
+
+
+@pytest.mark.parametrize("what", ["bearing map", "fov map", "cosine", "se2"])
+def test_signed_permutation_reproduces_every_element(what):
+    from models.augment import signed_permutation, transform_coefficients, transform_maps
+    from models.coefs import vector_size
+
+    shapes = {"bearing map": (1, 9, 9), "fov map": (1, 9, 9, 12),
+              "cosine": (1, vector_size("bearing", 5)), "se2": (1, vector_size("fov", 4, 2))}
+    shape = shapes[what]
+
+    def move(y, g):
+        if what.endswith("map"):
+            return transform_maps(y, g, what.split()[0])
+        if what == "cosine":
+            return transform_coefficients(y, g, "bearing", 5)
+        return transform_coefficients(y, g, "fov", 4, q_step=2)
+
+    v = torch.from_numpy(np.random.default_rng().normal(size=shape))
+    for g in ELEMENTS:
+        index, sign = signed_permutation(lambda y, g=g: move(y, g), shape)
+        want = move(v, g).reshape(-1).numpy()
+        np.testing.assert_allclose(sign * v.reshape(-1).numpy()[index], want, rtol=0,
+                                   atol=1e-12)
+
+
+def test_signed_permutation_refuses_other_maps():
+    from models.augment import signed_permutation
+
+    with pytest.raises(ValueError, match="not a signed permutation"):
+        signed_permutation(lambda y: 0.5 * y, (1, 4))
+    with pytest.raises(ValueError, match="not a signed permutation"):
+        signed_permutation(lambda y: torch.ones_like(y), (1, 4))
