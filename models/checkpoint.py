@@ -292,13 +292,16 @@ class Inference:
         per-call path is one numpy gather."""
         if self.kind == "map":
             shape = (1, self.n, self.n) + ((self.headings,) if self.modality == "fov" else ())
-            move = transform_maps
         else:
             shape = (1, len(self._mean))
-            move = lambda y, g, m: transform_coefficients(  # noqa: E731
-                y, g, m, self.order, q_step=self.q_step)
-        return [signed_permutation(lambda y, g=g: move(y, inverse(g), self.modality), shape)
-                for g in ELEMENTS]
+
+        def move_back(y, g):
+            if self.kind == "map":
+                return transform_maps(y, inverse(g), self.modality)
+            return transform_coefficients(y, inverse(g), self.modality, self.order,
+                                          q_step=self.q_step)
+
+        return [signed_permutation(lambda y, g=g: move_back(y, g), shape) for g in ELEMENTS]
 
     def _run_canonical(self, belief: np.ndarray) -> np.ndarray:
         """One inference on the canonically oriented belief; the denormalised output (log-map

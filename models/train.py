@@ -121,14 +121,15 @@ class TrainSettings:
     canonical: bool = False
 
 
-def default_settings(kind: str, modality: str) -> TrainSettings:
+def default_settings(kind: str, modality: str, metric: str | None = None) -> TrainSettings:
     """Per-case defaults that worked: the FOV map needs a gentler rate; coefficient networks
     warm up on L1 (bearing) or MSE (FOV, which stalls on L1), then train on the evaluation's
     reconstruction KL with the rate annealed over the time that is left (all three were still
     improving when the 840 s ran out; the anneal lowered their validation reconstruction KL by
-    12-22 %, see the cards), on canonically oriented beliefs (``canonical``: validation
-    reconstruction KL 0.0068 -> 0.0029, 0.0053 -> 0.0043 and 0.029 -> 0.016 in the same
-    840 s)."""
+    12-22 %, see the cards). ``canonical`` where one canonical pass beat the augmented
+    network's D4 average on the greedy evaluation (FOV map 0.020 against 0.030, FOV
+    coefficients 0.025 against 0.049, Fisher coefficients 0.0063 against 0.0064); not for the
+    bearing maps and bearing MI coefficients (0.017 against 0.015), whose average is better."""
     if modality == "fov" and kind == "map":  # canonical: greedy kl_map 0.036 -> 0.020
         return TrainSettings(lr=5e-4, canonical=True)
     if modality == "fov" and kind == "coef":
@@ -136,7 +137,7 @@ def default_settings(kind: str, modality: str) -> TrainSettings:
                              warmup_lr=5e-4, lr=2e-4, schedule="cosine", canonical=True)
     if kind == "coef":  # the KL phase diverged at 2e-3; late greedy beliefs twice per epoch
         return TrainSettings(coef_loss="kl", warmup_loss="l1", warmup_epochs=4, lr=3e-4,
-                             late_repeat=2, schedule="cosine", canonical=True)
+                             late_repeat=2, schedule="cosine", canonical=metric != "mutual")
     return TrainSettings()
 
 
@@ -603,19 +604,23 @@ ARCH_NOTES = {
 
 
 SIZES_TRIED = """\
-Sixth round (the three coefficient networks and the FOV map network; the bearing maps are the
-third round's): the fifth (third, for the FOV map) round's recipes on canonically oriented
-beliefs (`canonical=True`: each belief and its target moved by the one of the field's eight
-symmetries that puts the belief's mean in one octant, `models.augment.canonical_elements`,
-instead of a random symmetry per batch; inference does the same, so the network is exactly
-equivariant at the cost of one pass). One run each from scratch, same machine and protocol as
-the fifth round. D(phi~ || phi~_nn) on the 2 000 beliefs of the 100 greedy evaluation searches
-(single pass; D4 averaging is the same pass for a canonical network), and the validation
-reconstruction KL, against the fifth round's single / D4-averaged:
+Sixth round (the FOV map and coefficient networks and the bearing Fisher coefficient network;
+the bearing maps are the third round's, the bearing MI coefficient network the fifth's): the
+fifth (third, for the FOV map) round's recipes on canonically oriented beliefs
+(`canonical=True`: each belief and its target moved by the one of the field's eight symmetries
+that puts the belief's mean in one octant, `models.augment.canonical_elements`, instead of a
+random symmetry per batch; inference does the same, so the network is exactly equivariant at
+the cost of one pass). One run each from scratch, same machine and protocol as the fifth round.
+D(phi~ || phi~_nn) on the 2 000 beliefs of the 100 greedy evaluation searches (single pass; D4
+averaging is the same pass for a canonical network), and the validation reconstruction KL,
+against the fifth round's single / D4-averaged:
 
 - Fisher: 0.0063 (0.0029), against 0.0092 / 0.0064 (0.0068).
 - MI: 0.0173 (0.0043), against 0.0188 / 0.0149 (0.0053). Late greedy beliefs (step >= 10)
-  0.030 against 0.031: the canonical orientation helped the early ones only.
+  0.030 against 0.031: the canonical orientation helped the early ones only. Not taken: the
+  service flies on the D4 average (0.0149), and with the canonical network the bearing search
+  reached 10 m in 18.0 s against 17.0 with the fifth round's (`onboard evaluate-search`, 50
+  searches, separate runs).
 - FOV: 0.0254 (0.016), against 0.0538 / 0.0492 (0.029); 18 KL epochs in the time against 24
   (test runs shared the machine for about four of its minutes).
 - FOV map: D(phi || phi_nn) 0.0200 (validation 0.0153), against 0.036 / 0.030 (0.0272).

@@ -44,8 +44,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("--canonical", action=argparse.BooleanOptionalAction, default=None,
                         help="train on beliefs moved to their canonical orientation (one of "
                         "the field's eight symmetries, by the belief's mean) instead of "
-                        "augmenting; inference canonicalises too (default: on for coefficient "
-                        "networks, off for maps)")
+                        "augmenting; inference canonicalises too (default: on for the FOV networks "
+                        "and the bearing Fisher coefficient network)")
     parser.add_argument("--init", default=None, metavar="CKPT",
                         help="fine-tune: start from this checkpoint's weights")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
@@ -80,7 +80,7 @@ def run(args) -> int:
         log.error("--init fine-tunes one network: give --kind map or --kind coef")
         return 2
     for kind in kinds:
-        settings = default_settings(kind, args.modality)
+        settings = default_settings(kind, args.modality, args.metric)
         for field, value in overrides.items():
             settings = replace(settings, **{field: value})
         summary = train_case(
