@@ -38,6 +38,7 @@ from __future__ import annotations
 import math
 from functools import lru_cache
 
+import numpy as np
 import torch
 
 ELEMENTS = tuple((t, k) for t in (0, 1) for k in range(4))
@@ -171,29 +172,43 @@ def symmetrised_vectors(net, features: torch.Tensor, modality: str, order: int,
 # on the octant's edges) at the cost of one inference.
 
 
+def canonical_elements(beliefs) -> torch.Tensor:
+    """``(B, n, n)`` beliefs (torch or numpy, any positive scale) -> ``(B,)`` indices into
+    ``ELEMENTS`` of the element that moves each belief to its canonical orientation."""
+    return torch.from_numpy(_canonical(np.asarray(beliefs, dtype=np.float64)))
+
+
+def canonical_element(belief) -> int:
+    """``canonical_elements`` of one belief ``(n, n)``."""
+    return int(_canonical(np.asarray(belief, dtype=np.float64)[None])[0])
+
+
+def _canonical(b: np.ndarray) -> np.ndarray:
+    """The rule: the belief's mean offset from the centre (from its row and column sums, times
+    the belief's sum, a positive scale that cannot change the argmax), its eight images, and
+    the image with the largest ``2 m_row + m_col``."""
+    n = b.shape[-1]
+    idx = np.arange(n) - (n - 1) / 2.0
+    mean = np.stack([b.sum(axis=2) @ idx, b.sum(axis=1) @ idx], axis=-1)  # (B, 2)
+    m = np.einsum("eij,bj->bei", _mean_images(n), mean)  # (B, 8, 2)
+    return np.argmax(2.0 * m[..., 0] + m[..., 1], axis=1)
+
+
 @lru_cache(maxsize=8)
-def _moment_weights(n: int) -> torch.Tensor:
-    """``(8, 2, n * n)`` float64: row ``e`` gives the mean's (row, column) offset of
-    ``ELEMENTS[e] . b`` as a dot product with ``b`` (``<g . b, R> = <b, g^-1 . R>``, the grid
-    transform being a permutation)."""
-    centre = (n - 1) / 2.0
-    idx = torch.arange(n, dtype=torch.float64) - centre
+def _mean_images(n: int) -> np.ndarray:
+    """``(8, 2, 2)``: the (row, column) mean offset of ``ELEMENTS[e] . b`` is ``A[e] @`` that
+    of ``b``, read off by moving the two coordinate grids (``<g . b, R> = <b, g^-1 . R>``, the
+    grid transform being a permutation; each row of ``A[e]`` is a signed unit vector)."""
+    idx = torch.arange(n, dtype=torch.float64) - (n - 1) / 2.0
     rows, cols = idx[:, None].expand(n, n), idx[None, :].expand(n, n)
+    basis = torch.stack([rows.reshape(-1), cols.reshape(-1)])  # (2, n^2)
     out = []
     for g in ELEMENTS:
         back = inverse(g)
-        out.append(torch.stack([transform_features(rows, back).reshape(-1),
-                                transform_features(cols, back).reshape(-1)]))
-    return torch.stack(out)
-
-
-def canonical_elements(beliefs: torch.Tensor) -> torch.Tensor:
-    """``(B, n, n)`` beliefs (any positive scale) -> ``(B,)`` indices into ``ELEMENTS`` of the
-    element that moves each belief to its canonical orientation."""
-    b = beliefs.to(torch.float64).reshape(beliefs.shape[0], -1)
-    b = b / b.sum(dim=1, keepdim=True)
-    m = torch.einsum("bx,eix->bei", b, _moment_weights(beliefs.shape[-1]))
-    return torch.argmax(2.0 * m[..., 0] + m[..., 1], dim=1)
+        moved = torch.stack([transform_features(rows, back).reshape(-1),
+                             transform_features(cols, back).reshape(-1)])
+        out.append(moved @ basis.T / (basis[0] @ basis[0]))
+    return torch.stack(out).numpy()
 
 
 def per_element(x: torch.Tensor, elements: torch.Tensor, fn) -> torch.Tensor:
@@ -210,42 +225,12 @@ def per_element(x: torch.Tensor, elements: torch.Tensor, fn) -> torch.Tensor:
     return out if out is not None else x
 
 
-def canonical_element(belief) -> int:
-    """``canonical_elements`` for one numpy belief ``(n, n)``, without torch and without the
-    ``(8, 2, n^2)`` weights (the per-call inference path: the belief's mean from its row and
-    column sums, then the eight images of that mean)."""
-    import numpy as np
-
-    b = np.asarray(belief, dtype=np.float64)
-    n = b.shape[-1]
-    idx = np.arange(n) - (n - 1) / 2.0
-    mean = np.array([b.sum(axis=1) @ idx, b.sum(axis=0) @ idx])  # times the belief's sum
-    m = _mean_images(n) @ mean  # (8, 2); the common positive scale cannot change the argmax
-    return int(np.argmax(2.0 * m[:, 0] + m[:, 1]))
-
-
-@lru_cache(maxsize=8)
-def _mean_images(n: int):
-    """``(8, 2, 2)``: the (row, column) mean of ``ELEMENTS[e] . b`` is ``A[e] @`` that of ``b``
-    (read off the moment weights, whose rows are the coordinate images, signed)."""
-    import numpy as np
-
-    w = _moment_weights(n).numpy()
-    idx = np.arange(n) - (n - 1) / 2.0
-    rows = np.repeat(idx, n)  # the row offset of each flat cell, row-major
-    cols = np.tile(idx, n)
-    basis = np.stack([rows, cols])  # (2, n^2)
-    return w @ basis.T / (rows @ rows)
-
-
 def signed_permutation(transform, shape: tuple[int, ...]):
     """``(index, sign)`` with ``transform(v) == sign * v.reshape(-1)[index]`` (reshaped) for
     every ``v`` of ``shape``, for a ``transform`` that only permutes entries and flips signs:
     every D4 element on grids and maps, and on coefficient vectors (the SE(2) phases are
     powers of ``i``). Read off the transform of ``1, 2, ..., size``; raises if ``transform``
     is not such a map."""
-    import numpy as np
-
     size = math.prod(shape)
     probe = torch.arange(1, size + 1, dtype=torch.float64).reshape(shape)
     out = transform(probe).reshape(-1).numpy()

@@ -78,10 +78,11 @@ def half_linear(module: torch.nn.Module) -> torch.nn.Module:
     packed half-precision GEMM), or ``module`` itself where this torch has no such kernel.
 
     The coefficient networks' cost is reading their big fully connected layers (the FOV
-    output layer alone is 4 MB in float32), so half the bytes is most of the saving: the FOV
-    coefficient network 0.22 against 0.35 ms a call, at no measurable accuracy cost (rounding
-    the weights to float16 is a relative 5e-4 each; ``tests/models/test_inference.py`` checks
-    the graph against the eager network with its weights so rounded).
+    output layer alone is 4 MB in float32), so half the bytes is most of the saving: the
+    fifth-round networks ran at 0.77-0.82 of their float32 time (the FOV map 0.95), measured
+    interleaved in one process, at no measurable accuracy cost (rounding the weights to float16
+    is a relative 5e-4 each; ``tests/models/test_inference.py`` checks the graph against the
+    eager network with its weights so rounded).
     """
     ao = getattr(getattr(torch, "ao", None), "quantization", None)
     if ao is None or not hasattr(ao, "float16_dynamic_qconfig"):
@@ -258,12 +259,16 @@ class Inference:
         check_compatible(ckpt, grid, sensor, metric, fourier_order, source=str(path))
         return cls(ckpt, source=str(path), symmetry=symmetry, fp16_linear=fp16_linear)
 
-    def _belief(self, belief: np.ndarray) -> torch.Tensor:
-        """``(1, n, n)`` float32 tensor of one belief."""
-        b = np.array(belief, dtype=np.float32)  # a copy: torch wants writable memory
+    def _belief_np(self, belief: np.ndarray) -> np.ndarray:
+        """A float32 copy of one belief, shape checked (a copy: torch wants writable memory)."""
+        b = np.array(belief, dtype=np.float32)
         if b.shape != (self.n, self.n):
             raise ValueError(f"belief must have shape ({self.n}, {self.n}), got {b.shape}")
-        return torch.from_numpy(b)[None]
+        return b
+
+    def _belief(self, belief: np.ndarray) -> torch.Tensor:
+        """``(1, n, n)`` float32 tensor of one belief."""
+        return torch.from_numpy(self._belief_np(belief))[None]
 
     def _input(self, belief: np.ndarray) -> torch.Tensor:
         return self.features(self._belief(belief))
@@ -278,13 +283,16 @@ class Inference:
             y = self.net(self.features(per_element(beliefs, elements, transform_features)))
             return per_element(y, elements, self._unmove)
 
-    def _unmove(self, y: torch.Tensor, g) -> torch.Tensor:
-        """Network outputs ``(B, ...)`` for beliefs moved by ``g``, moved back."""
+    def _unmove(self, y: torch.Tensor, g, normalised: bool = True) -> torch.Tensor:
+        """Network outputs ``(B, ...)`` for beliefs moved by ``g``, moved back (coefficient
+        vectors normalised as the network gives them, or denormalised)."""
         back = inverse(g)
         if self.kind == "map":
             return transform_maps(y, back, self.modality)
-        return transform_coefficients(y, back, self.modality, self.order, self._mean,
-                                      self._scale, self.q_step)
+        if normalised:
+            return transform_coefficients(y, back, self.modality, self.order, self._mean,
+                                          self._scale, self.q_step)
+        return transform_coefficients(y, back, self.modality, self.order, q_step=self.q_step)
 
     def _move_back_tables(self) -> list:
         """Per element index ``e``: the signed permutation (``models.augment.signed_permutation``)
@@ -294,21 +302,15 @@ class Inference:
             shape = (1, self.n, self.n) + ((self.headings,) if self.modality == "fov" else ())
         else:
             shape = (1, len(self._mean))
-
-        def move_back(y, g):
-            if self.kind == "map":
-                return transform_maps(y, inverse(g), self.modality)
-            return transform_coefficients(y, inverse(g), self.modality, self.order,
-                                          q_step=self.q_step)
-
-        return [signed_permutation(lambda y, g=g: move_back(y, g), shape) for g in ELEMENTS]
+        return [signed_permutation(lambda y, g=g: self._unmove(y, g, normalised=False), shape)
+                for g in ELEMENTS]
 
     def _run_canonical(self, belief: np.ndarray) -> np.ndarray:
         """One inference on the canonically oriented belief; the denormalised output (log-map
         or coefficient vector), moved back to the belief's own orientation."""
-        b = self._belief(belief)[0].numpy()
+        b = self._belief_np(belief)
         e = canonical_element(b)
-        t, k = ELEMENTS[e]
+        t, k = ELEMENTS[e]  # transform_features in numpy (the equivariance tests pin it)
         moved = np.ascontiguousarray(np.rot90(b.T if t else b, k))
         with torch.inference_mode():
             y = self._single(torch.from_numpy(moved)[None])[0]

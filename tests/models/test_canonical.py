@@ -105,14 +105,14 @@ def test_canonical_training_is_stored_and_kept_by_fine_tuning(tmp_path, config):
                    settings=TrainSettings(epochs=1), progress=False, init_from=path)
 
 
-def test_numpy_canonical_element_agrees_with_the_batched_one():
+def test_single_belief_element_puts_the_mean_in_the_octant():
     from models.augment import canonical_element
 
     rng = np.random.default_rng()
-    beliefs = np.stack([random_belief(rng, 28, kind) for kind in ("dirichlet", "peaked", "sparse")
-                        for _ in range(10)])
-    batched = canonical_elements(torch.from_numpy(beliefs)).tolist()
-    assert [canonical_element(b) for b in beliefs] == batched
+    for kind in ("dirichlet", "peaked", "sparse"):
+        b = random_belief(rng, 21, kind).astype(np.float32)  # the inference path's dtype
+        row, col = _mean_offset(grid_np(b.astype(np.float64), ELEMENTS[canonical_element(b)]))
+        assert row >= col - 1e-6 and col >= -1e-6, (kind, row, col)
 
 
 @pytest.mark.parametrize("what", ["bearing map", "fov map", "cosine", "se2"])
