@@ -39,7 +39,8 @@ from onboard.simulate import random_start, simulate_search
 
 CONTROLLERS = ("greedy", "random", "lawnmower")
 PURPOSES = {"train": 0, "evaluate": 1}
-FORMAT_VERSION = 1
+# 2: exact maps of concentrated beliefs without round-off (onboard.infomaps.maps, peak split)
+FORMAT_VERSION = 2
 
 
 def metrics_for(modality: str) -> tuple[str, ...]:

@@ -2,7 +2,11 @@
 
 Both read a belief ``(n, n)`` through the same input features (``BeliefFeatures``):
 ``b n^2`` (mean 1) and ``clip(log(b n^2), -log_clip) / log_scale``; the log channel carries
-the low-mass structure that decides where information is, the linear channel the peak.
+the low-mass structure that decides where information is, the linear channel the peak. With
+``residual`` a third channel shows the belief without its peak, renormalised, through the same
+log: a belief concentrated on one cell has an information map that is zero to first order
+(one cell gives no bearing or Fisher information about itself), so its normalised map is set
+by the residual mass, often 1e-12 to 1e-20 of the peak and below the log channel's clip.
 
 - ``MapNet`` (paper section IV-A): strided convolutions down to ``n/4``, a fully connected
   bottleneck, transposed convolutions back to ``n`` (with U-Net skips from the encoder, which
@@ -31,14 +35,34 @@ class BeliefFeatures:
 
     log_clip: float = 20.0
     log_scale: float = 10.0
+    # A third channel: the belief with its largest cell(s) removed, renormalised, as ``log``.
+    # Absent from checkpoints made before it (False).
+    residual: bool = False
+
+    @property
+    def channels(self) -> int:
+        return 3 if self.residual else 2
+
+    def _log(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.log(torch.clamp(x, min=math.exp(-self.log_clip))) / self.log_scale
 
     def __call__(self, belief: torch.Tensor) -> torch.Tensor:
-        """``(B, n, n)`` beliefs (any scale) -> ``(B, 2, n, n)`` features."""
+        """``(B, n, n)`` beliefs (any scale) -> ``(B, channels, n, n)`` features."""
         b = belief / belief.sum(dim=(-2, -1), keepdim=True)
         n2 = b.shape[-1] * b.shape[-2]
         x = b * n2
-        lg = torch.log(torch.clamp(x, min=math.exp(-self.log_clip))) / self.log_scale
-        return torch.stack([x, lg], dim=1)
+        channels = [x, self._log(x)]
+        if self.residual:
+            # Every cell equal to the maximum goes (ties included, so that the channel moves
+            # with the field's symmetries exactly); nothing left (a uniform belief, or a peak
+            # whose residual underflowed) gives the channel's floor everywhere.
+            flat = b.flatten(-2)
+            top = flat.max(dim=-1, keepdim=True).values
+            rest = torch.where(flat >= top, torch.zeros_like(flat), flat)
+            mass = rest.sum(dim=-1, keepdim=True)
+            rest = torch.where(mass > 0, rest / torch.where(mass > 0, mass, 1.0), rest)
+            channels.append(self._log(rest.view_as(b) * n2))
+        return torch.stack(channels, dim=1)
 
 
 @dataclass(frozen=True)
@@ -50,6 +74,7 @@ class MapNetConfig:
     c3: int = 32
     hidden: int = 64
     out_kernel: int = 3
+    in_channels: int = 2  # BeliefFeatures.channels
 
 
 @dataclass(frozen=True)
@@ -65,6 +90,7 @@ class CoefNetConfig:
     # squared numbers, a fixed DCT of the linear input channel) to the first fully connected
     # layer and, linearly, to the output.
     belief_order: int = 0
+    in_channels: int = 2  # BeliefFeatures.channels
 
 
 def dct_matrix(n: int, order: int) -> torch.Tensor:
@@ -79,11 +105,11 @@ def dct_matrix(n: int, order: int) -> torch.Tensor:
 class _Encoder(nn.Module):
     """Convolutions ``n -> n/2 -> n/4`` (n divisible by 4)."""
 
-    def __init__(self, n: int, c1: int, c2: int, c3: int):
+    def __init__(self, n: int, c1: int, c2: int, c3: int, in_channels: int = 2):
         super().__init__()
         if n % 4:
             raise ValueError(f"networks need the grid n divisible by 4, got {n}")
-        self.conv1 = nn.Conv2d(2, c1, 3, padding=1)
+        self.conv1 = nn.Conv2d(in_channels, c1, 3, padding=1)
         self.conv2 = nn.Conv2d(c1, c2, 3, stride=2, padding=1)
         self.conv3 = nn.Conv2d(c2, c3, 3, stride=2, padding=1)
 
@@ -95,13 +121,13 @@ class _Encoder(nn.Module):
 
 
 class MapNet(nn.Module):
-    """Belief features ``(B, 2, n, n)`` -> log-probabilities ``(B, n, n[, H])`` summing to one."""
+    """Belief features ``(B, C, n, n)`` -> log-probabilities ``(B, n, n[, H])`` summing to one."""
 
     def __init__(self, cfg: MapNetConfig):
         super().__init__()
         self.cfg = cfg
         m = cfg.n // 4
-        self.enc = _Encoder(cfg.n, cfg.c1, cfg.c2, cfg.c3)
+        self.enc = _Encoder(cfg.n, cfg.c1, cfg.c2, cfg.c3, cfg.in_channels)
         self.fc1 = nn.Linear(cfg.c3 * m * m, cfg.hidden)
         self.fc2 = nn.Linear(cfg.hidden, cfg.c3 * m * m)
         self.up1 = nn.ConvTranspose2d(cfg.c3, cfg.c2, 4, stride=2, padding=1)
@@ -130,13 +156,13 @@ class MapNet(nn.Module):
 
 
 class CoefNet(nn.Module):
-    """Belief features ``(B, 2, n, n)`` -> normalised coefficients ``(B, out_dim)``."""
+    """Belief features ``(B, C, n, n)`` -> normalised coefficients ``(B, out_dim)``."""
 
     def __init__(self, cfg: CoefNetConfig):
         super().__init__()
         self.cfg = cfg
         m = cfg.n // 4
-        self.enc = _Encoder(cfg.n, cfg.c1, cfg.c2, cfg.c3)
+        self.enc = _Encoder(cfg.n, cfg.c1, cfg.c2, cfg.c3, cfg.in_channels)
         extra = (cfg.belief_order + 1) ** 2 if cfg.belief_order else 0
         self.fc1 = nn.Linear(cfg.c3 * m * m + extra, cfg.hidden)
         self.fc2 = nn.Linear(cfg.hidden, cfg.hidden2)

@@ -119,6 +119,8 @@ class TrainSettings:
     # (``models.augment.canonical_elements``) instead of augmenting: the network learns one
     # octant of the input space, and inference canonicalises too (stored in the checkpoint).
     canonical: bool = False
+    # A third input channel, the belief without its peak (``BeliefFeatures.residual``).
+    residual: bool = False
 
 
 def default_settings(kind: str, modality: str, metric: str | None = None) -> TrainSettings:
@@ -428,7 +430,7 @@ def train_case(grid: Grid, sensor: Sensor, metric: str, kind: str, *, seed: int 
         late = np.flatnonzero(greedy & (step >= settings.late_step))
         visits = np.concatenate([visits] + [late] * (settings.late_repeat - 1))
     beliefs = torch.from_numpy(rows.gather("belief", np.arange(rows.size)))
-    features = BeliefFeatures()
+    features = BeliefFeatures(residual=settings.residual)
     with torch.no_grad():
         x_all = torch.cat([features(beliefs[i : i + 4096]) for i in range(0, len(beliefs), 4096)])
         elements = canonical_elements(beliefs) if settings.canonical else None
@@ -489,7 +491,8 @@ def train_case(grid: Grid, sensor: Sensor, metric: str, kind: str, *, seed: int 
         y_train = per_element(y_train, elements[train_idx], move_targets)
         y_val = per_element(y_val, elements[val_idx], move_targets)
 
-    cfg = net_config or default_net(kind, modality, grid, order, q_step, metric)
+    cfg = net_config or replace(default_net(kind, modality, grid, order, q_step, metric),
+                                in_channels=features.channels)
     init = None
     if init_from is not None:
         from models.checkpoint import check_compatible, read_checkpoint
@@ -501,6 +504,9 @@ def train_case(grid: Grid, sensor: Sensor, metric: str, kind: str, *, seed: int 
         if was != settings.canonical:
             raise ValueError(f"{init_from} was trained with canonical={was}, this run has "
                              f"canonical={settings.canonical}")
+        if BeliefFeatures(**init["features"]) != features:
+            raise ValueError(f"{init_from} reads the input features {init['features']}, this "
+                             f"run {asdict(features)}")
     run_seed = seed if settings.init_seed is None else settings.init_seed
     with torch.random.fork_rng():
         torch.manual_seed(run_seed)
@@ -746,6 +752,9 @@ def write_card(path: Path, ckpt: Path, kind, modality, metric, cfg: dict, meta: 
                          if meta["settings"].get("canonical") else
                          "a random rotation or reflection of the field per batch"
                          if meta["settings"].get("augment", True) else "as recorded"),
+        "- input channels: " + ("b n^2, its log, and the log of the belief without its peak "
+                                "cell, renormalised (`BeliefFeatures.residual`)"
+                                if meta["settings"].get("residual") else "b n^2 and its log"),
         f"- time: {meta['train_time_s']:.0f} s on {meta['settings']['threads']} CPU threads, "
         f"best epoch {m['best_epoch']} of {len(meta['history'])}",
     ]

@@ -101,3 +101,105 @@ def test_distribution_sums_to_one_and_degenerate_is_uniform():
     assert np.allclose(d, 1 / 64)
     flat = maps.distribution(np.full((8, 8), 1 / 64), "mutual")
     assert abs(flat.sum() - 1) < 1e-12 and flat.min() >= 0
+
+
+# -- concentrated beliefs: the maps are of order eps; checked in 50-digit arithmetic ------------
+
+
+def _concentrated(rng, n, eps):
+    """All but ``eps`` of the mass on one cell, the rest spread over ten orders of magnitude."""
+    b = 10.0 ** rng.uniform(-10.0, 0.0, size=(n, n))
+    peak = (int(rng.integers(n)), int(rng.integers(n)))
+    b[peak] = 0.0
+    b *= eps / b.sum()
+    b[peak] = 1.0 - eps
+    return b
+
+
+def _mp_reference(belief, kernels_of_offset, combine):
+    """``combine(sums)`` at every sensor cell, ``sums[c] = sum_t b(t) K_c(t - x)`` in mpmath."""
+    import mpmath
+
+    n = belief.shape[0]
+    out = np.zeros((n, n))
+    b = [[mpmath.mpf(float(belief[a, c])) for c in range(n)] for a in range(n)]
+    for i in range(n):
+        for j in range(n):
+            sums = None
+            for a in range(n):
+                for c in range(n):
+                    k = kernels_of_offset(a - i, c - j)
+                    term = [b[a][c] * v for v in k]
+                    sums = term if sums is None else [
+                        s + t for s, t in zip(sums, term, strict=True)]
+            out[i, j] = float(combine(sums))
+    return out
+
+
+def _mp_entropy(probs):
+    import mpmath
+
+    return -sum(mpmath.mpf(float(p)) * mpmath.log(mpmath.mpf(float(p))) for p in probs if p > 0)
+
+
+@pytest.mark.parametrize("eps", [1e-9, 1e-25])
+def test_concentrated_beliefs_match_high_precision(rng, eps):
+    """With ``1 - eps`` of the mass on one cell the maps are of order ``eps``; they must match a
+    50-digit evaluation of the SPEC formulas, where the textbook double-precision evaluation
+    (``H(z) - H(z | t)``, ``a c - b^2``) is round-off."""
+    import mpmath
+
+    mpmath.mp.dps = 50
+    n = 7
+    grid = Grid(size_m=70.0, n=n)
+    b = _concentrated(rng, n, eps)
+    bearing = BearingSensor(sigma_deg=rng.uniform(6.0, 20.0))
+    fast = ExactMaps(grid, bearing)
+
+    kernels = bearing.offset_kernels(grid)
+    ent = [[_mp_entropy(kernels[:, o1, o2]) for o2 in range(2 * n - 1)]
+           for o1 in range(2 * n - 1)]
+
+    def mi_kernels(o1, o2):
+        return [mpmath.mpf(float(v)) for v in kernels[:, o1 + n - 1, o2 + n - 1]] + [
+            ent[o1 + n - 1][o2 + n - 1]]
+
+    def mi(sums):
+        return -sum(p * mpmath.log(p) for p in sums[:-1] if p > 0) - sums[-1]
+
+    want = _mp_reference(b, mi_kernels, mi)
+    assert want.max() > 0
+    assert_close(fast.raw(b, "mutual"), want, rtol=1e-7)
+    naive = reference.bearing_mi(b, grid, bearing)
+    if eps < 1e-12:  # what the textbook evaluation gives: not the map
+        assert np.abs(naive - want).max() > 10 * np.abs(want).max()
+
+    def fisher_kernels(o1, o2):
+        """``g g^T / sigma^2`` in mpmath (exactly rank one: rounded to doubles, the peak's own
+        determinant would be about 1e-17 of its entries, far above an order-eps map)."""
+        dn, de = mpmath.mpf(o1 * grid.cell_m), mpmath.mpf(o2 * grid.cell_m)
+        r2 = dn**2 + de**2
+        if r2 == 0:
+            return [mpmath.mpf(0)] * 3
+        w = 1 / (r2**2 * mpmath.mpf(bearing.sigma_rad) ** 2)
+        return [de * de * w, -de * dn * w, dn * dn * w]
+
+    want = _mp_reference(b, fisher_kernels, lambda s: s[0] * s[2] - s[1] * s[1])
+    assert_close(fast.raw(b, "fisher"), want, rtol=1e-7)
+    assert_close(as_distribution(fast.raw(b, "fisher")), as_distribution(want), rtol=1e-7)
+
+    for fov in (FovSensor(), FovSensor(p_front=0.8, p_side=0.45, p_back=0.2, front_deg=50,
+                                       back_deg=110)):
+        front, back = fov.sector_kernels(grid)
+        p1 = fov.p_side + (fov.p_front - fov.p_side) * front + (fov.p_back - fov.p_side) * back
+        fast_fov = ExactMaps(grid, fov).raw(b, "mutual")
+        for k in range(0, grid.headings, 7):
+
+            def fov_kernels(o1, o2, k=k, p1=p1):
+                p = mpmath.mpf(float(p1[k, o1 + n - 1, o2 + n - 1]))
+                return [p, 1 - p, -p * mpmath.log(p) - (1 - p) * mpmath.log(1 - p)]
+
+            def fov_mi(sums):
+                return -sum(q * mpmath.log(q) for q in sums[:2] if q > 0) - sums[2]
+
+            assert_close(fast_fov[..., k], _mp_reference(b, fov_kernels, fov_mi), rtol=1e-7)

@@ -46,6 +46,9 @@ def add_arguments(parser) -> None:
                         "the field's eight symmetries, by the belief's mean) instead of "
                         "augmenting; inference canonicalises too (default: on for the FOV networks "
                         "and the bearing Fisher coefficient network)")
+    parser.add_argument("--residual", action=argparse.BooleanOptionalAction, default=None,
+                        help="a third input channel: the belief without its peak, renormalised "
+                        "(what decides the map of a belief concentrated on one cell)")
     parser.add_argument("--init", default=None, metavar="CKPT",
                         help="fine-tune: start from this checkpoint's weights")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
@@ -70,7 +73,7 @@ def run(args) -> int:
                                    ("coef_loss", args.coef_loss), ("threads", args.threads),
                                    ("lr", args.lr), ("weight_decay", args.weight_decay),
                                    ("schedule", args.schedule), ("init_seed", args.init_seed),
-                                   ("canonical", args.canonical))
+                                   ("canonical", args.canonical), ("residual", args.residual))
                  if v is not None}
     if args.controllers:
         overrides["controllers"] = tuple(args.controllers.split(","))

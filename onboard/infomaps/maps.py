@@ -7,6 +7,18 @@ All maps are computed at every sensor state from the current belief with offset 
 - FOV MI, shape (n, n, H), nats, indexed ``[i, j, k]`` with heading ``k``.
 - Bearing Fisher, shape (n, n): ``det(sum_t b(t) g g^T / sigma^2)`` with
   ``g = [t_e - x_e, x_n - t_n] / r^2`` (metres, sigma in radians); units 1 / (m^4 rad^4).
+
+**Concentrated beliefs.** A belief on one cell carries no information anywhere (one target
+cell gives a rank-one Fisher matrix and zero MI), so once nearly all the mass is on one cell,
+``b(p) = 1 - eps``, every map is of order ``eps`` and its shape is set by the residual mass,
+often 1e-12 to 1e-20 of the peak after a few dozen readings. Written as ``H(z) - H(z | t)`` or
+``a c - b^2`` from correlations of the whole belief, the map would be the difference of order-one
+numbers and, below ``eps`` ~ 1e-13, FFT round-off. So each map splits the peak cell off
+(``_split_peak``): the correlations run on the residual ``rho = b - b(p) delta_p``, the peak's
+own likelihood is read straight from the kernels, and the two are combined without cancelling
+order-one terms: Fisher by ``det(b_p u u^T + R) = det(R) + b_p u^T adj(R) u``, MI by
+``I = b_p KL(P_p || p) + sum_{t != p} b(t) KL(P_t || p)`` with the first term's logarithm taken
+as ``log1p`` of a small number. The identities are exact; only the rounding changes.
 """
 
 from __future__ import annotations
@@ -47,6 +59,41 @@ def as_distribution(info_map: np.ndarray) -> np.ndarray:
     return m / total
 
 
+def _split_peak(belief: np.ndarray):
+    """``(peak index, b_p, rho, eps)``: the belief's largest cell, its mass, the belief with it
+    set to zero, and that residual's mass."""
+    peak = np.unravel_index(int(np.argmax(belief)), belief.shape)
+    b_p = float(belief[peak])
+    rho = np.array(belief, dtype=np.float64)
+    rho[peak] = 0.0
+    return peak, b_p, rho, float(rho.sum())
+
+
+def _at_peak(kernels: np.ndarray, peak) -> np.ndarray:
+    """Kernel values at the offset ``peak - x`` for every sensor cell ``x``: ``(C, n, n)``
+    (kernel layout of ``Grid.offsets_cells``: offset ``o`` at index ``o + n - 1``)."""
+    n = (kernels.shape[-1] + 1) // 2
+    a, b = peak
+    return kernels[:, a : a + n, b : b + n][:, ::-1, ::-1]
+
+
+def _kl_terms(p_peak: np.ndarray, q: np.ndarray, b_p: float):
+    """``KL(P_p || p)`` over the outcome axis 0, with ``p = b_p P_p + q`` and ``q`` the
+    residual's outcome masses: ``-sum P_p (log b_p + log1p(q / (b_p P_p)))``. Both logarithms
+    are accurate for arguments near one (``b_p = 1 - eps`` is a float, its log is ``-eps`` to
+    full precision), so the order-``eps`` parts cancel to the true order ``eps^2``."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ratio = np.where(p_peak > 0, q / (b_p * p_peak), 0.0)
+        term = np.where(p_peak > 0, p_peak * (np.log(b_p) + np.log1p(ratio)), 0.0)
+    return -term.sum(axis=0)
+
+
+def _cross_terms(q: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """``sum_z q log p`` over axis 0, zero where ``q`` is (``p >= q`` there)."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.where(q > 0, q * np.log(np.where(q > 0, p, 1.0)), 0.0).sum(axis=0)
+
+
 class BearingMutualInformation:
     """Bearing MI map: 36 bin-probability correlations plus one conditional-entropy channel."""
 
@@ -54,13 +101,19 @@ class BearingMutualInformation:
         kernels = sensor.offset_kernels(grid)
         # H(z | t) at offset o: sum_m -P(m | o) log P(m | o); it rides along as one more channel.
         cond = _entropy_terms(kernels).sum(axis=0, keepdims=True)
-        self._corr = OffsetCorrelator(np.concatenate([kernels, cond]))
+        self._kernels = np.concatenate([kernels, cond])
+        self._corr = OffsetCorrelator(self._kernels)
         self.shape = (grid.n, grid.n)
 
     def __call__(self, belief: np.ndarray) -> np.ndarray:
-        c = self._corr(belief)
-        p_z = c[:-1]  # P(z = m | x) = sum_t b(t) P(m | x, t)
-        return _entropy_terms(p_z).sum(axis=0) - c[-1]
+        # I(x) = b_p KL(P_p || p) + sum_{t != p} b(t) KL(P_t || p), the second sum being
+        # -(rho * H)(x) - sum_m q_m log p_m with q_m = (rho * P_m)(x) and p = b_p P_p + q.
+        peak, b_p, rho, _ = _split_peak(belief)
+        c = self._corr(rho)
+        q = np.clip(c[:-1], 0.0, None)
+        p_peak = _at_peak(self._kernels[:-1], peak)
+        rest = -c[-1] - _cross_terms(q, b_p * p_peak + q)
+        return b_p * _kl_terms(p_peak, q, b_p) + rest
 
 
 class FovMutualInformation:
@@ -75,6 +128,7 @@ class FovMutualInformation:
 
     def __init__(self, grid: Grid, sensor: FovSensor):
         front, back = sensor.sector_kernels(grid)
+        self._front, self._back = front, back
         self._symmetric = sensor.symmetric
         self._half = grid.headings // 2
         self._corr = OffsetCorrelator(front if self._symmetric else np.concatenate([front, back]))
@@ -85,16 +139,28 @@ class FovMutualInformation:
         self.shape = (grid.n, grid.n, grid.headings)
 
     def __call__(self, belief: np.ndarray) -> np.ndarray:
-        c = self._corr(belief)
+        # As the bearing map, over z in {0, 1}: the residual's sector sums give its outcome
+        # masses q_1 = p_s eps + (p_f - p_s) S_f + (p_b - p_s) S_b, q_0 = eps - q_1, and its
+        # conditional entropy h_s eps + (h_f - h_s) S_f + (h_b - h_s) S_b.
+        peak, b_p, rho, eps = _split_peak(belief)
+        c = self._corr(rho)
         if self._symmetric:
             s_front, s_back = c, np.roll(c, -self._half, axis=0)
         else:
             s_front, s_back = c[: self._h], c[self._h :]
         s = self._sensor
-        p1 = s.p_side + (s.p_front - s.p_side) * s_front + (s.p_back - s.p_side) * s_back
+        q1 = np.clip(s.p_side * eps + (s.p_front - s.p_side) * s_front
+                     + (s.p_back - s.p_side) * s_back, 0.0, eps)
+        q = np.stack([eps - q1, q1])
         hf, hs, hb = self._h_terms
-        h_cond = hs + (hf - hs) * s_front + (hb - hs) * s_back
-        return np.moveaxis(binary_entropy(p1) - h_cond, 0, -1)
+        h_rest = hs * eps + (hf - hs) * s_front + (hb - hs) * s_back
+        front = _at_peak(self._front, peak)
+        back = _at_peak(self._back, peak)
+        p1_peak = s.p_side + (s.p_front - s.p_side) * front + (s.p_back - s.p_side) * back
+        p_peak = np.stack([1.0 - p1_peak, p1_peak])
+        rest = -h_rest - _cross_terms(q, b_p * p_peak + q)
+        info = b_p * _kl_terms(p_peak, q, b_p) + rest
+        return np.moveaxis(info, 0, -1)
 
 
 class BearingFisherInformation:
@@ -109,12 +175,17 @@ class BearingFisherInformation:
             inv_r4 = np.where(r2 > 0, 1.0 / r2**2, 0.0)  # co-located: no contribution
         # g g^T with g = [de, -dn] / r^2
         kernels = np.stack([de * de * inv_r4, -de * dn * inv_r4, dn * dn * inv_r4])
-        self._corr = OffsetCorrelator(kernels / sensor.sigma_rad**2)
+        self._kernels = kernels / sensor.sigma_rad**2
+        self._corr = OffsetCorrelator(self._kernels)
         self.shape = (grid.n, grid.n)
 
     def __call__(self, belief: np.ndarray) -> np.ndarray:
-        a, b, c = self._corr(belief)
-        return a * c - b * b
+        # M = b_p u u^T + R, R from the residual: det M = det R + b_p u^T adj(R) u, with
+        # (u1^2, u1 u2, u2^2) the kernels at the peak's offset.
+        peak, b_p, rho, _ = _split_peak(belief)
+        a, b, c = self._corr(rho)
+        ka, kb, kc = _at_peak(self._kernels, peak)
+        return (a * c - b * b) + b_p * (ka * c - 2.0 * kb * b + kc * a)
 
 
 class ExactMaps:
