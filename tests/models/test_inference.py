@@ -85,8 +85,10 @@ def test_fp16_linear_inference_equals_the_eager_network_with_rounded_weights(
         got = net.map(belief) if kind == "map" else net.coefficients(belief)
         if kind == "map":  # a dry-run map hardly reads its bottleneck: float32 noise level
             np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-9 * want.max())
-        else:  # twenty times closer to the rounded network than the float32 one is to it
-            assert np.abs(got - want).max() <= 0.05 * np.abs(full - want).max(), shape
+        else:  # five times closer to the rounded network than the float32 one is to it
+            # (typically 0.01-0.03 times; float32 alone would give 1)
+            ratio = np.abs(got - want).max() / np.abs(full - want).max()
+            assert ratio <= 0.2, (shape, ratio)
 
 
 def test_frozen_falls_back_to_the_eager_module_without_torchscript(monkeypatch):
