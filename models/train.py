@@ -131,7 +131,9 @@ def default_settings(kind: str, modality: str, metric: str | None = None) -> Tra
     12-22 %, see the cards). ``canonical`` where one canonical pass beat the augmented
     network's D4 average on the greedy evaluation (FOV map 0.020 against 0.030, FOV
     coefficients 0.025 against 0.049, Fisher coefficients 0.0063 against 0.0064); not for the
-    bearing maps and bearing MI coefficients (0.017 against 0.015), whose average is better."""
+    bearing maps and bearing MI coefficients (0.017 against 0.015), whose average is better.
+    ``residual`` (the belief without its peak as a third input) for the bearing networks,
+    whose late searches concentrate on one cell (10 % of greedy beliefs; FOV 0.2 %)."""
     if modality == "fov" and kind == "map":  # canonical: greedy kl_map 0.036 -> 0.020
         return TrainSettings(lr=5e-4, canonical=True)
     if modality == "fov" and kind == "coef":
@@ -139,7 +141,8 @@ def default_settings(kind: str, modality: str, metric: str | None = None) -> Tra
                              warmup_lr=5e-4, lr=2e-4, schedule="cosine", canonical=True)
     if kind == "coef":  # the KL phase diverged at 2e-3; late greedy beliefs twice per epoch
         return TrainSettings(coef_loss="kl", warmup_loss="l1", warmup_epochs=4, lr=3e-4,
-                             late_repeat=2, schedule="cosine", canonical=metric != "mutual")
+                             late_repeat=2, schedule="cosine", canonical=metric != "mutual",
+                             residual=True)
     return TrainSettings()
 
 
@@ -598,14 +601,15 @@ def earlier_runs(init_meta: dict, init_name: str) -> list[dict]:
 
 
 ARCH_NOTES = {
-    "map": ("input 2 x n x n (b n^2, log) -> conv3 c1 -> conv3/2 c2 -> conv3/2 c3 -> FC hidden -> "
-            "FC c3 (n/4)^2 (+ skip) -> tconv4/2 c2 (+ skip) -> tconv4/2 c1 (+ skip) -> "
-            "conv out_kernel out_channels (zero-initialised) -> log-softmax over all states; "
-            "ReLU throughout"),
-    "coef": ("input 2 x n x n (b n^2, log) -> conv3 c1 -> conv3/2 c2 -> conv3/2 c3 -> FC hidden -> "
-             "FC hidden2 -> FC out (normalised coefficients); ReLU throughout; with belief_order "
-             "K > 0 the belief's (K+1)^2 cosine coefficients (fixed DCT of b n^2, over n) join "
-             "the first FC input and reach the output through a linear skip (zero-initialised)"),
+    "map": ("input in_channels x n x n (b n^2, log[, residual log]) -> conv3 c1 -> conv3/2 c2 "
+            "-> conv3/2 c3 -> FC hidden -> FC c3 (n/4)^2 (+ skip) -> tconv4/2 c2 (+ skip) -> "
+            "tconv4/2 c1 (+ skip) -> conv out_kernel out_channels (zero-initialised) -> "
+            "log-softmax over all states; ReLU throughout"),
+    "coef": ("input in_channels x n x n (b n^2, log[, residual log]) -> conv3 c1 -> conv3/2 "
+             "c2 -> conv3/2 c3 -> FC hidden -> FC hidden2 -> FC out (normalised coefficients); "
+             "ReLU throughout; with belief_order K > 0 the belief's (K+1)^2 cosine coefficients "
+             "(fixed DCT of b n^2, over n) join the first FC input and reach the output through "
+             "a linear skip (zero-initialised)"),
 }
 
 
