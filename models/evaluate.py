@@ -47,6 +47,9 @@ PAPER_TIME_S = {  # (map, coefficients) for exact and network
 }
 
 
+CONCENTRATED_PEAK = 0.9  # a belief's largest cell holding this much of the mass
+
+
 def _timed(fn, arg):
     t0 = time.perf_counter()
     out = fn(arg)
@@ -90,10 +93,22 @@ def evaluate_case(data: dict, grid, sensor, metric: str, *, models_dir=None, r2_
                                  "rec": basis.reconstruct(coef),
                                  "rec_nn": basis.reconstruct(coef_nn)})
 
+    flat = beliefs.reshape(len(beliefs), -1).astype(np.float64)
+    concentrated = flat.max(axis=1) / flat.sum(axis=1) >= CONCENTRATED_PEAK
+
     def figures(symmetry):
         out = {name: float(np.mean(v)) for name, v in kl[symmetry].items()}
         out["time_ms"] = {name: float(statistics.median(v))
                           for name, v in times[symmetry].items()}
+        # Beliefs with nearly all their mass on one cell (maps of the order of the residual
+        # mass) against the rest: where the error is.
+        out["by_peak"] = {
+            "fraction_concentrated": float(concentrated.mean()),
+            **{f"{name}_{part}": float(np.mean(np.asarray(kl[symmetry][name])[mask]))
+               if mask.any() else None
+               for name in ("kl_map", "kl_coef")
+               for part, mask in (("concentrated", concentrated), ("rest", ~concentrated))},
+        }
         return out
 
     plain = figures("none")
@@ -110,6 +125,7 @@ def evaluate_case(data: dict, grid, sensor, metric: str, *, models_dir=None, r2_
             "coef_exact": float(statistics.median(times["coef_exact"])),
             "coef_network": plain["time_ms"]["coef_network"],
         },
+        "by_peak": plain["by_peak"],
         "symmetrised": figures("d4"),
     }
     return result, examples
@@ -203,6 +219,31 @@ def markdown_report(results: dict, *, simulations: int, steps: int, seed: int,
                 f"{r['kl_coef']:.4g} | {r['kl_coef_projected']:.4g} | "
                 f"{r['time_ms']['map_network']:.3g} | {r['time_ms']['coef_network']:.3g} |"
             )
+    lines += [
+        "",
+        f"## Beliefs concentrated on one cell (peak >= {CONCENTRATED_PEAK})",
+        "",
+        "Their maps are of the order of the residual mass and shaped by it (the residual",
+        "input channel, `models/README.md`). Mean KL on them and on the rest; single pass /",
+        "d4.",
+        "",
+        "| modality | metric | share of beliefs | D(phi, phi_nn) peaked | rest "
+        "| D(phi~, phi~_nn) peaked | rest |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for c in results["cases"]:
+        if "by_peak" not in c:
+            continue
+        one, d4 = c["by_peak"], c.get("symmetrised", {}).get("by_peak", c["by_peak"])
+
+        def pair(key, one=one, d4=d4):
+            return " / ".join("-" if r[key] is None else f"{r[key]:.3g}" for r in (one, d4))
+
+        lines.append(
+            f"| {c['modality']} | {c['metric']} | {one['fraction_concentrated']:.1%} | "
+            f"{pair('kl_map_concentrated')} | {pair('kl_map_rest')} | "
+            f"{pair('kl_coef_concentrated')} | {pair('kl_coef_rest')} |"
+        )
     lines.append("")
     return "\n".join(lines)
 

@@ -143,7 +143,7 @@ def default_settings(kind: str, modality: str, metric: str | None = None) -> Tra
         return TrainSettings(coef_loss="kl", warmup_loss="l1", warmup_epochs=4, lr=3e-4,
                              late_repeat=2, schedule="cosine", canonical=metric != "mutual",
                              residual=True)
-    return TrainSettings()
+    return TrainSettings(residual=modality == "bearing")
 
 
 def split_by_search(search_ids: np.ndarray, fraction: float, rng: np.random.Generator):
@@ -614,6 +614,27 @@ ARCH_NOTES = {
 
 
 SIZES_TRIED = """\
+Seventh round (the four bearing networks; the FOV networks are the sixth round's): data format
+2, in which the exact maps of beliefs concentrated on one cell are computed without round-off
+(in format 1 they were FFT noise once the residual mass fell below about 1e-13: 10.5 % of the
+greedy evaluation beliefs, where 78-90 % of every bearing network's error was), and a third
+input channel, the belief without its peak (`residual=True`). Same recipes, machine and
+protocol as before (one run each from scratch, 840 s, one thread, two at a time). Greedy
+evaluation (100 searches, format 2 truth, the 2 000 beliefs), single pass / D4-averaged, and
+validation, against the networks they replace measured on the same format-2 truth:
+
+- Fisher coefficients: 0.00167 (validation 0.0016), against 0.0054 (0.0029).
+- MI coefficients: 0.0113 / 0.0078 (0.0053), against 0.0270 / 0.0228 (0.0053).
+- Fisher map: D(phi || phi_nn) 0.0153 / 0.0089 (0.0138), against 0.0390 / 0.0313 (0.0362).
+- MI map: 0.0133 / 0.0095 (0.0132), against 0.0445 / 0.0373 (0.0169).
+- Which of the two did it (bearing MI, format-2 data, the same runs without the residual
+  channel): coefficients 0.0136 / 0.0108 (validation 0.0053), maps 0.0254 / 0.0223 (0.0239).
+  So the data alone took the MI coefficient network from 0.0228 to 0.0108 (D4) and the
+  channel on to 0.0078; the map network from 0.0373 to 0.0223, and the channel on to 0.0095.
+- The residual channel alone, on format-1 data and truth: Fisher coefficients 0.0054 against
+  0.0063, MI 0.0185 / 0.0151 against 0.0188 / 0.0149: with noise for targets it had little
+  to read.
+
 Sixth round (the FOV map and coefficient networks and the bearing Fisher coefficient network;
 the bearing maps are the third round's, the bearing MI coefficient network the fifth's): the
 fifth (third, for the FOV map) round's recipes on canonically oriented beliefs

@@ -48,7 +48,8 @@ def add_arguments(parser) -> None:
                         "and the bearing Fisher coefficient network)")
     parser.add_argument("--residual", action=argparse.BooleanOptionalAction, default=None,
                         help="a third input channel: the belief without its peak, renormalised "
-                        "(what decides the map of a belief concentrated on one cell)")
+                        "(what decides the map of a belief concentrated on one cell; default: on "
+                        "for the bearing networks)")
     parser.add_argument("--init", default=None, metavar="CKPT",
                         help="fine-tune: start from this checkpoint's weights")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")

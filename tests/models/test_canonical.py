@@ -51,10 +51,10 @@ def test_per_element_equals_the_loop_over_rows():
         assert torch.equal(got[row], want)
 
 
-def _canonical(dry_models, modality, metric, kind, symmetry="none"):
+def _canonical(dry_models, modality, metric, kind, symmetry="none", fp16_linear=True):
     ckpt = read_checkpoint(checkpoint_path(modality, metric, kind, dry_models))
     ckpt["canonical"] = True  # any weights: equivariance comes from the construction
-    return Inference(ckpt, symmetry=symmetry)
+    return Inference(ckpt, symmetry=symmetry, fp16_linear=fp16_linear)
 
 
 @pytest.mark.parametrize("kind", ["map", "coef"])
@@ -76,7 +76,8 @@ def test_canonical_inference_is_exactly_equivariant(dry_models, modality, metric
 
 @pytest.mark.parametrize("kind", ["map", "coef"])
 def test_canonical_raw_batch_agrees_with_single_inference(dry_models, kind):
-    net = _canonical(dry_models, "bearing", "mutual", kind)
+    # float32 weights: ``raw`` is the float32 eager network (float16 weights differ by ~1e-4)
+    net = _canonical(dry_models, "bearing", "mutual", kind, fp16_linear=False)
     rng = np.random.default_rng()
     beliefs = np.stack([random_belief(rng, net.n, "peaked") for _ in range(6)])
     raw = net.raw(torch.from_numpy(beliefs.astype(np.float32))).numpy()

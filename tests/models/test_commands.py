@@ -33,16 +33,23 @@ def test_evaluate_json_shape(dry_models, data_dir, capsys, tmp_path):
         ("bearing", "fisher"), ("bearing", "mutual"), ("fov", "mutual")]
     for c in out["cases"]:
         assert set(c) == {"modality", "metric", "kl_map", "kl_coef", "kl_truncation", "time_ms",
-                          "kl_coef_projected", "symmetrised"}
+                          "kl_coef_projected", "symmetrised", "by_peak"}
+        for figures in (c, c["symmetrised"]):  # the two groups average back to the whole
+            part, f = figures["by_peak"], figures["by_peak"]["fraction_concentrated"]
+            for name in ("kl_map", "kl_coef"):
+                peaked, rest = part[f"{name}_concentrated"], part[f"{name}_rest"]
+                whole = f * (peaked or 0.0) + (1.0 - f) * (rest or 0.0)
+                assert whole == pytest.approx(figures[name], rel=1e-9, abs=1e-15)
         assert set(c["time_ms"]) == {"map_exact", "map_network", "coef_exact", "coef_network"}
         assert all(v >= 0 for v in (c["kl_map"], c["kl_coef"], c["kl_truncation"],
                                     c["kl_coef_projected"]))
         sym = c["symmetrised"]
-        assert set(sym) == {"kl_map", "kl_coef", "kl_coef_projected", "time_ms"}
+        assert set(sym) == {"kl_map", "kl_coef", "kl_coef_projected", "time_ms", "by_peak"}
         assert set(sym["time_ms"]) == {"map_network", "coef_network"}
     report = (tmp_path / "rep" / "report.md").read_text()
     assert "0.069" in report  # the paper's figure beside ours
     assert "| fov | mutual | d4 |" in report
+    assert "concentrated on one cell" in report
     assert (tmp_path / "rep" / "figure_fov_mutual.png").is_file()
 
 

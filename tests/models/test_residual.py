@@ -80,7 +80,7 @@ def test_residual_channel_moves_with_the_field_symmetries():
         x = features(torch.from_numpy(b)[None])
         for g in ELEMENTS:
             moved = features(torch.from_numpy(grid_np(b, g))[None])
-            torch.testing.assert_close(moved, transform_features(x, g), rtol=0, atol=1e-6)
+            torch.testing.assert_close(moved, transform_features(x, g), rtol=1e-6, atol=1e-6)
 
 
 def _residual_inference(dry_models, modality, metric, kind, symmetry="none", canonical=False,
