@@ -26,7 +26,7 @@ from __future__ import annotations
 from typing import Literal
 
 import numpy as np
-from scipy.special import entr
+from scipy.special import entr, xlogy
 
 from onboard.geometry import Grid
 from onboard.infomaps.correlate import OffsetCorrelator
@@ -77,21 +77,19 @@ def _at_peak(kernels: np.ndarray, peak) -> np.ndarray:
     return kernels[:, a : a + n, b : b + n][:, ::-1, ::-1]
 
 
-def _kl_terms(p_peak: np.ndarray, q: np.ndarray, b_p: float):
-    """``KL(P_p || p)`` over the outcome axis 0, with ``p = b_p P_p + q`` and ``q`` the
-    residual's outcome masses: ``-sum P_p (log b_p + log1p(q / (b_p P_p)))``. Both logarithms
-    are accurate for arguments near one (``b_p = 1 - eps`` is a float, its log is ``-eps`` to
-    full precision), so the order-``eps`` parts cancel to the true order ``eps^2``."""
-    with np.errstate(divide="ignore", invalid="ignore"):
-        ratio = np.where(p_peak > 0, q / (b_p * p_peak), 0.0)
-        term = np.where(p_peak > 0, p_peak * (np.log(b_p) + np.log1p(ratio)), 0.0)
-    return -term.sum(axis=0)
+def _kl_terms(scaled_peak: np.ndarray, p_peak: np.ndarray, q: np.ndarray, b_p: float):
+    """``KL(P_p || p)`` over the outcome axis 0, with ``p = b_p P_p + q``, ``q`` the residual's
+    outcome masses and ``scaled_peak = b_p P_p``: ``-log b_p - sum P_p log1p(q / (b_p P_p))``
+    (each ``P_p`` sums to one over outcomes). Both logarithms are accurate for arguments near
+    one (``b_p = 1 - eps`` is a float, its log is ``-eps`` to full precision), so the
+    order-``eps`` parts cancel to the true order ``eps^2``."""
+    ratio = np.divide(q, scaled_peak, out=np.zeros_like(q), where=p_peak > 0)
+    return -np.log(b_p) - (p_peak * np.log1p(ratio)).sum(axis=0)
 
 
 def _cross_terms(q: np.ndarray, p: np.ndarray) -> np.ndarray:
     """``sum_z q log p`` over axis 0, zero where ``q`` is (``p >= q`` there)."""
-    with np.errstate(divide="ignore", invalid="ignore"):
-        return np.where(q > 0, q * np.log(np.where(q > 0, p, 1.0)), 0.0).sum(axis=0)
+    return xlogy(q, p).sum(axis=0)
 
 
 class BearingMutualInformation:
@@ -112,8 +110,9 @@ class BearingMutualInformation:
         c = self._corr(rho)
         q = np.clip(c[:-1], 0.0, None)
         p_peak = _at_peak(self._kernels[:-1], peak)
-        rest = -c[-1] - _cross_terms(q, b_p * p_peak + q)
-        return b_p * _kl_terms(p_peak, q, b_p) + rest
+        scaled = b_p * p_peak
+        rest = -c[-1] - _cross_terms(q, scaled + q)
+        return b_p * _kl_terms(scaled, p_peak, q, b_p) + rest
 
 
 class FovMutualInformation:
@@ -158,8 +157,9 @@ class FovMutualInformation:
         back = _at_peak(self._back, peak)
         p1_peak = s.p_side + (s.p_front - s.p_side) * front + (s.p_back - s.p_side) * back
         p_peak = np.stack([1.0 - p1_peak, p1_peak])
-        rest = -h_rest - _cross_terms(q, b_p * p_peak + q)
-        info = b_p * _kl_terms(p_peak, q, b_p) + rest
+        scaled = b_p * p_peak
+        rest = -h_rest - _cross_terms(q, scaled + q)
+        info = b_p * _kl_terms(scaled, p_peak, q, b_p) + rest
         return np.moveaxis(info, 0, -1)
 
 
