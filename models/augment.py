@@ -184,14 +184,29 @@ def canonical_element(belief) -> int:
 
 
 def _canonical(b: np.ndarray) -> np.ndarray:
-    """The rule: the belief's mean offset from the centre (from its row and column sums, times
-    the belief's sum, a positive scale that cannot change the argmax), its eight images, and
-    the image with the largest ``2 m_row + m_col``."""
+    """The rule: the belief's mean offset from the centre (times the belief's sum, a positive
+    scale that cannot change the argmax), its eight images, and the image with the largest
+    ``2 m_row + m_col``; all of it linear in the belief, so one product with
+    ``score_matrix(n)``."""
     n = b.shape[-1]
+    return np.argmax(b.reshape(len(b), n * n) @ score_matrix(n).T, axis=1)
+
+
+@lru_cache(maxsize=8)
+def score_matrix(n: int) -> np.ndarray:
+    """``(8, n^2)``: row ``e`` dotted with a flattened belief is ``2 m_row + m_col`` of the
+    mean offset of ``ELEMENTS[e] . b`` (``m = A[e] @ mean``, ``mean = coords @ b``)."""
     idx = np.arange(n) - (n - 1) / 2.0
-    mean = np.stack([b.sum(axis=2) @ idx, b.sum(axis=1) @ idx], axis=-1)  # (B, 2)
-    m = np.einsum("eij,bj->bei", _mean_images(n), mean)  # (B, 8, 2)
-    return np.argmax(2.0 * m[..., 0] + m[..., 1], axis=1)
+    coords = np.stack([np.repeat(idx, n), np.tile(idx, n)])  # (2, n^2): cell (i, j) row-major
+    m = _mean_images(n) @ coords  # (8, 2, n^2)
+    return 2.0 * m[:, 0] + m[:, 1]
+
+
+def grid_permutations(n: int) -> np.ndarray:
+    """``(8, n^2)`` indices: ``(ELEMENTS[e] . b).ravel() == b.ravel()[P[e]]`` for a belief
+    ``(n, n)`` (the grid transform of ``transform_features``, in numpy)."""
+    cells = np.arange(n * n).reshape(n, n)
+    return np.stack([np.rot90(cells.T if t else cells, k).ravel() for t, k in ELEMENTS])
 
 
 @lru_cache(maxsize=8)

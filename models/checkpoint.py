@@ -18,10 +18,11 @@ import torch
 
 from models.augment import (
     ELEMENTS,
-    canonical_element,
     canonical_elements,
+    grid_permutations,
     inverse,
     per_element,
+    score_matrix,
     signed_permutation,
     symmetrised_log_maps,
     symmetrised_vectors,
@@ -250,6 +251,9 @@ class Inference:
             self._scale = ckpt["coef_scale"]
             self.q_step = int(ckpt.get("coef_q_step", 1))  # absent before even-q networks
         self._back = self._move_back_tables() if self.canonical else None
+        if self.canonical:
+            self._scores = score_matrix(self.n)
+            self._perm = grid_permutations(self.n)
 
     @classmethod
     def load(cls, path: Path, grid: Grid, sensor: Sensor, metric: str | None = None,
@@ -295,30 +299,46 @@ class Inference:
         return transform_coefficients(y, back, self.modality, self.order, q_step=self.q_step)
 
     def _move_back_tables(self) -> list:
-        """Per element index ``e``: the signed permutation (``models.augment.signed_permutation``)
-        that moves a denormalised output for a belief moved by ``ELEMENTS[e]`` back, so that the
-        per-call path is one numpy gather."""
+        """Per element index ``e``: ``(index, gain, offset)`` moving a *normalised* output for
+        a belief moved by ``ELEMENTS[e]`` back and denormalising it in one gather and one
+        multiply-add: with the signed permutation ``(index, sign)`` of the denormalised output
+        (``models.augment.signed_permutation``), ``(y s + m)[index] sign = y[index] (s sign) +
+        m[index] sign``. Maps (log-maps, unsigned) need the gather only."""
         if self.kind == "map":
             shape = (1, self.n, self.n) + ((self.headings,) if self.modality == "fov" else ())
         else:
             shape = (1, len(self._mean))
-        return [signed_permutation(lambda y, g=g: self._unmove(y, g, normalised=False), shape)
-                for g in ELEMENTS]
+        tables = []
+        for g in ELEMENTS:
+            index, sign = signed_permutation(
+                lambda y, g=g: self._unmove(y, g, normalised=False), shape)
+            if self.kind == "map":
+                tables.append((index, None, None))
+            else:
+                mean = self._mean.numpy()
+                tables.append((index, (self._scale * sign).astype(np.float32),
+                               (mean[index] * sign).astype(np.float32)))
+        return tables
 
     def _run_canonical(self, belief: np.ndarray) -> np.ndarray:
         """One inference on the canonically oriented belief; the denormalised output (log-map
-        or coefficient vector), moved back to the belief's own orientation."""
-        b = self._belief_np(belief)
-        e = canonical_element(b)
-        t, k = ELEMENTS[e]  # transform_features in numpy (the equivariance tests pin it)
-        moved = np.ascontiguousarray(np.rot90(b.T if t else b, k))
+        or coefficient vector), moved back to the belief's own orientation.
+
+        Few numpy calls on purpose: right after the network has run, each call pays for cold
+        caches (in place, the eight-call version of this cost 0.15 ms a call, 16 us when timed
+        alone). The element is one product with ``score_matrix``, the move one gather, the move
+        back one gather and one multiply-add (the signed permutation and the denormalisation
+        folded together per element)."""
+        b = self._belief_np(belief).reshape(-1)
+        e = int(np.argmax(self._scores @ b))
+        moved = b[self._perm[e]].reshape(1, self.n, self.n)
         with torch.inference_mode():
-            y = self._single(torch.from_numpy(moved)[None])[0]
-            if self.kind == "coef":
-                y = y * self._scale + self._mean
-        index, sign = self._back[e]
-        out = y.numpy().reshape(-1)[index]
-        return (out if self.kind == "map" else out * sign).reshape(y.shape)
+            y = self._single(torch.from_numpy(moved))[0].numpy()
+        index, gain, offset = self._back[e]
+        out = y.reshape(-1)[index]
+        if gain is not None:
+            out = out * gain + offset
+        return out.reshape(y.shape)
 
     def map(self, belief: np.ndarray) -> np.ndarray:
         if self.kind != "map":
