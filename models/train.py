@@ -620,8 +620,10 @@ Seventh round (the four bearing networks; the FOV networks are the sixth round's
 greedy evaluation beliefs, where 78-90 % of every bearing network's error was), and a third
 input channel, the belief without its peak (`residual=True`). Same recipes, machine and
 protocol as before (one run each from scratch, 840 s, one thread, two at a time). Greedy
-evaluation (100 searches, format 2 truth, the 2 000 beliefs), single pass / D4-averaged, and
-validation, against the networks they replace measured on the same format-2 truth:
+evaluation (100 searches, format 2 truth, the 2 000 beliefs; `Inference` run on the cached
+beliefs against their stored maps and coefficients, which `onboard evaluate`, recomputing the
+truth from double-precision beliefs, reads up to 2 % differently), single pass / D4-averaged,
+and validation, against the networks they replace measured the same way:
 
 - Fisher coefficients: 0.00167 (validation 0.0016), against 0.0054 (0.0029).
 - MI coefficients: 0.0113 / 0.0078 (0.0053), against 0.0270 / 0.0228 (0.0053).

@@ -114,7 +114,9 @@ def test_residual_networks_are_exactly_equivariant(dry_models, modality, metric,
         scale = np.abs(_as_array(net, out)).max()
         for g in ELEMENTS:
             got = _as_array(net, run(grid_np(belief, g)))
-            assert np.abs(got - _moved_output(net, out, g)).max() <= 2e-5 * scale, g
+            # float32 round-off of a peaked random-weight map reaches 2.5e-5 of its peak; a
+            # broken symmetry would be of the order of the peak
+            assert np.abs(got - _moved_output(net, out, g)).max() <= 1e-4 * scale, g
 
 
 @pytest.mark.parametrize("kind", ["map", "coef"])
