@@ -179,8 +179,10 @@ def canonical_elements(beliefs) -> torch.Tensor:
 
 
 def canonical_element(belief) -> int:
-    """``canonical_elements`` of one belief ``(n, n)``."""
-    return int(_canonical(np.asarray(belief, dtype=np.float64)[None])[0])
+    """``canonical_elements`` of one belief ``(n, n)``, in as few numpy calls as the rule
+    allows (the per-inference path, ``models.checkpoint.Inference``)."""
+    flat = np.ravel(belief)
+    return int(np.argmax(score_matrix(int(round(math.sqrt(flat.size)))) @ flat))
 
 
 def _canonical(b: np.ndarray) -> np.ndarray:

@@ -18,11 +18,11 @@ import torch
 
 from models.augment import (
     ELEMENTS,
+    canonical_element,
     canonical_elements,
     grid_permutations,
     inverse,
     per_element,
-    score_matrix,
     signed_permutation,
     symmetrised_log_maps,
     symmetrised_vectors,
@@ -252,7 +252,6 @@ class Inference:
             self.q_step = int(ckpt.get("coef_q_step", 1))  # absent before even-q networks
         self._back = self._move_back_tables() if self.canonical else None
         if self.canonical:
-            self._scores = score_matrix(self.n)
             self._perm = grid_permutations(self.n)
 
     @classmethod
@@ -325,12 +324,12 @@ class Inference:
         or coefficient vector), moved back to the belief's own orientation.
 
         Few numpy calls on purpose: right after the network has run, each call pays for cold
-        caches (in place, the eight-call version of this cost 0.15 ms a call, 16 us when timed
-        alone). The element is one product with ``score_matrix``, the move one gather, the move
-        back one gather and one multiply-add (the signed permutation and the denormalisation
-        folded together per element)."""
+        caches (in place, the earlier version's twenty-odd calls cost 0.15 ms, timed alone a
+        fifth of that). The element is one product with ``score_matrix``, the move one gather,
+        the move back one gather and one multiply-add (the signed permutation and the
+        denormalisation folded together per element)."""
         b = self._belief_np(belief).reshape(-1)
-        e = int(np.argmax(self._scores @ b))
+        e = canonical_element(b)
         moved = b[self._perm[e]].reshape(1, self.n, self.n)
         with torch.inference_mode():
             y = self._single(torch.from_numpy(moved))[0].numpy()
