@@ -181,8 +181,8 @@ def canonical_elements(beliefs) -> torch.Tensor:
 def canonical_element(belief) -> int:
     """``canonical_elements`` of one belief ``(n, n)``, in as few numpy calls as the rule
     allows (the per-inference path, ``models.checkpoint.Inference``)."""
-    flat = np.ravel(belief)
-    return int(np.argmax(score_matrix(int(round(math.sqrt(flat.size)))) @ flat))
+    belief = np.asarray(belief)
+    return int(np.argmax(score_matrix(belief.shape[-1]) @ belief.reshape(-1)))
 
 
 def _canonical(b: np.ndarray) -> np.ndarray:

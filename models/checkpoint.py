@@ -328,9 +328,9 @@ class Inference:
         fifth of that). The element is one product with ``score_matrix``, the move one gather,
         the move back one gather and one multiply-add (the signed permutation and the
         denormalisation folded together per element)."""
-        b = self._belief_np(belief).reshape(-1)
+        b = self._belief_np(belief)
         e = canonical_element(b)
-        moved = b[self._perm[e]].reshape(1, self.n, self.n)
+        moved = b.reshape(-1)[self._perm[e]].reshape(1, self.n, self.n)
         with torch.inference_mode():
             y = self._single(torch.from_numpy(moved))[0].numpy()
         index, gain, offset = self._back[e]
