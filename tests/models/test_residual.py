@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from models.augment import ELEMENTS, transform_features
+from models.augment import ELEMENTS, score_matrix, transform_features
 from models.checkpoint import Inference, read_checkpoint
 from models.nets import BeliefFeatures, build
 from models.train import checkpoint_path
@@ -105,11 +105,18 @@ def _residual_inference(dry_models, modality, metric, kind, symmetry="none", can
 def test_residual_networks_are_exactly_equivariant(dry_models, modality, metric, kind,
                                                     symmetry):
     """A residual-channel network loads, runs in its frozen graph, and its D4 average or
-    canonical pass is exactly equivariant, ties included (the channel is)."""
+    canonical pass is exactly equivariant, ties included (the channel is). The canonical pass
+    is exact off the octant's edges only: a belief whose best two orientations score alike
+    (the spike landing on a diagonal) has two canonical forms, and round-off picks one."""
     net = _residual_inference(dry_models, modality, metric, kind, symmetry="d4",
                               canonical=symmetry == "canonical")
     run = net.map if kind == "map" else net.coefficients
+    checked = 0
     for belief in _beliefs(np.random.default_rng(), net.n)[1:4]:
+        scores = np.sort(score_matrix(net.n) @ belief.ravel())
+        if symmetry == "canonical" and scores[-1] - scores[-2] < 1e-6 * np.abs(scores).max():
+            continue
+        checked += 1
         out = run(belief)
         scale = np.abs(_as_array(net, out)).max()
         for g in ELEMENTS:
@@ -117,6 +124,7 @@ def test_residual_networks_are_exactly_equivariant(dry_models, modality, metric,
             # float32 round-off of a peaked random-weight map reaches 2.5e-5 of its peak; a
             # broken symmetry would be of the order of the peak
             assert np.abs(got - _moved_output(net, out, g)).max() <= 1e-4 * scale, g
+    assert checked >= 2
 
 
 @pytest.mark.parametrize("kind", ["map", "coef"])
