@@ -307,14 +307,14 @@ class Inference:
             shape = (1, self.n, self.n) + ((self.headings,) if self.modality == "fov" else ())
         else:
             shape = (1, len(self._mean))
+        mean = None if self.kind == "map" else self._mean.numpy()
         tables = []
         for g in ELEMENTS:
             index, sign = signed_permutation(
                 lambda y, g=g: self._unmove(y, g, normalised=False), shape)
-            if self.kind == "map":
+            if mean is None:
                 tables.append((index, None, None))
             else:
-                mean = self._mean.numpy()
                 tables.append((index, (self._scale * sign).astype(np.float32),
                                (mean[index] * sign).astype(np.float32)))
         return tables

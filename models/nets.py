@@ -58,9 +58,9 @@ class BeliefFeatures:
             # whose residual underflowed) gives the channel's floor everywhere.
             flat = b.flatten(-2)
             top = flat.max(dim=-1, keepdim=True).values
-            rest = torch.where(flat >= top, torch.zeros_like(flat), flat)
+            rest = torch.where(flat >= top, 0.0, flat)
             mass = rest.sum(dim=-1, keepdim=True)
-            rest = torch.where(mass > 0, rest / torch.where(mass > 0, mass, 1.0), rest)
+            rest = rest / torch.where(mass > 0, mass, 1.0)  # all zero where mass is
             channels.append(self._log(rest.view_as(b) * n2))
         return torch.stack(channels, dim=1)
 
