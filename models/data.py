@@ -40,7 +40,9 @@ from onboard.simulate import random_start, simulate_search
 CONTROLLERS = ("greedy", "random", "lawnmower")
 PURPOSES = {"train": 0, "evaluate": 1}
 # 2: exact maps of concentrated beliefs without round-off (onboard.infomaps.maps, peak split)
-FORMAT_VERSION = 2
+# 3: MI maps of beliefs whose peak rounds to 1.0 no longer eps too low (the peak's deficit read
+#    from the residual), and the greedy controller's MI with the same peak split
+FORMAT_VERSION = 3
 
 
 def metrics_for(modality: str) -> tuple[str, ...]:

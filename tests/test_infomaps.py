@@ -123,6 +123,10 @@ def _mp_reference(belief, kernels_of_offset, combine):
     n = belief.shape[0]
     out = np.zeros((n, n))
     b = [[mpmath.mpf(float(belief[a, c])) for c in range(n)] for a in range(n)]
+    # The belief sums to one: its peak is one minus the rest (1 - 1e-25 is 1.0 in doubles).
+    pa, pc = np.unravel_index(int(np.argmax(belief)), belief.shape)
+    b[pa][pc] = 0
+    b[pa][pc] = 1 - sum(sum(row) for row in b)
     for i in range(n):
         for j in range(n):
             sums = None

@@ -14,7 +14,7 @@ cell gives a rank-one Fisher matrix and zero MI), so once nearly all the mass is
 often 1e-12 to 1e-20 of the peak after a few dozen readings. Written as ``H(z) - H(z | t)`` or
 ``a c - b^2`` from correlations of the whole belief, the map would be the difference of order-one
 numbers and, below ``eps`` ~ 1e-13, FFT round-off. So each map splits the peak cell off
-(``_split_peak``): the correlations run on the residual ``rho = b - b(p) delta_p``, the peak's
+(``split_peak``): the correlations run on the residual ``rho = b - b(p) delta_p``, the peak's
 own likelihood is read straight from the kernels, and the two are combined without cancelling
 order-one terms: Fisher by ``det(b_p u u^T + R) = det(R) + b_p u^T adj(R) u``, MI by
 ``I = b_p KL(P_p || p) + sum_{t != p} b(t) KL(P_t || p)`` with the first term's logarithm taken
@@ -59,14 +59,18 @@ def as_distribution(info_map: np.ndarray) -> np.ndarray:
     return m / total
 
 
-def _split_peak(belief: np.ndarray):
+def split_peak(belief: np.ndarray):
     """``(peak index, b_p, rho, eps)``: the belief's largest cell, its mass, the belief with it
-    set to zero, and that residual's mass."""
+    set to zero, and that residual's mass.
+
+    The belief is taken to sum to one, so ``b_p = 1 - eps``: for ``eps`` below 1.1e-16 the
+    stored peak is 1.0 exactly and its deficit lives only in ``eps``, which is what the MI
+    terms read (``peak_kl_terms``)."""
     peak = np.unravel_index(int(np.argmax(belief)), belief.shape)
-    b_p = float(belief[peak])
     rho = np.array(belief, dtype=np.float64)
     rho[peak] = 0.0
-    return peak, b_p, rho, float(rho.sum())
+    eps = float(rho.sum())
+    return peak, 1.0 - eps, rho, eps
 
 
 def _at_peak(kernels: np.ndarray, peak) -> np.ndarray:
@@ -77,17 +81,18 @@ def _at_peak(kernels: np.ndarray, peak) -> np.ndarray:
     return kernels[:, a : a + n, b : b + n][:, ::-1, ::-1]
 
 
-def _kl_terms(scaled_peak: np.ndarray, p_peak: np.ndarray, q: np.ndarray, b_p: float):
-    """``KL(P_p || p)`` over the outcome axis 0, with ``p = b_p P_p + q``, ``q`` the residual's
-    outcome masses and ``scaled_peak = b_p P_p``: ``-log b_p - sum P_p log1p(q / (b_p P_p))``
-    (each ``P_p`` sums to one over outcomes). Both logarithms are accurate for arguments near
-    one (``b_p = 1 - eps`` is a float, its log is ``-eps`` to full precision), so the
-    order-``eps`` parts cancel to the true order ``eps^2``."""
+def peak_kl_terms(scaled_peak: np.ndarray, p_peak: np.ndarray, q: np.ndarray, eps: float):
+    """``KL(P_p || p)`` over the outcome axis 0, with ``p = b_p P_p + q``, ``b_p = 1 - eps``,
+    ``q`` the residual's outcome masses and ``scaled_peak = b_p P_p``:
+    ``-log(1 - eps) - sum P_p log1p(q / (b_p P_p))`` (each ``P_p`` sums to one over outcomes).
+    Both logarithms are taken as ``log1p`` of small numbers, so the order-``eps`` parts cancel
+    to the true order ``eps^2``. (``-log(b_p)`` would not do: below ``eps`` = 1.1e-16, ``b_p`` is
+    1.0 and the map would come out ``eps`` too low everywhere.)"""
     ratio = np.divide(q, scaled_peak, out=np.zeros_like(q), where=p_peak > 0)
-    return -np.log(b_p) - (p_peak * np.log1p(ratio)).sum(axis=0)
+    return -np.log1p(-eps) - (p_peak * np.log1p(ratio)).sum(axis=0)
 
 
-def _cross_terms(q: np.ndarray, p: np.ndarray) -> np.ndarray:
+def cross_terms(q: np.ndarray, p: np.ndarray) -> np.ndarray:
     """``sum_z q log p`` over axis 0, zero where ``q`` is (``p >= q`` there)."""
     return xlogy(q, p).sum(axis=0)
 
@@ -106,13 +111,13 @@ class BearingMutualInformation:
     def __call__(self, belief: np.ndarray) -> np.ndarray:
         # I(x) = b_p KL(P_p || p) + sum_{t != p} b(t) KL(P_t || p), the second sum being
         # -(rho * H)(x) - sum_m q_m log p_m with q_m = (rho * P_m)(x) and p = b_p P_p + q.
-        peak, b_p, rho, _ = _split_peak(belief)
+        peak, b_p, rho, eps = split_peak(belief)
         c = self._corr(rho)
         q = np.clip(c[:-1], 0.0, None)
         p_peak = _at_peak(self._kernels[:-1], peak)
         scaled = b_p * p_peak
-        rest = -c[-1] - _cross_terms(q, scaled + q)
-        return b_p * _kl_terms(scaled, p_peak, q, b_p) + rest
+        rest = -c[-1] - cross_terms(q, scaled + q)
+        return b_p * peak_kl_terms(scaled, p_peak, q, eps) + rest
 
 
 class FovMutualInformation:
@@ -141,7 +146,7 @@ class FovMutualInformation:
         # As the bearing map, over z in {0, 1}: the residual's sector sums give its outcome
         # masses q_1 = p_s eps + (p_f - p_s) S_f + (p_b - p_s) S_b, q_0 = eps - q_1, and its
         # conditional entropy h_s eps + (h_f - h_s) S_f + (h_b - h_s) S_b.
-        peak, b_p, rho, eps = _split_peak(belief)
+        peak, b_p, rho, eps = split_peak(belief)
         c = self._corr(rho)
         if self._symmetric:
             s_front, s_back = c, np.roll(c, -self._half, axis=0)
@@ -158,8 +163,8 @@ class FovMutualInformation:
         p1_peak = s.p_side + (s.p_front - s.p_side) * front + (s.p_back - s.p_side) * back
         p_peak = np.stack([1.0 - p1_peak, p1_peak])
         scaled = b_p * p_peak
-        rest = -h_rest - _cross_terms(q, scaled + q)
-        info = b_p * _kl_terms(scaled, p_peak, q, b_p) + rest
+        rest = -h_rest - cross_terms(q, scaled + q)
+        info = b_p * peak_kl_terms(scaled, p_peak, q, eps) + rest
         return np.moveaxis(info, 0, -1)
 
 
@@ -182,7 +187,7 @@ class BearingFisherInformation:
     def __call__(self, belief: np.ndarray) -> np.ndarray:
         # M = b_p u u^T + R, R from the residual: det M = det R + b_p u^T adj(R) u, with
         # (u1^2, u1 u2, u2^2) the kernels at the peak's offset.
-        peak, b_p, rho, _ = _split_peak(belief)
+        peak, b_p, rho, _ = split_peak(belief)
         a, b, c = self._corr(rho)
         ka, kb, kc = _at_peak(self._kernels, peak)
         return (a * c - b * b) + b_p * (ka * c - 2.0 * kb * b + kc * a)
