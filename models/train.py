@@ -63,6 +63,7 @@ TRAIN_COUNTS = {
 EXTRA_GREEDY = {"bearing": 4800, "fov": 1500}
 DRY_RUN_COUNTS = {"greedy": 2, "random": 1, "lawnmower": 1}
 SCHEDULES = ("plateau", "cosine")  # TrainSettings.schedule
+PRECISIONS = ("float32", "bfloat16")  # TrainSettings.precision
 
 
 def default_net(kind: str, modality: str, grid: Grid, order: int,
@@ -121,6 +122,10 @@ class TrainSettings:
     canonical: bool = False
     # A third input channel, the belief without its peak (``BeliefFeatures.residual``).
     residual: bool = False
+    # The training batches' forward pass: "bfloat16" autocasts it (the weights, the loss, the
+    # optimiser and validation stay float32; inference is float32 whatever the training); on a
+    # CPU with bfloat16 matrix units a step takes about half the time.
+    precision: str = "float32"
 
 
 def default_settings(kind: str, modality: str, metric: str | None = None) -> TrainSettings:
@@ -179,8 +184,23 @@ def fit(net, loss_fn, x, y, x_val, y_val, settings: TrainSettings, gen: torch.Ge
 
     if settings.schedule not in SCHEDULES:
         raise ValueError(f"schedule must be one of {SCHEDULES}, got {settings.schedule!r}")
+    if settings.precision not in PRECISIONS:
+        raise ValueError(f"precision must be one of {PRECISIONS}, got {settings.precision!r}")
     cosine = settings.schedule == "cosine"
-    opt = torch.optim.Adam(net.parameters(), lr=settings.lr, weight_decay=settings.weight_decay)
+    # Channels-last convolutions (image batches) and the fused Adam step: the same arithmetic,
+    # ~15 % faster.
+    images = x.dim() == 4
+    net.to(memory_format=torch.channels_last if images else torch.contiguous_format)
+    opt = torch.optim.Adam(net.parameters(), lr=settings.lr, weight_decay=settings.weight_decay,
+                           fused=True)
+
+    def forward(xb):
+        if images:
+            xb = xb.contiguous(memory_format=torch.channels_last)
+        if settings.precision == "float32":
+            return net(xb)
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            return net(xb).float()
     sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, factor=0.5, patience=1)
     steps = math.ceil(len(x) / settings.batch)
     best, best_state, since_best = math.inf, None, 0
@@ -206,7 +226,7 @@ def fit(net, loss_fn, x, y, x_val, y_val, settings: TrainSettings, gen: torch.Ge
             if augment is not None:
                 g = ELEMENTS[int(torch.randint(len(ELEMENTS), (1,), generator=gen))]
                 xb, yb = augment(xb, yb, g)
-            loss = loss_fn(net(xb), yb)
+            loss = loss_fn(forward(xb), yb)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
@@ -241,6 +261,7 @@ def fit(net, loss_fn, x, y, x_val, y_val, settings: TrainSettings, gen: torch.Ge
             log.info("%s time budget %.0f s: no time for another epoch", label,
                      settings.time_budget_s)
             break
+    net.to(memory_format=torch.contiguous_format)
     net.load_state_dict(best_state)
     return history
 

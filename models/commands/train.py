@@ -50,6 +50,13 @@ def add_arguments(parser) -> None:
                         help="a third input channel: the belief without its peak, renormalised "
                         "(what decides the map of a belief concentrated on one cell; default: on "
                         "for the bearing networks)")
+    parser.add_argument("--precision", default=None, choices=["float32", "bfloat16"],
+                        help="forward pass of the training batches: float32, or autocast to "
+                        "bfloat16 (about twice as fast on a CPU with bfloat16 matrix units; "
+                        "weights, loss and validation stay float32)")
+    parser.add_argument("--warmup-epochs", type=int, default=None,
+                        help="coefficient networks: epochs of the warm-up loss (L1 or MSE) "
+                        "before the reconstruction KL (default 4 bearing, 12 FOV)")
     parser.add_argument("--init", default=None, metavar="CKPT",
                         help="fine-tune: start from this checkpoint's weights")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
@@ -74,7 +81,9 @@ def run(args) -> int:
                                    ("coef_loss", args.coef_loss), ("threads", args.threads),
                                    ("lr", args.lr), ("weight_decay", args.weight_decay),
                                    ("schedule", args.schedule), ("init_seed", args.init_seed),
-                                   ("canonical", args.canonical), ("residual", args.residual))
+                                   ("canonical", args.canonical), ("residual", args.residual),
+                                   ("precision", args.precision),
+                                   ("warmup_epochs", args.warmup_epochs))
                  if v is not None}
     if args.controllers:
         overrides["controllers"] = tuple(args.controllers.split(","))

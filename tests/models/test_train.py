@@ -109,3 +109,35 @@ def test_init_seed_changes_the_run_not_the_data(tmp_path):
     assert a["data_key"] == c["data_key"] and a["samples_val"] == c["samples_val"]
     assert all(torch.equal(wa[k], wb[k]) for k in wa)
     assert not all(torch.equal(wa[k], wc[k]) for k in wa)
+
+
+def test_fit_in_bfloat16_learns_as_float32_does_and_keeps_float32_weights():
+    """``precision="bfloat16"`` autocasts the training forward pass only: a small conv net fits
+    a learnable target about as well as in float32 from the same start, and what comes back is
+    float32 in the default layout (as checkpoints and inference expect). An unknown precision
+    is refused."""
+    from models.nets import CoefNet, CoefNetConfig
+    from models.train import TrainSettings, fit
+
+    x = torch.randn(256, 2, 8, 8, generator=torch.Generator().manual_seed(0))
+    y = x.mean(dim=(2, 3))  # per-channel means
+    loss = lambda p, t: ((p - t) ** 2).mean()  # noqa: E731
+    after = {}
+    for precision in ("float32", "bfloat16"):
+        torch.manual_seed(0)
+        net = CoefNet(CoefNetConfig(n=8, out_dim=2, c1=4, c2=8, c3=8, hidden=16, hidden2=16))
+        with torch.no_grad():
+            before = float(loss(net(x), y))
+        settings = TrainSettings(epochs=15, batch=32, lr=3e-3, time_budget_s=1e9,
+                                 schedule="cosine", precision=precision)
+        fit(net, loss, x, y, x[:64], y[:64], settings, torch.Generator().manual_seed(1),
+            progress=False)
+        with torch.no_grad():
+            after[precision] = float(loss(net(x), y))
+        assert after[precision] < 0.5 * before, (precision, before, after)
+        for p in net.parameters():
+            assert p.dtype == torch.float32 and p.is_contiguous()
+    assert after["bfloat16"] < 1.5 * after["float32"], after
+    with pytest.raises(ValueError, match="precision"):
+        fit(net, loss, x, y, x, y, TrainSettings(precision="float16"), torch.Generator(),
+            progress=False)
