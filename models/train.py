@@ -126,6 +126,9 @@ class TrainSettings:
     # optimiser and validation stay float32; inference is float32 whatever the training); on a
     # CPU with bfloat16 matrix units a step takes about half the time.
     precision: str = "float32"
+    # Weight of the L1 term added to the "kl" coefficient loss (a gradient where the clip
+    # flattens the KL's).
+    kl_l1_weight: float = 0.1
 
 
 def default_settings(kind: str, modality: str, metric: str | None = None) -> TrainSettings:
@@ -392,14 +395,16 @@ def _normalise(vec: np.ndarray, mean: np.ndarray, scale: float) -> np.ndarray:
     return vec
 
 
-def coefficient_loss(name: str, basis, mean: np.ndarray, scale: float, q_step: int = 1):
-    """The coefficient network's loss ``name`` on normalised vectors: l1, mse or kl."""
+def coefficient_loss(name: str, basis, mean: np.ndarray, scale: float, q_step: int = 1,
+                     l1_weight: float = 0.1):
+    """The coefficient network's loss ``name`` on normalised vectors: l1, mse or kl (with
+    ``l1_weight`` times the L1 loss added)."""
     if name == "l1":
         return lambda pred, target: (pred - target).abs().mean()
     if name == "mse":
         return lambda pred, target: ((pred - target) ** 2).mean()
     if name == "kl":
-        return reconstruction_kl_loss(basis, mean, scale, q_step=q_step)
+        return reconstruction_kl_loss(basis, mean, scale, l1_weight, q_step=q_step)
     raise ValueError(f"coef_loss must be 'l1', 'mse' or 'kl', got {name!r}")
 
 
@@ -501,7 +506,8 @@ def train_case(grid: Grid, sensor: Sensor, metric: str, kind: str, *, seed: int 
             warmup = replace(settings, epochs=settings.warmup_epochs, lr=settings.warmup_lr,
                              schedule="plateau")  # the anneal is the main phase's
             phases.insert(0, (settings.warmup_loss, warmup))
-        losses = {name: coefficient_loss(name, basis, mean, scale, q_step) for name, _ in phases}
+        losses = {name: coefficient_loss(name, basis, mean, scale, q_step, settings.kl_l1_weight)
+                  for name, _ in phases}
         mean_t = torch.from_numpy(mean)
 
         def augment(xb, yb, g):

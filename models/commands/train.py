@@ -57,6 +57,8 @@ def add_arguments(parser) -> None:
     parser.add_argument("--warmup-epochs", type=int, default=None,
                         help="coefficient networks: epochs of the warm-up loss (L1 or MSE) "
                         "before the reconstruction KL (default 4 bearing, 12 FOV)")
+    parser.add_argument("--kl-l1-weight", type=float, default=None,
+                        help="weight of the L1 term in the kl coefficient loss (default 0.1)")
     parser.add_argument("--init", default=None, metavar="CKPT",
                         help="fine-tune: start from this checkpoint's weights")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
@@ -83,7 +85,8 @@ def run(args) -> int:
                                    ("schedule", args.schedule), ("init_seed", args.init_seed),
                                    ("canonical", args.canonical), ("residual", args.residual),
                                    ("precision", args.precision),
-                                   ("warmup_epochs", args.warmup_epochs))
+                                   ("warmup_epochs", args.warmup_epochs),
+                                   ("kl_l1_weight", args.kl_l1_weight))
                  if v is not None}
     if args.controllers:
         overrides["controllers"] = tuple(args.controllers.split(","))
