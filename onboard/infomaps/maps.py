@@ -63,9 +63,12 @@ def split_peak(belief: np.ndarray):
     """``(peak index, b_p, rho, eps)``: the belief's largest cell, its mass, the belief with it
     set to zero, and that residual's mass.
 
-    The belief is taken to sum to one, so ``b_p = 1 - eps``: for ``eps`` below 1.1e-16 the
-    stored peak is 1.0 exactly and its deficit lives only in ``eps``, which is what the MI
-    terms read (``peak_kl_terms``)."""
+    The belief is taken to sum to one, so ``b_p = 1 - eps``: the stored peak is 1.0 exactly
+    for ``eps`` below 1.1e-16, and for ``eps`` up to about 1e-13 its deficit ``1 - b(p)`` is
+    known only to the rounding of the belief's sum (about 1e-16), whereas ``eps``, a sum of
+    small numbers, keeps its relative precision; the MI terms read the deficit from it
+    (``peak_kl_terms``). A float32 belief (as the networks see) rounds its peak to 1.0 below
+    ``eps`` = 6e-8, and this reads it the same way."""
     peak = np.unravel_index(int(np.argmax(belief)), belief.shape)
     rho = np.array(belief, dtype=np.float64)
     rho[peak] = 0.0
