@@ -141,16 +141,20 @@ def default_settings(kind: str, modality: str, metric: str | None = None) -> Tra
     coefficients 0.025 against 0.049, Fisher coefficients 0.0063 against 0.0064); not for the
     bearing maps and bearing MI coefficients (0.017 against 0.015), whose average is better.
     ``residual`` (the belief without its peak as a third input) for the bearing networks,
-    whose late searches concentrate on one cell (10 % of greedy beliefs; FOV 0.2 %)."""
+    whose late searches concentrate on one cell (10 % of greedy beliefs; FOV 0.2 %). The MI
+    coefficient networks weight the KL loss's L1 term 0.01 instead of 0.1 (bearing MI greedy
+    D(phi~ || phi~_nn) 0.0107 -> 0.0071 single pass, FOV level); Fisher keeps 0.1 (0.01 read
+    0.0018 against 0.0017)."""
     if modality == "fov" and kind == "map":  # canonical: greedy kl_map 0.036 -> 0.020
         return TrainSettings(lr=5e-4, canonical=True)
     if modality == "fov" and kind == "coef":
         return TrainSettings(coef_loss="kl", warmup_loss="mse", warmup_epochs=12,
-                             warmup_lr=5e-4, lr=2e-4, schedule="cosine", canonical=True)
+                             warmup_lr=5e-4, lr=2e-4, schedule="cosine", canonical=True,
+                             kl_l1_weight=0.01)
     if kind == "coef":  # the KL phase diverged at 2e-3; late greedy beliefs twice per epoch
         return TrainSettings(coef_loss="kl", warmup_loss="l1", warmup_epochs=4, lr=3e-4,
                              late_repeat=2, schedule="cosine", canonical=metric != "mutual",
-                             residual=True)
+                             residual=True, kl_l1_weight=0.01 if metric == "mutual" else 0.1)
     return TrainSettings(residual=modality == "bearing")
 
 

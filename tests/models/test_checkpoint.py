@@ -63,6 +63,25 @@ def test_shipped_checkpoints_match_the_default_config(config, modality, metric):
     assert mapper.name == "network"
 
 
+@pytest.mark.parametrize("kind", ["map", "coef"])
+@pytest.mark.parametrize(("modality", "metric"), CASES, ids=lambda v: str(v))
+def test_shipped_checkpoints_were_trained_with_the_default_recipe(modality, metric, kind):
+    """``onboard train`` with its defaults reproduces each shipped network's recipe: the
+    settings in the checkpoint are ``default_settings`` for its case (bar the thread count, a
+    command-line choice of the machine; settings added since a run read as their defaults)."""
+    from dataclasses import asdict
+
+    from models.train import default_settings
+
+    path = checkpoint_path(modality, metric, kind)
+    if not path.is_file():
+        pytest.skip("no shipped checkpoint")
+    recorded = read_checkpoint(path)["meta"]["settings"]
+    want = asdict(default_settings(kind, modality, metric))
+    differ = {k: (v, want[k]) for k, v in recorded.items() if k != "threads" and want[k] != v}
+    assert not differ, f"{path.name}: recorded vs default {differ}"
+
+
 def test_checkpoint_without_q_step_reads_as_the_full_layout(dry_models, config, rng):
     """Checkpoints written before the even-q layout have no ``coef_q_step``: full layout."""
     ckpt = read_checkpoint(checkpoint_path("bearing", "mutual", "coef", dry_models))
