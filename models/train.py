@@ -141,10 +141,11 @@ def default_settings(kind: str, modality: str, metric: str | None = None) -> Tra
     coefficients 0.025 against 0.049, Fisher coefficients 0.0063 against 0.0064); not for the
     bearing maps and bearing MI coefficients (0.017 against 0.015), whose average is better.
     ``residual`` (the belief without its peak as a third input) for the bearing networks,
-    whose late searches concentrate on one cell (10 % of greedy beliefs; FOV 0.2 %). The MI
-    coefficient networks weight the KL loss's L1 term 0.01 instead of 0.1 (bearing MI greedy
-    D(phi~ || phi~_nn) 0.0107 -> 0.0071 single pass, FOV level); Fisher keeps 0.1 (0.01 read
-    0.0018 against 0.0017)."""
+    whose late searches concentrate on one cell (10 % of greedy beliefs; FOV 0.2 %). The KL
+    loss's L1 term weighs 0.1, or 0.01 for FOV, the weight its shipped network was trained
+    with: the weight made no measurable difference (greedy D(phi~ || phi~_nn) with 0.01
+    against 0.1: bearing MI 0.0071 against 0.0070, Fisher 0.0018 against 0.0017, FOV 0.0251
+    against 0.0254, the last on other data)."""
     if modality == "fov" and kind == "map":  # canonical: greedy kl_map 0.036 -> 0.020
         return TrainSettings(lr=5e-4, canonical=True)
     if modality == "fov" and kind == "coef":
@@ -154,7 +155,7 @@ def default_settings(kind: str, modality: str, metric: str | None = None) -> Tra
     if kind == "coef":  # the KL phase diverged at 2e-3; late greedy beliefs twice per epoch
         return TrainSettings(coef_loss="kl", warmup_loss="l1", warmup_epochs=4, lr=3e-4,
                              late_repeat=2, schedule="cosine", canonical=metric != "mutual",
-                             residual=True, kl_l1_weight=0.01 if metric == "mutual" else 0.1)
+                             residual=True)
     return TrainSettings(residual=modality == "bearing")
 
 
@@ -645,6 +646,37 @@ ARCH_NOTES = {
 
 
 SIZES_TRIED = """\
+Eighth round (the bearing MI map and coefficient networks and both FOV networks; the bearing
+Fisher networks are the seventh round's): data format 3 (the MI maps of beliefs whose peak
+rounds to 1.0, and the greedy controller's MI, without round-off; `models/README.md`), and a
+training step on channels-last batches with the fused Adam step (same arithmetic, about 10 %
+faster). One run each from scratch, 840 s, one thread, two at a time (the FOV coefficient
+network alone on two threads). Greedy evaluation (format 3 truth, the 2 000 beliefs,
+`Inference` on the cached beliefs), single pass / D4-averaged, and validation, against the
+networks they replace measured on the same truth:
+
+- MI coefficients: 0.0070 / 0.0039 (validation 0.0031), against 0.0107 / 0.0068 (0.0053 on
+  format 2). Below the paper's 0.0074 single pass, about half of it averaged. Early beliefs
+  (step < 10), whose maps format 3 left alone, fell too (0.0044 -> 0.0031 single pass): part of
+  it is the twelfth epoch the faster step bought (11 before) or run-to-run scatter.
+- MI map: 0.0102 / 0.0061 (validation 0.0084, 17 epochs), against 0.0121 / 0.0087 (0.0132,
+  15 epochs).
+- FOV coefficients: 0.0251 (validation 0.0155), against 0.0254 (0.0157): 27 epochs in the time
+  (15 of them KL) against 18 (6), on a quieter machine, and level: capacity, not epochs, bounds
+  it under the 0.5 ms budget. Trained with the KL loss's L1 term at 0.01 (`kl_l1_weight`).
+- FOV map: D(phi || phi_nn) 0.0193 (validation 0.0147), against 0.0200 (0.0153).
+- The L1 term's weight (`--kl-l1-weight`, 0.1 by default; at the end of training it was half of
+  the loss): bearing MI coefficients with 0.01 read 0.0071 / 0.0042 (validation 0.0034), with
+  0.1 (shipped) 0.0070 / 0.0039; Fisher with 0.01 0.00178 (0.0015). No difference.
+- bfloat16 training (`--precision bfloat16`: the forward pass autocast, weights, loss and
+  validation float32; a Fisher coefficient step 50 -> 25 ms, a map step 40 -> 30 ms): the
+  Fisher coefficient network ran 20 epochs in the time against 11 and read 0.00189 (validation
+  0.0013), with 2 warm-up epochs instead of 4 validation 0.0017. No better: not the default.
+- Fisher coefficients, the default recipe on format 3: 0.00184 (validation 0.0017). Not taken:
+  the shipped seventh-round network, 0.00166, is the best of the four runs of this recipe
+  (0.00166-0.00189, a 13 % spread: the run-to-run scatter). The Fisher maps did not change in
+  format 3 (apart from the 4 searches that fly differently), so the Fisher map network stays.
+
 Seventh round (the four bearing networks; the FOV networks are the sixth round's): data format
 2, in which the exact maps of beliefs concentrated on one cell are computed without round-off
 (in format 1 they were FFT noise once the residual mass fell below about 1e-13: 10.5 % of the
