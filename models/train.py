@@ -196,7 +196,7 @@ def fit(net, loss_fn, x, y, x_val, y_val, settings: TrainSettings, gen: torch.Ge
         raise ValueError(f"precision must be one of {PRECISIONS}, got {settings.precision!r}")
     cosine = settings.schedule == "cosine"
     # Channels-last convolutions (image batches) and the fused Adam step: the same arithmetic,
-    # ~15 % faster.
+    # about 10 % faster.
     images = x.dim() == 4
     net.to(memory_format=torch.channels_last if images else torch.contiguous_format)
     opt = torch.optim.Adam(net.parameters(), lr=settings.lr, weight_decay=settings.weight_decay,
