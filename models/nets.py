@@ -91,6 +91,10 @@ class CoefNetConfig:
     # layer and, linearly, to the output.
     belief_order: int = 0
     in_channels: int = 2  # BeliefFeatures.channels
+    # Multiply the second hidden layer by ``1 + W h1`` (a gate from the first, zero-initialised,
+    # so training starts from the plain network): products of features, which a ReLU layer
+    # builds only piecewise; a Fisher map is a quadratic form of the belief.
+    gate: bool = False
 
 
 def dct_matrix(n: int, order: int) -> torch.Tensor:
@@ -167,6 +171,10 @@ class CoefNet(nn.Module):
         self.fc1 = nn.Linear(cfg.c3 * m * m + extra, cfg.hidden)
         self.fc2 = nn.Linear(cfg.hidden, cfg.hidden2)
         self.fc3 = nn.Linear(cfg.hidden2, cfg.out_dim)
+        if cfg.gate:
+            self.gate = nn.Linear(cfg.hidden, cfg.hidden2)
+            nn.init.zeros_(self.gate.weight)
+            nn.init.zeros_(self.gate.bias)
         if extra:
             # Derived from the config, so not stored in checkpoints.
             self.register_buffer("dct", dct_matrix(cfg.n, cfg.belief_order), persistent=False)
@@ -178,15 +186,19 @@ class CoefNet(nn.Module):
         (so the constant term of a uniform belief is 1)."""
         return (self.dct @ x[:, 0] @ self.dct.T).flatten(1) / self.cfg.n
 
+    def _head(self, h1):
+        h2 = F.relu(self.fc2(h1))
+        if self.cfg.gate:
+            h2 = h2 * (1.0 + self.gate(h1))
+        return self.fc3(h2)
+
     def forward(self, x):
         h = self.enc(x)[-1].flatten(1)
         if self.cfg.belief_order:
             c = self.belief_coefficients(x)
             h = F.relu(self.fc1(torch.cat([h, c], dim=1)))
-            return self.fc3(F.relu(self.fc2(h))) + self.skip(c)
-        h = F.relu(self.fc1(h))
-        h = F.relu(self.fc2(h))
-        return self.fc3(h)
+            return self._head(h) + self.skip(c)
+        return self._head(F.relu(self.fc1(h)))
 
 
 def build(kind: str, config: dict) -> nn.Module:

@@ -59,6 +59,9 @@ def add_arguments(parser) -> None:
                         "before the reconstruction KL (default 4 bearing, 12 FOV)")
     parser.add_argument("--kl-l1-weight", type=float, default=None,
                         help="weight of the L1 term in the kl coefficient loss (default 0.1)")
+    parser.add_argument("--gate", action=argparse.BooleanOptionalAction, default=None,
+                        help="coefficient networks: multiply the second hidden layer by 1 + a "
+                        "linear function of the first (default: on for FOV)")
     parser.add_argument("--init", default=None, metavar="CKPT",
                         help="fine-tune: start from this checkpoint's weights")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
@@ -106,6 +109,8 @@ def run(args) -> int:
             init_from=args.init,
             extra_greedy=(EXTRA_GREEDY[args.modality] if args.extra_greedy is None
                           else args.extra_greedy),
+            net_overrides=({"gate": args.gate} if args.gate is not None and kind == "coef"
+                           else None),
         )
         m = summary["metrics"]
         log.info("%s: %s, %.0f s", summary["path"],

@@ -163,3 +163,35 @@ def test_coef_net_belief_coefficients_match_the_dct_sum():
     rebuilt = build("coef", {"n": n, "out_dim": 7, "belief_order": K})
     rebuilt.load_state_dict(net.state_dict())
     assert torch.equal(rebuilt(x), net(x))
+
+
+def test_coef_net_gate_matches_its_equation_and_starts_as_the_plain_network():
+    """``gate=True``: ``out = fc3(relu(fc2 h1) * (1 + gate h1)) + skip(c)``, h1 the first hidden
+    layer, written out here with the layers' weights; zero-initialised, so a new gated network
+    computes what the plain one with the same other weights computes."""
+    rng = np.random.default_rng()
+    config = {"n": 12, "out_dim": 5, "c1": 4, "c2": 4, "c3": 4, "hidden": 6, "hidden2": 3,
+              "belief_order": 2, "in_channels": 3}
+    torch.manual_seed(int(rng.integers(1 << 31)))
+    gated = build("coef", {**config, "gate": True}).eval()
+    plain = build("coef", config).eval()
+    plain.load_state_dict({k: v for k, v in gated.state_dict().items()
+                           if not k.startswith("gate.")})
+    x = torch.from_numpy(rng.random((4, 3, 12, 12))).float()
+    with torch.no_grad():
+        torch.testing.assert_close(gated(x), plain(x))
+        for p in gated.gate.parameters():
+            p.copy_(torch.from_numpy(rng.normal(size=tuple(p.shape))).float())
+        got = gated(x).double()
+    w = {k: v.double() for k, v in gated.state_dict().items()}
+    c = gated.belief_coefficients(x).double()
+    h = torch.cat([gated.enc(x)[-1].flatten(1).double(), c], dim=1)
+    for b in range(4):
+        h1 = [max(0.0, float(w["fc1.bias"][i] + w["fc1.weight"][i] @ h[b])) for i in range(6)]
+        h1 = torch.tensor(h1, dtype=torch.float64)
+        h2 = [max(0.0, float(w["fc2.bias"][j] + w["fc2.weight"][j] @ h1))
+              * (1.0 + float(w["gate.bias"][j] + w["gate.weight"][j] @ h1)) for j in range(3)]
+        h2 = torch.tensor(h2, dtype=torch.float64)
+        for o in range(5):
+            want = float(w["fc3.bias"][o] + w["fc3.weight"][o] @ h2 + w["skip.weight"][o] @ c[b])
+            assert abs(float(got[b, o]) - want) < 1e-4 * (1 + abs(want))
