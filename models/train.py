@@ -75,14 +75,19 @@ def default_net(kind: str, modality: str, grid: Grid, order: int,
         # Twice the default encoder: with augmentation it learned a little faster per epoch
         # (validation D(phi~ || phi~_nn) 0.0121 against 0.0128 in 5 minutes) at 0.25 ms.
         # Fisher also reads the belief's own cosine coefficients: with them (and late_repeat)
-        # greedy-evaluation D(phi~ || phi~_nn) 0.0137 -> 0.0110 in the same 840 s.
+        # greedy-evaluation D(phi~ || phi~_nn) 0.0137 -> 0.0110 in the same 840 s. And the
+        # gate: Fisher 0.00136 and 0.00162 in two runs against 0.00166-0.00189 in four
+        # without; bearing MI 0.0076 against 0.0070, so not for MI.
+        fisher = metric == "fisher"
         return CoefNetConfig(n=grid.n, out_dim=vector_size(modality, order), c1=16, c2=32,
-                             c3=64, hidden=256, hidden2=128,
-                             belief_order=order if metric == "fisher" else 0)
+                             c3=64, hidden=256, hidden2=128, belief_order=order if fisher else 0,
+                             gate=fisher)
     # FOV: the output layer (hidden2 x 21 420, or x 10 710 for even q only) is the cost; even
-    # q buys a bottleneck twice as wide for the same time.
+    # q buys a bottleneck twice as wide for the same time. The gate (products of hidden
+    # features ahead of that layer, at no measurable cost) took greedy-evaluation
+    # D(phi~ || phi~_nn) from 0.0250 to 0.0236 and the random walk's from 0.0124 to 0.0109.
     return CoefNetConfig(n=grid.n, out_dim=vector_size(modality, order, q_step), hidden=128,
-                         hidden2=96 if q_step == 2 else 48)
+                         hidden2=96 if q_step == 2 else 48, gate=True)
 
 
 @dataclass(frozen=True)
@@ -417,10 +422,12 @@ def train_case(grid: Grid, sensor: Sensor, metric: str, kind: str, *, seed: int 
                dry_run: bool = False, out_dir: Path | None = None, workers: int = 2,
                settings: TrainSettings = TrainSettings(), net_config=None,
                r2_order: int = 5, se2_order: int = 17, progress: bool = True,
-               init_from: Path | None = None, extra_greedy: int = 0) -> dict:
+               init_from: Path | None = None, extra_greedy: int = 0,
+               net_overrides: dict | None = None) -> dict:
     """Train one network; returns the summary written to its card.
 
     ``init_from``: start from that checkpoint's weights and network config (fine-tuning).
+    ``net_overrides``: fields of the default network config to change (e.g. ``{"gate": True}``).
     """
     modality = sensor.modality
     order = r2_order if modality == "bearing" else se2_order
@@ -527,7 +534,7 @@ def train_case(grid: Grid, sensor: Sensor, metric: str, kind: str, *, seed: int 
         y_val = per_element(y_val, elements[val_idx], move_targets)
 
     cfg = net_config or replace(default_net(kind, modality, grid, order, q_step, metric),
-                                in_channels=features.channels)
+                                in_channels=features.channels, **(net_overrides or {}))
     init = None
     if init_from is not None:
         from models.checkpoint import check_compatible, read_checkpoint
@@ -641,11 +648,50 @@ ARCH_NOTES = {
              "c2 -> conv3/2 c3 -> FC hidden -> FC hidden2 -> FC out (normalised coefficients); "
              "ReLU throughout; with belief_order K > 0 the belief's (K+1)^2 cosine coefficients "
              "(fixed DCT of b n^2, over n) join the first FC input and reach the output through "
-             "a linear skip (zero-initialised)"),
+             "a linear skip (zero-initialised); with gate the second hidden layer is multiplied "
+             "by 1 + a linear function of the first (zero-initialised)"),
 }
 
 
 SIZES_TRIED = """\
+Ninth round (the bearing Fisher and FOV coefficient networks; the others are the eighth
+round's, the bearing Fisher map the seventh's): a gate on the coefficient networks' second
+hidden layer (`CoefNetConfig(gate=True)`, `--gate`: ``relu(fc2 h1) * (1 + W h1)``,
+zero-initialised, so training starts from the plain network), for products of features, which
+ReLU layers build only piecewise (a Fisher map is a quadratic form of the belief).
+Same protocol as the eighth round; greedy evaluation single pass, random-walk evaluation, and
+validation, against the network replaced:
+
+- FOV coefficients, two threads alone (24 epochs, 12 of them KL): 0.0236, random walk 0.0109
+  (validation 0.0143), against 0.0250, 0.0124 (0.0155): shipped. Epoch for epoch it was ahead
+  from the first (validation 0.0208 against 0.0262 at epoch 20). Time: the same within the
+  machine's noise (0.517 against 0.518 and 0.484 against 0.464 ms, two interleaved runs).
+- The same with the residual input channel (`--residual`): 0.0228, random walk 0.0113
+  (validation 0.0142). Level: not taken.
+- The same on one thread (17 epochs, 5 KL): 0.0257 (validation 0.0159).
+- Fisher coefficients, one thread, two runs (10 and 11 epochs): 0.00162 and, with
+  `--init-seed 1`, 0.00136 (validation 0.00154 and 0.00133; random walk 0.00211, lawnmower
+  0.00152), against 0.00166 (0.00159; 0.00235, 0.00214) for the network replaced and
+  0.00166-0.00189 for the four runs without the gate. The second is shipped: better on all
+  three sets of beliefs; the two runs' spread (0.00136-0.00162) is the scatter, so the gate is
+  worth about 15 %. Its median belief 0.00045. Time: +0.01-0.02 ms (0.421 against 0.404 and
+  0.498 against 0.489 ms, interleaved).
+- Bearing MI coefficients, one thread (12 epochs): 0.0076 / 0.0046 (validation 0.0031, random
+  walk 0.0044 / 0.0026), against 0.0070 / 0.0039 (0.0031; 0.0043 / 0.0021). Worse averaged:
+  not taken, and MI's default stays without the gate.
+- The five ungated Fisher coefficient runs of the seventh and eighth rounds averaged (their
+  coefficient vectors): 0.00134, against 0.00166-0.0030 alone. Their errors correlate 0.6-0.7
+  (0.92 between the two format-3 runs of one recipe): most of the error is shared by every
+  run, not scatter that averaging removes.
+- Where the Fisher error is (the first gated run): the 210 of 2 000 beliefs with a peak of 0.9 or
+  more 0.0072 each, 47 % of the mean; the 1 089 with no cell above 0.1, 0.0007 each. Both
+  would have to fall 2-7 times for the paper's 0.00045.
+- FOV coefficients have a flat spectrum: keeping the 8 000 of the 10 710 numbers with the
+  largest RMS over the evaluation's maps (the rest zero) already costs D(phi~ || phi~_cut) =
+  0.0034 on 200 greedy beliefs (6 000: 0.0077, 4 000: 0.015). Our truncation D(phi || phi~) is
+  0.027 against the paper's 0.10: the detail our basis keeps is what the network has to
+  predict.
+
 Eighth round (the bearing MI map and coefficient networks and both FOV networks; the bearing
 Fisher networks are the seventh round's): data format 3 (the MI maps of beliefs whose peak
 rounds to 1.0, and the greedy controller's MI, without round-off; `models/README.md`), and a

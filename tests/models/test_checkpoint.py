@@ -68,7 +68,8 @@ def test_shipped_checkpoints_match_the_default_config(config, modality, metric):
 def test_shipped_checkpoints_were_trained_with_the_default_recipe(modality, metric, kind):
     """``onboard train`` with its defaults reproduces each shipped network's recipe: the
     settings in the checkpoint are ``default_settings`` for its case (bar the thread count, a
-    command-line choice of the machine; settings added since a run read as their defaults)."""
+    command-line choice of the machine, and the initialisation seed, which draws one run of the
+    recipe and is on the card; settings added since a run read as their defaults)."""
     from dataclasses import asdict
 
     from models.train import default_settings
@@ -78,8 +79,31 @@ def test_shipped_checkpoints_were_trained_with_the_default_recipe(modality, metr
         pytest.skip("no shipped checkpoint")
     recorded = read_checkpoint(path)["meta"]["settings"]
     want = asdict(default_settings(kind, modality, metric))
-    differ = {k: (v, want[k]) for k, v in recorded.items() if k != "threads" and want[k] != v}
+    differ = {k: (v, want[k]) for k, v in recorded.items()
+              if k not in ("threads", "init_seed") and want[k] != v}
     assert not differ, f"{path.name}: recorded vs default {differ}"
+
+
+@pytest.mark.parametrize("kind", ["map", "coef"])
+@pytest.mark.parametrize(("modality", "metric"), CASES, ids=lambda v: str(v))
+def test_shipped_checkpoints_have_the_default_architecture(config, modality, metric, kind):
+    """And its network config is ``default_net`` for its case (fields added since a run read
+    as their defaults), so that ``onboard train`` rebuilds the shipped architecture."""
+    from dataclasses import replace
+
+    from models.nets import BeliefFeatures, CoefNetConfig, MapNetConfig
+    from models.train import default_net
+
+    path = checkpoint_path(modality, metric, kind)
+    if not path.is_file():
+        pytest.skip("no shipped checkpoint")
+    ckpt = read_checkpoint(path)
+    recorded = (MapNetConfig if kind == "map" else CoefNetConfig)(**ckpt["net_config"])
+    order = config.fourier.r2_order if modality == "bearing" else config.fourier.se2_order
+    want = replace(default_net(kind, modality, config.grid_geometry, order,
+                               int(ckpt.get("coef_q_step", 1)), metric),
+                   in_channels=BeliefFeatures(**ckpt["features"]).channels)
+    assert recorded == want, f"{path.name}: recorded {recorded}, default {want}"
 
 
 def test_checkpoint_without_q_step_reads_as_the_full_layout(dry_models, config, rng):
