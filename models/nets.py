@@ -38,10 +38,13 @@ class BeliefFeatures:
     # A third channel: the belief with its largest cell(s) removed, renormalised, as ``log``.
     # Absent from checkpoints made before it (False).
     residual: bool = False
+    # And that residual linearly (``rest n^2``, no log): to first order in its mass, the map of a
+    # belief concentrated on one cell is linear in the residual, with a kernel set by the peak.
+    residual_linear: bool = False
 
     @property
     def channels(self) -> int:
-        return 3 if self.residual else 2
+        return 2 + int(self.residual) + int(self.residual_linear)
 
     def _log(self, x: torch.Tensor) -> torch.Tensor:
         return torch.log(torch.clamp(x, min=math.exp(-self.log_clip))) / self.log_scale
@@ -52,7 +55,7 @@ class BeliefFeatures:
         n2 = b.shape[-1] * b.shape[-2]
         x = b * n2
         channels = [x, self._log(x)]
-        if self.residual:
+        if self.residual or self.residual_linear:
             # Every cell equal to the maximum goes (ties included, so that the channel moves
             # with the field's symmetries exactly); nothing left (a uniform belief, or a peak
             # whose residual underflowed) gives the channel's floor everywhere.
@@ -61,7 +64,11 @@ class BeliefFeatures:
             rest = torch.where(flat >= top, 0.0, flat)
             mass = rest.sum(dim=-1, keepdim=True)
             rest = rest / torch.where(mass > 0, mass, 1.0)  # all zero where mass is
-            channels.append(self._log(rest.view_as(b) * n2))
+            rest = rest.view_as(b) * n2
+            if self.residual:
+                channels.append(self._log(rest))
+            if self.residual_linear:
+                channels.append(rest)
         return torch.stack(channels, dim=1)
 
 

@@ -127,6 +127,8 @@ class TrainSettings:
     canonical: bool = False
     # A third input channel, the belief without its peak (``BeliefFeatures.residual``).
     residual: bool = False
+    # Another, the same residual without the log (``BeliefFeatures.residual_linear``).
+    residual_linear: bool = False
     # The training batches' forward pass: "bfloat16" autocasts it (the weights, the loss, the
     # optimiser and validation stay float32; inference is float32 whatever the training); on a
     # CPU with bfloat16 matrix units a step takes about half the time.
@@ -471,7 +473,8 @@ def train_case(grid: Grid, sensor: Sensor, metric: str, kind: str, *, seed: int 
         late = np.flatnonzero(greedy & (step >= settings.late_step))
         visits = np.concatenate([visits] + [late] * (settings.late_repeat - 1))
     beliefs = torch.from_numpy(rows.gather("belief", np.arange(rows.size)))
-    features = BeliefFeatures(residual=settings.residual)
+    features = BeliefFeatures(residual=settings.residual,
+                              residual_linear=settings.residual_linear)
     with torch.no_grad():
         x_all = torch.cat([features(beliefs[i : i + 4096]) for i in range(0, len(beliefs), 4096)])
         elements = canonical_elements(beliefs) if settings.canonical else None

@@ -50,6 +50,9 @@ def add_arguments(parser) -> None:
                         help="a third input channel: the belief without its peak, renormalised "
                         "(what decides the map of a belief concentrated on one cell; default: on "
                         "for the bearing networks)")
+    parser.add_argument("--residual-linear", action=argparse.BooleanOptionalAction,
+                        default=None, help="another input channel: that residual without the "
+                        "log (default: off)")
     parser.add_argument("--precision", default=None, choices=["float32", "bfloat16"],
                         help="forward pass of the training batches: float32, or autocast to "
                         "bfloat16 (about twice as fast on a CPU with bfloat16 matrix units; "
@@ -87,6 +90,7 @@ def run(args) -> int:
                                    ("lr", args.lr), ("weight_decay", args.weight_decay),
                                    ("schedule", args.schedule), ("init_seed", args.init_seed),
                                    ("canonical", args.canonical), ("residual", args.residual),
+                                   ("residual_linear", args.residual_linear),
                                    ("precision", args.precision),
                                    ("warmup_epochs", args.warmup_epochs),
                                    ("kl_l1_weight", args.kl_l1_weight))

@@ -15,8 +15,10 @@ from tests.models.conftest import CASES, grid_np
 from tests.models.test_symmetrise import _as_array, _moved_output
 
 
-def _residual_loop(belief: np.ndarray, clip: float = 20.0, scale: float = 10.0) -> np.ndarray:
-    """The channel written out cell by cell from its definition, in float64."""
+def _residual_loop(belief: np.ndarray, clip: float = 20.0, scale: float = 10.0,
+                   linear: bool = False) -> np.ndarray:
+    """The channel written out cell by cell from its definition, in float64 (``linear``: the
+    renormalised residual times n^2 itself, without the clipped log)."""
     n1, n2 = belief.shape
     b = belief / belief.sum()
     top = max(b[i, j] for i in range(n1) for j in range(n2))
@@ -30,7 +32,7 @@ def _residual_loop(belief: np.ndarray, clip: float = 20.0, scale: float = 10.0) 
     for i in range(n1):
         for j in range(n2):
             value = rest[i, j] / mass * n1 * n2 if mass > 0 else 0.0
-            out[i, j] = math.log(max(value, math.exp(-clip))) / scale
+            out[i, j] = value if linear else math.log(max(value, math.exp(-clip))) / scale
     return out
 
 
@@ -58,6 +60,24 @@ def test_residual_channel_matches_the_loop(n):
         # The first two channels are the two-channel features unchanged.
         base = BeliefFeatures()(torch.from_numpy(belief.astype(np.float32))[None])
         torch.testing.assert_close(x[:, :2], base)
+
+
+@pytest.mark.parametrize("with_log", [True, False])
+def test_linear_residual_channel_matches_the_loop(with_log):
+    """``residual_linear``: one more channel, last, with or without the log one."""
+    rng = np.random.default_rng()
+    n = 9
+    features = BeliefFeatures(residual=with_log, residual_linear=True)
+    assert features.channels == 3 + with_log
+    for belief in _beliefs(rng, n):
+        b32 = belief.astype(np.float32)
+        x = features(torch.from_numpy(b32)[None])
+        assert x.shape == (1, features.channels, n, n) and torch.isfinite(x).all()
+        want = _residual_loop(b32, linear=True)
+        np.testing.assert_allclose(x[0, -1].numpy(), want, rtol=1e-5, atol=1e-6 * want.max())
+        if with_log:
+            np.testing.assert_allclose(x[0, 2].numpy(), _residual_loop(b32), atol=2e-6)
+        torch.testing.assert_close(x[:, :2], BeliefFeatures()(torch.from_numpy(b32)[None]))
 
 
 def test_residual_channel_shows_what_the_log_channel_clips():
