@@ -860,6 +860,19 @@ def card_from_checkpoint(path: Path) -> None:
                c["net_config"], c["meta"], tried=SIZES_TRIED)
 
 
+def _channel_note(settings: dict) -> str:
+    residual, linear = settings.get("residual"), settings.get("residual_linear")
+    if not (residual or linear):
+        return "b n^2 and its log"
+    rest = "the belief without its peak cell, renormalised"
+    if residual and linear:
+        return (f"b n^2, its log, the log of {rest} (`BeliefFeatures.residual`), and that "
+                "residual itself (`residual_linear`)")
+    if residual:
+        return f"b n^2, its log, and the log of {rest} (`BeliefFeatures.residual`)"
+    return f"b n^2, its log, and {rest} (`BeliefFeatures.residual_linear`)"
+
+
 def write_card(path: Path, ckpt: Path, kind, modality, metric, cfg: dict, meta: dict,
                tried: str | None = SIZES_TRIED) -> None:
     m = meta["metrics"]
@@ -891,9 +904,7 @@ def write_card(path: Path, ckpt: Path, kind, modality, metric, cfg: dict, meta: 
                          if meta["settings"].get("canonical") else
                          "a random rotation or reflection of the field per batch"
                          if meta["settings"].get("augment", True) else "as recorded"),
-        "- input channels: " + ("b n^2, its log, and the log of the belief without its peak "
-                                "cell, renormalised (`BeliefFeatures.residual`)"
-                                if meta["settings"].get("residual") else "b n^2 and its log"),
+        "- input channels: " + _channel_note(meta["settings"]),
         f"- time: {meta['train_time_s']:.0f} s on {meta['settings']['threads']} CPU threads, "
         f"best epoch {m['best_epoch']} of {len(meta['history'])}",
     ]
