@@ -148,7 +148,10 @@ def default_settings(kind: str, modality: str, metric: str | None = None) -> Tra
     coefficients 0.025 against 0.049, Fisher coefficients 0.0063 against 0.0064); not for the
     bearing maps and bearing MI coefficients (0.017 against 0.015), whose average is better.
     ``residual`` (the belief without its peak as a third input) for the bearing networks,
-    whose late searches concentrate on one cell (10 % of greedy beliefs; FOV 0.2 %). The KL
+    whose late searches concentrate on one cell (10 % of greedy beliefs; FOV 0.2 %), and
+    ``residual_linear`` (the same residual without the log: such a belief's map is linear in it
+    to first order) for the bearing coefficient networks (greedy D(phi~ || phi~_nn) Fisher
+    0.00136 -> 0.00090, MI 0.0070 / 0.0039 -> 0.0035 / 0.0015 single / D4-averaged). The KL
     loss's L1 term weighs 0.1, or 0.01 for FOV, the weight its shipped network was trained
     with: the weight made no measurable difference (greedy D(phi~ || phi~_nn) with 0.01
     against 0.1: bearing MI 0.0071 against 0.0070, Fisher 0.0018 against 0.0017, FOV 0.0251
@@ -162,7 +165,7 @@ def default_settings(kind: str, modality: str, metric: str | None = None) -> Tra
     if kind == "coef":  # the KL phase diverged at 2e-3; late greedy beliefs twice per epoch
         return TrainSettings(coef_loss="kl", warmup_loss="l1", warmup_epochs=4, lr=3e-4,
                              late_repeat=2, schedule="cosine", canonical=metric != "mutual",
-                             residual=True)
+                             residual=True, residual_linear=True)
     return TrainSettings(residual=modality == "bearing")
 
 
@@ -657,13 +660,31 @@ ARCH_NOTES = {
 
 
 SIZES_TRIED = """\
-Ninth round (the bearing Fisher and FOV coefficient networks; the others are the eighth
-round's, the bearing Fisher map the seventh's): a gate on the coefficient networks' second
-hidden layer (`CoefNetConfig(gate=True)`, `--gate`: ``relu(fc2 h1) * (1 + W h1)``,
-zero-initialised, so training starts from the plain network), for products of features, which
-ReLU layers build only piecewise (a Fisher map is a quadratic form of the belief).
-Same protocol as the eighth round; greedy evaluation single pass, random-walk evaluation, and
-validation, against the network replaced:
+Ninth round (the three coefficient networks; the maps are the eighth round's, the bearing
+Fisher map the seventh's). Two changes, each with one run from scratch per network (840 s,
+one thread, two at a time; FOV alone on two threads).
+
+The residual without its log (`BeliefFeatures(residual_linear=True)`, `--residual-linear`): a
+fourth input channel, the belief without its peak, renormalised, as ``rest n^2`` itself. To
+first order in its mass the map of a belief concentrated on one cell is linear in that
+residual, with a kernel set by the peak's cell (the Fisher map is ``b_p u^T adj(R) u``, the MI
+map's leading term ``b_p`` times a correlation of the residual), which the log channel makes
+the network undo. Greedy evaluation single pass (D4-averaged), random walk, lawnmower, and
+validation, against the networks replaced:
+
+- Fisher coefficients (gated, `--init-seed 1` as the gated network it replaces): 0.00090
+  (early beliefs 0.00128, late 0.00052), random walk 0.00167, lawnmower 0.00127 (validation
+  0.00108), against 0.00136 (late 0.00149), 0.00211, 0.00152 (0.00133). Twice the paper's
+  0.00045, from three times.
+- MI coefficients: 0.0035 / 0.0015 (late 0.0051 / 0.0021), random walk 0.0027 / 0.0012,
+  lawnmower 0.0025 / 0.0011 (validation 0.0018), against 0.0070 / 0.0039, 0.0043 / 0.0021,
+  0.0044 / 0.0023 (0.0031). Under half the paper's 0.0074 single pass, a fifth averaged.
+
+Then a gate on the coefficient networks' second hidden layer (`CoefNetConfig(gate=True)`,
+`--gate`: ``relu(fc2 h1) * (1 + W h1)``, zero-initialised, so training starts from the plain
+network), for products of features, which ReLU layers build only piecewise (a Fisher map is a
+quadratic form of the belief). Measured before the linear residual channel; greedy evaluation
+single pass, random walk, and validation, against the network replaced:
 
 - FOV coefficients, two threads alone (24 epochs, 12 of them KL): 0.0236, random walk 0.0109
   (validation 0.0143), against 0.0250, 0.0124 (0.0155): shipped. Epoch for epoch it was ahead
@@ -676,9 +697,10 @@ validation, against the network replaced:
   `--init-seed 1`, 0.00136 (validation 0.00154 and 0.00133; random walk 0.00211, lawnmower
   0.00152), against 0.00166 (0.00159; 0.00235, 0.00214) for the network replaced and
   0.00166-0.00189 for the four runs without the gate. The second is shipped: better on all
-  three sets of beliefs; the two runs' spread (0.00136-0.00162) is the scatter, so the gate is
-  worth about 15 %. Its median belief 0.00045. Time: +0.01-0.02 ms (0.421 against 0.404 and
-  0.498 against 0.489 ms, interleaved).
+  three sets of beliefs (and replaced in turn by the linear-residual run above); the two
+  runs' spread (0.00136-0.00162) is the scatter, so the gate is worth about 15 %. Its median
+  belief 0.00045. Time: +0.01-0.02 ms (0.421 against 0.404 and 0.498 against 0.489 ms,
+  interleaved).
 - Bearing MI coefficients, one thread (12 epochs): 0.0076 / 0.0046 (validation 0.0031, random
   walk 0.0044 / 0.0026), against 0.0070 / 0.0039 (0.0031; 0.0043 / 0.0021). Worse averaged:
   not taken, and MI's default stays without the gate.

@@ -18,6 +18,24 @@ def test_dry_run_training_end_to_end(tmp_path, data_dir):
     assert not data_dir.exists()  # dry runs do not fill the cache
 
 
+def test_train_architecture_flags_reach_the_checkpoint(tmp_path, data_dir):
+    """``--gate`` and ``--residual-linear`` change the network that is trained and saved
+    (bearing MI coefficients have neither by default)."""
+    from models.checkpoint import Inference, read_checkpoint
+
+    out = tmp_path / "m"
+    rc = main(["train", "--modality", "bearing", "--metric", "mutual", "--kind", "coef",
+               "--dry-run", "--gate", "--residual-linear", "--out", str(out), "--no-progress"])
+    assert rc == 0
+    ckpt = read_checkpoint(out / "bearing_mutual_coef.pt")
+    assert ckpt["net_config"]["gate"] and ckpt["net_config"]["in_channels"] == 4
+    assert ckpt["features"] == {"log_clip": 20.0, "log_scale": 10.0, "residual": True,
+                                "residual_linear": True}
+    assert "residual_linear" in (out / "bearing_mutual_coef.md").read_text()
+    coef = Inference(ckpt).coefficients(np.full((28, 28), 1.0 / 784))
+    assert coef.shape == (6, 6) and np.isfinite(coef).all()
+
+
 def test_train_refuses_fisher_for_fov(tmp_path):
     rc = main(["train", "--modality", "fov", "--metric", "fisher", "--dry-run",
                "--out", str(tmp_path)])
