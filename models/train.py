@@ -150,8 +150,9 @@ def default_settings(kind: str, modality: str, metric: str | None = None) -> Tra
     ``residual`` (the belief without its peak as a third input) for the bearing networks,
     whose late searches concentrate on one cell (10 % of greedy beliefs; FOV 0.2 %), and
     ``residual_linear`` (the same residual without the log: such a belief's map is linear in it
-    to first order) for the bearing coefficient networks (greedy D(phi~ || phi~_nn) Fisher
-    0.00136 -> 0.00090, MI 0.0070 / 0.0039 -> 0.0035 / 0.0015 single / D4-averaged). The KL
+    to first order) for them too (greedy D(phi~ || phi~_nn) Fisher 0.00136 -> 0.00090, MI
+    0.0070 / 0.0039 -> 0.0035 / 0.0015 single / D4-averaged; D(phi || phi_nn) Fisher 0.0156 /
+    0.0092 -> 0.0048 / 0.0028, MI 0.0102 / 0.0061 -> 0.0043 / 0.0022). The KL
     loss's L1 term weighs 0.1, or 0.01 for FOV, the weight its shipped network was trained
     with: the weight made no measurable difference (greedy D(phi~ || phi~_nn) with 0.01
     against 0.1: bearing MI 0.0071 against 0.0070, Fisher 0.0018 against 0.0017, FOV 0.0251
@@ -166,7 +167,8 @@ def default_settings(kind: str, modality: str, metric: str | None = None) -> Tra
         return TrainSettings(coef_loss="kl", warmup_loss="l1", warmup_epochs=4, lr=3e-4,
                              late_repeat=2, schedule="cosine", canonical=metric != "mutual",
                              residual=True, residual_linear=True)
-    return TrainSettings(residual=modality == "bearing")
+    bearing = modality == "bearing"
+    return TrainSettings(residual=bearing, residual_linear=bearing)
 
 
 def split_by_search(search_ids: np.ndarray, fraction: float, rng: np.random.Generator):
@@ -660,9 +662,8 @@ ARCH_NOTES = {
 
 
 SIZES_TRIED = """\
-Ninth round (the three coefficient networks; the maps are the eighth round's, the bearing
-Fisher map the seventh's). Two changes, each with one run from scratch per network (840 s,
-one thread, two at a time; FOV alone on two threads).
+Ninth round (five networks; the FOV map is the eighth round's). Two changes, each with one
+run from scratch per network (840 s, one thread, two at a time; FOV alone on two threads).
 
 The residual without its log (`BeliefFeatures(residual_linear=True)`, `--residual-linear`): a
 fourth input channel, the belief without its peak, renormalised, as ``rest n^2`` itself. To
@@ -679,6 +680,11 @@ validation, against the networks replaced:
 - MI coefficients: 0.0035 / 0.0015 (late 0.0051 / 0.0021), random walk 0.0027 / 0.0012,
   lawnmower 0.0025 / 0.0011 (validation 0.0018), against 0.0070 / 0.0039, 0.0043 / 0.0021,
   0.0044 / 0.0023 (0.0031). Under half the paper's 0.0074 single pass, a fifth averaged.
+- Fisher map: D(phi || phi_nn) 0.0048 / 0.0028 (validation 0.0044, 15 epochs), against
+  0.0156 / 0.0092 (0.0138).
+- MI map: 0.0043 / 0.0022 (validation 0.0036, 16 epochs), against 0.0102 / 0.0061 (0.0084).
+- Time: the fourth channel adds 0.00-0.02 ms (interleaved: maps 0.490 / 0.477 against 0.474 /
+  0.479 ms for the seventh round's MI / Fisher maps, MI coefficients 0.365 against 0.352).
 
 Then a gate on the coefficient networks' second hidden layer (`CoefNetConfig(gate=True)`,
 `--gate`: ``relu(fc2 h1) * (1 + W h1)``, zero-initialised, so training starts from the plain
