@@ -52,7 +52,8 @@ def add_arguments(parser) -> None:
                         "for the bearing networks)")
     parser.add_argument("--residual-linear", action=argparse.BooleanOptionalAction,
                         default=None, help="another input channel: that residual without the "
-                        "log (default: off)")
+                        "log, in which the map of a concentrated belief is linear to first "
+                        "order (default: on for the bearing networks)")
     parser.add_argument("--precision", default=None, choices=["float32", "bfloat16"],
                         help="forward pass of the training batches: float32, or autocast to "
                         "bfloat16 (about twice as fast on a CPU with bfloat16 matrix units; "
@@ -64,7 +65,8 @@ def add_arguments(parser) -> None:
                         help="weight of the L1 term in the kl coefficient loss (default 0.1)")
     parser.add_argument("--gate", action=argparse.BooleanOptionalAction, default=None,
                         help="coefficient networks: multiply the second hidden layer by 1 + a "
-                        "linear function of the first (default: on for FOV)")
+                        "linear function of the first (default: on for the bearing Fisher "
+                        "and FOV coefficient networks)")
     parser.add_argument("--init", default=None, metavar="CKPT",
                         help="fine-tune: start from this checkpoint's weights")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
