@@ -648,16 +648,17 @@ def earlier_runs(init_meta: dict, init_name: str) -> list[dict]:
 
 
 ARCH_NOTES = {
-    "map": ("input in_channels x n x n (b n^2, log[, residual log]) -> conv3 c1 -> conv3/2 c2 "
-            "-> conv3/2 c3 -> FC hidden -> FC c3 (n/4)^2 (+ skip) -> tconv4/2 c2 (+ skip) -> "
-            "tconv4/2 c1 (+ skip) -> conv out_kernel out_channels (zero-initialised) -> "
-            "log-softmax over all states; ReLU throughout"),
-    "coef": ("input in_channels x n x n (b n^2, log[, residual log]) -> conv3 c1 -> conv3/2 "
-             "c2 -> conv3/2 c3 -> FC hidden -> FC hidden2 -> FC out (normalised coefficients); "
-             "ReLU throughout; with belief_order K > 0 the belief's (K+1)^2 cosine coefficients "
-             "(fixed DCT of b n^2, over n) join the first FC input and reach the output through "
-             "a linear skip (zero-initialised); with gate the second hidden layer is multiplied "
-             "by 1 + a linear function of the first (zero-initialised)"),
+    "map": ("input in_channels x n x n (b n^2, log[, residual log][, residual]) -> conv3 c1 "
+            "-> conv3/2 c2 -> conv3/2 c3 -> FC hidden -> FC c3 (n/4)^2 (+ skip) -> tconv4/2 c2 "
+            "(+ skip) -> tconv4/2 c1 (+ skip) -> conv out_kernel out_channels "
+            "(zero-initialised) -> log-softmax over all states; ReLU throughout"),
+    "coef": ("input in_channels x n x n (b n^2, log[, residual log][, residual]) -> conv3 c1 "
+             "-> conv3/2 c2 -> conv3/2 c3 -> FC hidden -> FC hidden2 -> FC out (normalised "
+             "coefficients); ReLU throughout; with belief_order K > 0 the belief's (K+1)^2 "
+             "cosine coefficients (fixed DCT of b n^2, over n) join the first FC input and "
+             "reach the output through a linear skip (zero-initialised); with gate the second "
+             "hidden layer is multiplied by 1 + a linear function of the first "
+             "(zero-initialised)"),
 }
 
 
