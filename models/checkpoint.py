@@ -73,41 +73,68 @@ def frozen(module: torch.nn.Module, example: torch.Tensor) -> torch.nn.Module:
         return jit.freeze(jit.trace(module.eval(), example))
 
 
-def half_linear(module: torch.nn.Module) -> torch.nn.Module:
-    """A copy of ``module`` whose fully connected layers keep their weights in float16 and
-    compute in float32 (``torch.ao`` dynamic quantisation with the float16 config: fbgemm's
-    packed half-precision GEMM), or ``module`` itself where this torch has no such kernel.
+# Fully connected layers at least this big get float16 weights, and at least the second
+# int8 (``half_linear``). Measured single-threaded on a batch of one (median ms, float32 /
+# float16 / int8): 128 x 384 0.010 / 0.023 / 0.021, 1568 x 128 0.018 / 0.029 / 0.025,
+# 3172 x 256 0.134 / 0.069 / 0.036, 96 x 10 710 0.17 / 0.17 / 0.05, 384 x 10 710
+# 0.61 / 0.65 / 0.22. The packed kernels cost about 0.02 ms a call whatever the size, so
+# small layers stay float32.
+FP16_MIN_WEIGHTS = 300_000
+INT8_MIN_WEIGHTS = 1_000_000
+
+
+def half_linear(module: torch.nn.Module, int8_min_weights: int | None = INT8_MIN_WEIGHTS,
+                fp16_min_weights: int = FP16_MIN_WEIGHTS) -> torch.nn.Module:
+    """A copy of ``module`` whose big fully connected layers keep their weights in float16
+    and compute in float32 (``torch.ao`` dynamic quantisation with the float16 config:
+    fbgemm's packed half-precision GEMM), or ``module`` itself where this torch has no such
+    kernel.
 
     The coefficient networks' cost is reading their big fully connected layers (the FOV
     output layer alone is 4 MB in float32), so half the bytes is most of the saving: the
     fifth-round networks ran at 0.77-0.82 of their float32 time (the FOV map 0.95), measured
     interleaved in one process, at no measurable accuracy cost (rounding the weights to float16
     is a relative 5e-4 each; ``tests/models/test_inference.py`` checks the graph against the
-    eager network with its weights so rounded).
+    eager network with its weights so rounded). Layers under ``fp16_min_weights`` stay
+    float32: there the packed kernel's fixed cost is more than the bytes it saves.
+
+    Layers with at least ``int8_min_weights`` weights (None: none) get int8 weights instead,
+    one scale per output row, and their input is rounded to 8 bits on the fly (fbgemm's
+    dynamic per-channel quantisation): a quarter of the bytes. Only the FOV coefficient
+    network's output layer is that big. The error is bounded by half a step of each rounding
+    (checked in ``tests/models/test_inference.py``); on the FOV coefficient networks it moved
+    D(phi~ || phi~_nn) by 2-4 % (``models/README.md``).
     """
     ao = getattr(getattr(torch, "ao", None), "quantization", None)
     if ao is None or not hasattr(ao, "float16_dynamic_qconfig"):
         return module
     import copy
 
-    layers = {name for name, m in module.named_modules() if isinstance(m, torch.nn.Linear)}
-    if not layers:
+    configs = {}
+    for name, m in module.named_modules():
+        if isinstance(m, torch.nn.Linear) and m.weight.numel() >= fp16_min_weights:
+            big = int8_min_weights is not None and m.weight.numel() >= int8_min_weights
+            configs[name] = (ao.per_channel_dynamic_qconfig if big and
+                             hasattr(ao, "per_channel_dynamic_qconfig")
+                             else ao.float16_dynamic_qconfig)
+    if not configs:
         return module
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # torch.ao.quantization is deprecated for torchao
         try:
-            return ao.quantize_dynamic(copy.deepcopy(module).eval(),
-                                       dict.fromkeys(layers, ao.float16_dynamic_qconfig))
+            return ao.quantize_dynamic(copy.deepcopy(module).eval(), configs)
         except (RuntimeError, NotImplementedError):  # no fp16 kernel on this engine
             return module
 
 
 def inference_graph(module: torch.nn.Module, example: torch.Tensor,
-                    fp16_linear: bool = True) -> torch.nn.Module:
-    """``frozen(half_linear(module))`` where that runs on ``example``, else ``frozen(module)``."""
+                    fp16_linear: bool = True, int8_linear: bool = True) -> torch.nn.Module:
+    """``frozen(half_linear(module))`` where that runs on ``example``, else ``frozen(module)``;
+    without ``int8_linear``, no layer gets int8 weights."""
     if fp16_linear:
         try:
-            graph = frozen(half_linear(module), example)
+            graph = frozen(half_linear(module, INT8_MIN_WEIGHTS if int8_linear else None),
+                           example)
             with torch.inference_mode():
                 graph(example)
             return graph
@@ -204,7 +231,8 @@ class Inference:
     (``models.augment.symmetrised_log_maps`` / ``symmetrised_vectors``): one batch of eight,
     more accurate, 3-5 times the time of a single inference.
 
-    ``fp16_linear`` (default) runs the fully connected layers with float16 weights
+    ``fp16_linear`` (default) runs the big fully connected layers with float16 weights, and
+    with ``int8_linear`` (default) the few big enough for it with int8 weights
     (``half_linear``); ``raw`` is always the float32 eager network.
 
     A network trained on canonical beliefs (``canonical`` in the checkpoint,
@@ -214,7 +242,7 @@ class Inference:
     """
 
     def __init__(self, ckpt: dict, source: str = "checkpoint", symmetry: str = "none",
-                 fp16_linear: bool = True):
+                 fp16_linear: bool = True, int8_linear: bool = True):
         if symmetry not in SYMMETRIES:
             raise ValueError(f"symmetry must be one of {SYMMETRIES}, got {symmetry!r}")
         self.ckpt = ckpt
@@ -240,12 +268,13 @@ class Inference:
         one = torch.full((1, self.n, self.n), 1.0 / self.n**2)
         self.canonical = bool(ckpt.get("canonical", False))  # absent before canonical networks
         self.fp16_linear = fp16_linear
+        self.int8_linear = int8_linear
         if symmetry == "d4" and not self.canonical:
             views = self.features(one).expand(8, -1, -1, -1).contiguous()
-            self._views = inference_graph(self.net, views, fp16_linear)
+            self._views = inference_graph(self.net, views, fp16_linear, int8_linear)
         else:
             self._single = inference_graph(_Featurised(self.features, self.net), one,
-                                           fp16_linear)
+                                           fp16_linear, int8_linear)
         if self.kind == "coef":
             self._mean = ckpt["coef_mean"]
             self._scale = ckpt["coef_scale"]
@@ -257,10 +286,11 @@ class Inference:
     @classmethod
     def load(cls, path: Path, grid: Grid, sensor: Sensor, metric: str | None = None,
              fourier_order: int | None = None, symmetry: str = "none",
-             fp16_linear: bool = True) -> Inference:
+             fp16_linear: bool = True, int8_linear: bool = True) -> Inference:
         ckpt = read_checkpoint(path)
         check_compatible(ckpt, grid, sensor, metric, fourier_order, source=str(path))
-        return cls(ckpt, source=str(path), symmetry=symmetry, fp16_linear=fp16_linear)
+        return cls(ckpt, source=str(path), symmetry=symmetry, fp16_linear=fp16_linear,
+                   int8_linear=int8_linear)
 
     def _belief_np(self, belief: np.ndarray) -> np.ndarray:
         """A float32 copy of one belief, shape checked (a copy: torch wants writable memory)."""

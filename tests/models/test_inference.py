@@ -15,19 +15,22 @@ from tests.conftest import random_belief
 from tests.models.conftest import CASES
 
 
-def _load(dry_models, config, modality, metric, kind, symmetry, fp16_linear=False):
+def _load(dry_models, config, modality, metric, kind, symmetry, fp16_linear=False,
+          int8_linear=False):
     path = checkpoint_path(modality, metric, kind, dry_models)
     return Inference.load(path, config.grid_geometry, config.sensor_for(modality), metric,
-                          symmetry=symmetry, fp16_linear=fp16_linear)
+                          symmetry=symmetry, fp16_linear=fp16_linear, int8_linear=int8_linear)
 
 
 def _rounded(net: torch.nn.Module) -> torch.nn.Module:
-    """A copy of ``net`` with every fully connected weight rounded to float16 (the biases stay
-    float32, as in the packed kernel)."""
+    """A copy of ``net`` with the fully connected weights that ``half_linear`` packs rounded to
+    float16 (the biases stay float32, as in the packed kernel)."""
+    from models.checkpoint import FP16_MIN_WEIGHTS
+
     out = copy.deepcopy(net)
     with torch.no_grad():
         for m in out.modules():
-            if isinstance(m, torch.nn.Linear):
+            if isinstance(m, torch.nn.Linear) and m.weight.numel() >= FP16_MIN_WEIGHTS:
                 m.weight.copy_(m.weight.half().float())
     return out
 
@@ -68,7 +71,18 @@ def test_frozen_inference_equals_the_eager_network(dry_models, config, modality,
 @pytest.mark.parametrize(("modality", "metric"), CASES, ids=lambda v: str(v))
 def test_fp16_linear_inference_equals_the_eager_network_with_rounded_weights(
         dry_models, config, modality, metric, kind, symmetry):
-    net = _load(dry_models, config, modality, metric, kind, symmetry, fp16_linear=True)
+    from models.checkpoint import FP16_MIN_WEIGHTS, read_checkpoint
+
+    # Fresh random weights in the fully connected layers (a dry-run network hardly uses them,
+    # and the float16 rounding would hide under float32 noise), so that it reaches the output.
+    ckpt = read_checkpoint(checkpoint_path(modality, metric, kind, dry_models))
+    gen = torch.Generator().manual_seed(int(np.random.default_rng().integers(1 << 31)))
+    for key, w in ckpt["state_dict"].items():
+        if key.endswith("weight") and w.ndim == 2:
+            ckpt["state_dict"][key] = torch.randn(w.shape, generator=gen) / w.shape[1] ** 0.5
+    assert any(w.ndim == 2 and w.numel() >= FP16_MIN_WEIGHTS
+               for w in ckpt["state_dict"].values()) or kind == "map"
+    net = Inference(ckpt, symmetry=symmetry, fp16_linear=True, int8_linear=False)
     rounded = _rounded(net.net)
     rng = np.random.default_rng()
 
@@ -83,12 +97,61 @@ def test_fp16_linear_inference_equals_the_eager_network_with_rounded_weights(
         want = output(_eager(net, belief, rounded))
         full = output(_eager(net, belief))
         got = net.map(belief) if kind == "map" else net.coefficients(belief)
-        if kind == "map":  # a dry-run map hardly reads its bottleneck: float32 noise level
+        if kind == "map":  # no layer of a map network is big enough for float16
             np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-9 * want.max())
-        else:  # five times closer to the rounded network than the float32 one is to it
-            # (typically 0.01-0.03 times; float32 alone would give 1)
+        else:  # far closer to the rounded network than the float32 one is to it (up to
+            # 0.11 times in 36 draws, the frozen graph's own float32 rounding; float32 weights
+            # would give 1)
             ratio = np.abs(got - want).max() / np.abs(full - want).max()
-            assert ratio <= 0.2, (shape, ratio)
+            assert ratio <= 0.4, (shape, ratio)
+
+
+def int8_error_bound(weight: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    """Per output, the most that int8 weights (symmetric, one scale per row: max |w| / 127)
+    and an input rounded to 8 bits over its range (at most 2^7 steps, should the kernel
+    reduce the range) can move ``W x``: half a step of each rounding,
+    ``|W - W^| |x| + |W^| |x - x^|``, plus float32 accumulation."""
+    weight = weight.detach()
+    w_step = weight.abs().amax(1, keepdim=True) / 127
+    x_step = (x.max().clamp(min=0) - x.min().clamp(max=0)) / 127
+    w_hat = weight.abs() + w_step / 2
+    return ((w_step / 2) @ x.abs().sum(1, keepdim=True).T).squeeze(1) + \
+        (w_hat.sum(1) * x_step / 2) + 1e-5 * (weight.abs() @ x.abs().T).squeeze(1)
+
+
+def test_int8_layers_stay_within_the_rounding_bound_and_smaller_ones_float16():
+    from models.checkpoint import FP16_MIN_WEIGHTS, INT8_MIN_WEIGHTS, half_linear
+
+    assert FP16_MIN_WEIGHTS <= 40 * (INT8_MIN_WEIGHTS // 100 + 1) < INT8_MIN_WEIGHTS
+
+    torch.manual_seed(np.random.default_rng().integers(1 << 31))
+    rows = INT8_MIN_WEIGHTS // 100 + 1
+    module = torch.nn.Sequential(torch.nn.Linear(100, rows), torch.nn.ReLU(),
+                                 torch.nn.Linear(rows, 40))  # 400 k weights: float16
+    graph = half_linear(module)
+    big, small = module[0], module[2]
+    rounded_small = copy.deepcopy(small)
+    with torch.no_grad():
+        rounded_small.weight.copy_(small.weight.half().float())
+    for _ in range(3):
+        x = torch.randn(1, 100) * torch.rand(1)
+        with torch.inference_mode():
+            got = graph[0](x)
+            err = (got - big(x)).abs()[0]
+            assert bool((err <= int8_error_bound(big.weight, x)).all())
+            assert float(err.max()) > 0  # it really is rounded
+            h = torch.relu(got)
+            np.testing.assert_allclose(graph[2](h).numpy(), rounded_small(h).numpy(),
+                                       rtol=1e-4, atol=1e-5)
+    # Small layers stay float32; without int8, the big layer is float16 too: far closer than
+    # the int8 bound.
+    tiny = torch.nn.Sequential(torch.nn.Linear(10, 10))
+    assert half_linear(tiny) is tiny
+    plain = half_linear(module, None)
+    x = torch.randn(1, 100)
+    with torch.inference_mode():
+        err16 = (plain[0](x) - big(x)).abs()[0]
+    assert float(err16.max()) <= 0.05 * float(int8_error_bound(big.weight, x).min())
 
 
 def test_frozen_falls_back_to_the_eager_module_without_torchscript(monkeypatch):
