@@ -230,3 +230,73 @@ def load_or_generate(spec: DataSpec, workers: int = 2, progress: bool = True,
             np.save(folder / f"{k}.npy", v)
         done.write_text(json.dumps(asdict(spec), indent=1, default=str))
     return data
+
+
+# Mixtures: beliefs concentrated on one cell *early*, the rest of their mass still spread as
+# in the first steps of a search (a vehicle that starts close to the emitter). Searches rarely
+# make them (1 of the 2 000 greedy evaluation beliefs, which alone held a third of the Fisher
+# coefficient network's error), so they are made from the training searches' early beliefs.
+MIXTURE_VERSION = 1
+MIXTURE_MAX_STEP = 5  # source beliefs: steps 0-5 of a search
+MIXTURE_LOG10_REST = (-4.0, -0.5)  # the mass left outside the peak, log-uniform
+
+
+def mixture_beliefs(sources: np.ndarray, count: int,
+                    rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """``count`` beliefs ``(1 - e) delta_p + e b`` (float64, each summing to one) and the
+    index of each one's ``b``: ``b`` one of ``sources`` (N, n, n) drawn uniformly, the peak
+    cell ``p`` drawn from ``b`` itself (where the emitter would be), and ``e`` log-uniform
+    over ``MIXTURE_LOG10_REST``."""
+    n = sources.shape[-1]
+    pick = rng.integers(0, len(sources), count)
+    rest = 10.0 ** rng.uniform(*MIXTURE_LOG10_REST, count)
+    out = np.empty((count, n, n))
+    for k, (i, e) in enumerate(zip(pick, rest, strict=True)):
+        b = np.asarray(sources[i], dtype=np.float64).ravel()
+        b = b / b.sum()
+        cell = rng.choice(b.size, p=b)
+        mix = e * b
+        mix[cell] += 1.0 - e
+        out[k] = mix.reshape(n, n)
+    return out, pick
+
+
+def load_or_make_mixtures(spec: DataSpec, data: dict, rows: np.ndarray, count: int,
+                          seed: int, progress: bool = True,
+                          cache: bool = True) -> dict[str, np.ndarray]:
+    """``count`` mixture beliefs (``mixture_beliefs``) from the early beliefs among ``rows`` of
+    ``data`` (the data set of ``spec``; pass training rows only), with their exact maps and
+    coefficients as ``generate`` records them; cached beside the searches, keyed by the source
+    data set, the rows, the count and the seed. ``search`` numbers each mixture on its own
+    (``-1 - k``, apart from every search) and ``controller`` is the source belief's."""
+    from tqdm import tqdm
+
+    rows = np.asarray(rows)
+    steps = np.arange(len(data["search"])) % spec.steps
+    early = rows[steps[rows] <= MIXTURE_MAX_STEP]
+    blob = json.dumps({"v": MIXTURE_VERSION, "source": spec.key(), "count": int(count),
+                       "seed": int(seed), "rest": MIXTURE_LOG10_REST,
+                       "max_step": MIXTURE_MAX_STEP,
+                       "rows": hashlib.sha256(early.astype(np.int64).tobytes()).hexdigest()})
+    key = f"{spec.modality}_mixtures_{count}_{hashlib.sha256(blob.encode()).hexdigest()[:12]}"
+    folder = data_dir() / key
+    if cache and (folder / "spec.json").is_file():
+        return {p.stem: np.load(p, mmap_mode="r") for p in sorted(folder.glob("*.npy"))}
+    rng = np.random.default_rng(np.random.SeedSequence([seed, 11]))
+    pick = np.sort(rng.choice(early, min(len(early), 4 * count), replace=False))
+    beliefs, source = mixture_beliefs(np.asarray(data["belief"][pick]), count, rng)
+    grid, sensor, maps, basis = _exact(spec)
+    out_rows = []
+    for b in tqdm(beliefs, desc=f"mixtures {spec.modality}", unit="belief",
+                  disable=not progress):
+        out_rows.append({"belief": b.astype(np.float32),
+                         **record(b, maps, basis, spec.modality, spec.se2_order)})
+    out = {k: np.stack([r[k] for r in out_rows]) for k in out_rows[0]}
+    out["search"] = (-1 - np.arange(count)).astype(np.int32)
+    out["controller"] = np.asarray(data["controller"])[pick][source].astype(np.int8)
+    if cache:
+        folder.mkdir(parents=True, exist_ok=True)
+        for k, v in out.items():
+            np.save(folder / f"{k}.npy", v)
+        (folder / "spec.json").write_text(blob)
+    return out

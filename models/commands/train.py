@@ -63,6 +63,10 @@ def add_arguments(parser) -> None:
                         "before the reconstruction KL (default 4 bearing, 12 FOV)")
     parser.add_argument("--kl-l1-weight", type=float, default=None,
                         help="weight of the L1 term in the kl coefficient loss (default 0.1)")
+    parser.add_argument("--mixtures", type=int, default=None, metavar="N",
+                        help="also train on N mixture beliefs: a peak on one cell plus an early "
+                        "belief's spread, made from the training searches with their exact "
+                        "maps (cached; default 0)")
     parser.add_argument("--gate", action=argparse.BooleanOptionalAction, default=None,
                         help="coefficient networks: multiply the second hidden layer by 1 + a "
                         "linear function of the first (default: on for the bearing Fisher "
@@ -95,7 +99,8 @@ def run(args) -> int:
                                    ("residual_linear", args.residual_linear),
                                    ("precision", args.precision),
                                    ("warmup_epochs", args.warmup_epochs),
-                                   ("kl_l1_weight", args.kl_l1_weight))
+                                   ("kl_l1_weight", args.kl_l1_weight),
+                                   ("mixtures", args.mixtures))
                  if v is not None}
     if args.controllers:
         overrides["controllers"] = tuple(args.controllers.split(","))
