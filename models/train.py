@@ -82,12 +82,16 @@ def default_net(kind: str, modality: str, grid: Grid, order: int,
         return CoefNetConfig(n=grid.n, out_dim=vector_size(modality, order), c1=16, c2=32,
                              c3=64, hidden=256, hidden2=128, belief_order=order if fisher else 0,
                              gate=fisher)
-    # FOV: the output layer (hidden2 x 21 420, or x 10 710 for even q only) is the cost; even
-    # q buys a bottleneck twice as wide for the same time. The gate (products of hidden
-    # features ahead of that layer, at no measurable cost) took greedy-evaluation
-    # D(phi~ || phi~_nn) from 0.0250 to 0.0236 and the random walk's from 0.0124 to 0.0109.
+    # FOV: the output layer (hidden2 x 21 420, or x 10 710 for even q only) is the cost. Its
+    # width bounds the rank of what the network can say: projected on the training maps' top
+    # 96 principal components the greedy evaluation's true coefficients already read
+    # D(phi~ || phi~_cut) 0.024, which is where the 96-wide network was (0.0236); 256 0.010,
+    # 384 0.0074, 512 0.0057. Trained, 384 read 0.0134 and 512 0.0129; 384 is kept, its
+    # output layer in int8 (``models.checkpoint.half_linear``) for the time. The gate
+    # (products of hidden features ahead of that layer) took the 96-wide network from 0.0250
+    # to 0.0236.
     return CoefNetConfig(n=grid.n, out_dim=vector_size(modality, order, q_step), hidden=128,
-                         hidden2=96 if q_step == 2 else 48, gate=True)
+                         hidden2=384 if q_step == 2 else 192, gate=True)
 
 
 @dataclass(frozen=True)
@@ -136,6 +140,9 @@ class TrainSettings:
     # Weight of the L1 term added to the "kl" coefficient loss (a gradient where the clip
     # flattens the KL's).
     kl_l1_weight: float = 0.1
+    # This many mixture beliefs for training only: a peak on one cell plus an early belief's
+    # spread (``models.data.mixture_beliefs``), the early concentration searches rarely make.
+    mixtures: int = 0
 
 
 def default_settings(kind: str, modality: str, metric: str | None = None) -> TrainSettings:
@@ -156,7 +163,10 @@ def default_settings(kind: str, modality: str, metric: str | None = None) -> Tra
     loss's L1 term weighs 0.1, or 0.01 for FOV, the weight its shipped network was trained
     with: the weight made no measurable difference (greedy D(phi~ || phi~_nn) with 0.01
     against 0.1: bearing MI 0.0071 against 0.0070, Fisher 0.0018 against 0.0017, FOV 0.0251
-    against 0.0254, the last on other data)."""
+    against 0.0254, the last on other data). The Fisher coefficient network trains on 10 000
+mixture beliefs too (a peak on one cell and an early belief's spread, which searches rarely
+make: one such belief held a third of its greedy-evaluation error, 0.00077 -> 0.00053) and
+warms up for two epochs, not four (the tenth round)."""
     if modality == "fov" and kind == "map":  # canonical: greedy kl_map 0.036 -> 0.020
         return TrainSettings(lr=5e-4, canonical=True)
     if modality == "fov" and kind == "coef":
@@ -164,9 +174,13 @@ def default_settings(kind: str, modality: str, metric: str | None = None) -> Tra
                              warmup_lr=5e-4, lr=2e-4, schedule="cosine", canonical=True,
                              kl_l1_weight=0.01)
     if kind == "coef":  # the KL phase diverged at 2e-3; late greedy beliefs twice per epoch
-        return TrainSettings(coef_loss="kl", warmup_loss="l1", warmup_epochs=4, lr=3e-4,
-                             late_repeat=2, schedule="cosine", canonical=metric != "mutual",
-                             residual=True, residual_linear=True)
+        # Fisher: two warm-up epochs, not four, and mixture beliefs (``TrainSettings.mixtures``;
+        # the card's tenth round).
+        fisher = metric == "fisher"
+        return TrainSettings(coef_loss="kl", warmup_loss="l1", warmup_epochs=2 if fisher else 4,
+                             lr=3e-4, late_repeat=2, schedule="cosine",
+                             canonical=metric != "mutual", residual=True, residual_linear=True,
+                             mixtures=10_000 if fisher else 0)
     bearing = modality == "bearing"
     return TrainSettings(residual=bearing, residual_linear=bearing)
 
@@ -461,6 +475,18 @@ def train_case(grid: Grid, sensor: Sensor, metric: str, kind: str, *, seed: int 
         extra_key = extra.key()
         first = len(data["search"])
         train_idx = np.concatenate([train_idx, first + np.arange(len(parts[1]["search"]))])
+    mixture_key = None
+    if settings.mixtures:
+        from models.data import load_or_make_mixtures
+
+        count = min(settings.mixtures, 40) if dry_run else settings.mixtures
+        base_train = train_idx[train_idx < len(data["search"])]
+        mix = load_or_make_mixtures(spec, data, base_train, count, seed, progress=progress,
+                                    cache=not dry_run)
+        first = sum(len(p["search"]) for p in parts)
+        parts.append(mix)
+        mixture_key = f"{count} from `{spec.key()}` (seed {seed})"
+        train_idx = np.concatenate([train_idx, first + np.arange(count)])
     rows = _RowSource(parts)
     if settings.controllers:
         from models.data import CONTROLLERS
@@ -603,6 +629,7 @@ def train_case(grid: Grid, sensor: Sensor, metric: str, kind: str, *, seed: int 
         "seed": seed,
         "data_key": spec.key(),
         "extra_data_key": extra_key,
+        "mixtures": mixture_key,
         "searches": dict(spec.counts),
         "steps": steps,
         "samples_train": int(len(train_idx)),
@@ -663,6 +690,51 @@ ARCH_NOTES = {
 
 
 SIZES_TRIED = """\
+Tenth round (the FOV and bearing Fisher coefficient networks; the other four are the ninth
+round's). One run from scratch per try, 840 s, each alone on two threads.
+
+FOV coefficients: the output layer's width is the rank of what the network can say, and 96
+was the bound. Projecting the greedy evaluation's true coefficients (400 beliefs) on the top
+principal components of 8 000 training vectors reads D(phi~ || phi~_cut) 0.034 (64
+components), 0.024 (96: where the 96-wide network was, 0.0236), 0.019 (128), 0.013 (192),
+0.010 (256), 0.0074 (384), 0.0057 (512). Wider second hidden layers, greedy evaluation (the
+2 000 beliefs, int8 output layer as shipped) and validation:
+
+- 384 wide, 12 warm-up epochs (the default recipe): 0.0134 (validation 0.0070), against 0.0236
+  (0.0143): shipped. 9 KL epochs; test runs on the machine slowed its warm-up about 2.5
+  times. On 500 of the beliefs 0.0095 with the int8 output layer, 0.0093 with float16 weights.
+- 512 wide, 8 warm-up epochs: 0.0129 (0.0066); float16 weights 0.0126. 4 % better for a
+  third more output layer (0.28 against 0.22 ms in int8, 23 MB): not taken.
+- 384 wide, 8 warm-up epochs: 0.0139 (0.0073). The longer warm-up stays.
+- Time: the 384 x 10 710 output layer costs 0.61 ms a call in float32, 0.65 in float16 and
+  0.22 in int8 (fbgemm's dynamic per-channel quantisation, `models.checkpoint.half_linear`,
+  now the default for layers of a million weights or more); the int8 rounding costs 2-4 % of
+  D(phi~ || phi~_nn) (0.0093 -> 0.0095, 0.0126 -> 0.0129). Packed float16 and int8 kernels
+  cost about 0.02 ms a call whatever their size, so layers under 300 000 weights now stay
+  float32 (128 x 384: 0.010 ms against 0.023 packed).
+
+Bearing Fisher coefficients, the ninth round's recipe on two threads alone with two warm-up
+epochs instead of four: 20 epochs instead of 11, 18 of them KL. Greedy evaluation 0.00077
+(validation 0.00069), random walk 0.00114, lawnmower 0.00088, against 0.00090 (0.00108),
+0.00167, 0.00127. One belief of the 2 000 (search 29, step 3, 0.994 on one cell: a start
+close to the emitter) read 0.54, a third of the mean; without it the mean is 0.00050.
+Searches concentrate on one cell late, with the rest of the mass near the peak; that belief
+was concentrated early, the rest still spread as in the first steps. Such beliefs are now
+made for training (`TrainSettings.mixtures`, `--mixtures N`, `models.data.mixture_beliefs`):
+``(1 - e) delta_p + e b``, ``b`` a training search's belief from its first six steps, ``p``
+drawn from ``b``, ``e`` log-uniform on [1e-4, 0.3], with their exact maps (10 000 of them,
+cached, under a minute).
+
+- With 10 000 mixtures (seed 1): 0.00053, worst belief 0.050 (the same one), random walk
+  0.00122, lawnmower 0.00092 (validation 0.00079, which holds no mixtures: 15 % worse).
+- The same with `--init-seed 2`: 0.00054, random walk 0.00112, lawnmower 0.00086 (validation
+  0.00068): shipped, the better of the two on validation and on both other controllers. The
+  two runs read alike on the greedy beliefs (0.00053 and 0.00054): 1.2 times the paper's
+  0.00045. What is left is spread over the early beliefs (steps 0-4 read 0.0006-0.0013 each,
+  later steps 0.0003-0.0005).
+- int8 weights in the first fully connected layer (812 k weights): 0.00084 against 0.00077
+  float16, for 0.03 ms: not taken (int8 only from a million weights).
+
 Ninth round (five networks; the FOV map is the eighth round's). Two changes, each with one
 run from scratch per network (840 s, one thread, two at a time; FOV alone on two threads).
 
@@ -920,6 +992,9 @@ def write_card(path: Path, ckpt: Path, kind, modality, metric, cfg: dict, meta: 
     if meta.get("extra_data_key"):
         lines.append(f"- plus, for training only, greedy searches `{meta['extra_data_key']}` "
                      "(seed + 1)")
+    if meta.get("mixtures"):
+        lines.append(f"- plus, for training only, mixture beliefs (a peak on one cell and an "
+                     f"early belief's spread, `models.data.mixture_beliefs`): {meta['mixtures']}")
     lines += [
         "",
         "## Architecture",
