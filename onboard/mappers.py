@@ -62,11 +62,13 @@ class ExactMapper:
 
 # Where NetworkMapper's coefficients come from, per modality: the coefficient network, or the
 # map network's output projected on the basis (exact, 2 ms for SE(2)). Measured with
-# `onboard evaluate-search --modality fov --searches 50 --seed 0`, ergodic planner: median time
-# to a 10 m radius 38.5 s with the FOV coefficient network, 36.5 s with projected network maps
-# (exact maps 33.0 s); p90 error 6.4 m -> 4.6 m. Bearing planning is at parity with exact maps
-# with its coefficient network (17.0-18.0 s against 18.0 s), so it keeps that cheaper one.
-NETWORK_COEFFICIENTS = {"bearing": "network", "fov": "projected"}
+# `onboard evaluate-search --modality fov --searches 50 --seed 0`, ergodic planner: with the
+# tenth round's FOV coefficient network (D(phi~ || phi~_nn) 0.013 against 0.023 projected)
+# median time to a 10 m radius 35.5 s against 34.0 s projected (exact maps 34.0 s), p90 final
+# error 3.9 m against 4.2 m (exact 4.8), plan 26 ms against 34; the fifth round's had read
+# 38.5 s against 36.5. Bearing planning is at parity with exact maps with its coefficient
+# network (17.0-18.0 s against 18.0 s).
+NETWORK_COEFFICIENTS = {"bearing": "network", "fov": "network"}
 
 
 
