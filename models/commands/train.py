@@ -60,13 +60,15 @@ def add_arguments(parser) -> None:
                         "weights, loss and validation stay float32)")
     parser.add_argument("--warmup-epochs", type=int, default=None,
                         help="coefficient networks: epochs of the warm-up loss (L1 or MSE) "
-                        "before the reconstruction KL (default 4 bearing, 12 FOV)")
+                        "before the reconstruction KL (default 2 bearing Fisher, 4 bearing "
+                        "MI, 12 FOV)")
     parser.add_argument("--kl-l1-weight", type=float, default=None,
                         help="weight of the L1 term in the kl coefficient loss (default 0.1)")
     parser.add_argument("--mixtures", type=int, default=None, metavar="N",
                         help="also train on N mixture beliefs: a peak on one cell plus an early "
                         "belief's spread, made from the training searches with their exact "
-                        "maps (cached; default 0)")
+                        "maps (cached; default 10000 for the bearing Fisher coefficient "
+                        "network, else 0)")
     parser.add_argument("--gate", action=argparse.BooleanOptionalAction, default=None,
                         help="coefficient networks: multiply the second hidden layer by 1 + a "
                         "linear function of the first (default: on for the bearing Fisher "
