@@ -184,8 +184,9 @@ def test_coef_net_gate_matches_its_equation_and_starts_as_the_plain_network():
             p.copy_(torch.from_numpy(rng.normal(size=tuple(p.shape))).float())
         got = gated(x).double()
     w = {k: v.double() for k, v in gated.state_dict().items()}
-    c = gated.belief_coefficients(x).double()
-    h = torch.cat([gated.enc(x)[-1].flatten(1).double(), c], dim=1)
+    with torch.no_grad():
+        c = gated.belief_coefficients(x).double()
+        h = torch.cat([gated.enc(x)[-1].flatten(1).double(), c], dim=1)
     for b in range(4):
         h1 = [max(0.0, float(w["fc1.bias"][i] + w["fc1.weight"][i] @ h[b])) for i in range(6)]
         h1 = torch.tensor(h1, dtype=torch.float64)
