@@ -165,8 +165,9 @@ def default_settings(kind: str, modality: str, metric: str | None = None) -> Tra
     against 0.1: bearing MI 0.0071 against 0.0070, Fisher 0.0018 against 0.0017, FOV 0.0251
     against 0.0254, the last on other data). The Fisher coefficient network trains on 10 000
 mixture beliefs too (a peak on one cell and an early belief's spread, which searches rarely
-make: one such belief held a third of its greedy-evaluation error, 0.00077 -> 0.00053) and
-warms up for two epochs, not four (the tenth round)."""
+make: one such belief held a third of its greedy-evaluation error, 0.00077 -> 0.00053),
+warms up for two epochs, not four, and visits late beliefs once per epoch like the rest
+(0.00054 -> 0.00051; the tenth round)."""
     if modality == "fov" and kind == "map":  # canonical: greedy kl_map 0.036 -> 0.020
         return TrainSettings(lr=5e-4, canonical=True)
     if modality == "fov" and kind == "coef":
@@ -174,11 +175,11 @@ warms up for two epochs, not four (the tenth round)."""
                              warmup_lr=5e-4, lr=2e-4, schedule="cosine", canonical=True,
                              kl_l1_weight=0.01)
     if kind == "coef":  # the KL phase diverged at 2e-3; late greedy beliefs twice per epoch
-        # Fisher: two warm-up epochs, not four, and mixture beliefs (``TrainSettings.mixtures``;
-        # the card's tenth round).
+        # Fisher: two warm-up epochs, not four, mixture beliefs (``TrainSettings.mixtures``)
+        # and no late repeats (its error is on early beliefs now; the card's tenth round).
         fisher = metric == "fisher"
         return TrainSettings(coef_loss="kl", warmup_loss="l1", warmup_epochs=2 if fisher else 4,
-                             lr=3e-4, late_repeat=2, schedule="cosine",
+                             lr=3e-4, late_repeat=1 if fisher else 2, schedule="cosine",
                              canonical=metric != "mutual", residual=True, residual_linear=True,
                              mixtures=10_000 if fisher else 0)
     bearing = modality == "bearing"
@@ -728,10 +729,14 @@ cached, under a minute).
 - With 10 000 mixtures (seed 1): 0.00053, worst belief 0.050 (the same one), random walk
   0.00122, lawnmower 0.00092 (validation 0.00079, which holds no mixtures: 15 % worse).
 - The same with `--init-seed 2`: 0.00054, random walk 0.00112, lawnmower 0.00086 (validation
-  0.00068): shipped, the better of the two on validation and on both other controllers. The
+  0.00068), the better of the two on validation and on both other controllers. The
   two runs read alike on the greedy beliefs (0.00053 and 0.00054): 1.2 times the paper's
-  0.00045. What is left is spread over the early beliefs (steps 0-4 read 0.0006-0.0013 each,
-  later steps 0.0003-0.0005).
+  0.00045. (Without the mixtures, steps 0-4 read 0.0006-0.0013 each, later steps
+  0.0003-0.0005.)
+- The same without visiting the late greedy beliefs twice per epoch (`late_repeat=1`; the
+  error is on the early ones now), `--init-seed 2`: 30 epochs instead of 20, greedy 0.00051,
+  random walk 0.00099, lawnmower 0.00079 (validation 0.00057): better on all four, shipped.
+  1.1 times the paper's 0.00045. Steps 0-4 read 0.0005-0.0008 each, later ones 0.0003-0.0007.
 - int8 weights in the first fully connected layer (812 k weights): 0.00084 against 0.00077
   float16, for 0.03 ms: not taken (int8 only from a million weights).
 
