@@ -216,19 +216,30 @@ def generate(spec: DataSpec, workers: int = 2, progress: bool = True) -> dict[st
     return out
 
 
+def _cached(folder: Path) -> dict[str, np.ndarray] | None:
+    """A cached data set (memory-mapped arrays), or None; ``spec.json`` is written last, so a
+    folder without it is an interrupted write."""
+    if not (folder / "spec.json").is_file():
+        return None
+    return {p.stem: np.load(p, mmap_mode="r") for p in sorted(folder.glob("*.npy"))}
+
+
+def _store(folder: Path, data: dict[str, np.ndarray], spec_text: str) -> None:
+    folder.mkdir(parents=True, exist_ok=True)
+    for k, v in data.items():
+        np.save(folder / f"{k}.npy", v)
+    (folder / "spec.json").write_text(spec_text)
+
+
 def load_or_generate(spec: DataSpec, workers: int = 2, progress: bool = True,
                      cache: bool = True) -> dict[str, np.ndarray]:
     """The data set of ``spec`` from the cache (memory-mapped), generating it if absent."""
     folder = data_dir() / spec.key()
-    done = folder / "spec.json"
-    if cache and done.is_file():
-        return {p.stem: np.load(p, mmap_mode="r") for p in sorted(folder.glob("*.npy"))}
+    if cache and (hit := _cached(folder)) is not None:
+        return hit
     data = generate(spec, workers=workers, progress=progress)
     if cache:
-        folder.mkdir(parents=True, exist_ok=True)
-        for k, v in data.items():
-            np.save(folder / f"{k}.npy", v)
-        done.write_text(json.dumps(asdict(spec), indent=1, default=str))
+        _store(folder, data, json.dumps(asdict(spec), indent=1, default=str))
     return data
 
 
@@ -280,8 +291,8 @@ def load_or_make_mixtures(spec: DataSpec, data: dict, rows: np.ndarray, count: i
                        "rows": hashlib.sha256(early.astype(np.int64).tobytes()).hexdigest()})
     key = f"{spec.modality}_mixtures_{count}_{hashlib.sha256(blob.encode()).hexdigest()[:12]}"
     folder = data_dir() / key
-    if cache and (folder / "spec.json").is_file():
-        return {p.stem: np.load(p, mmap_mode="r") for p in sorted(folder.glob("*.npy"))}
+    if cache and (hit := _cached(folder)) is not None:
+        return hit
     rng = np.random.default_rng(np.random.SeedSequence([seed, 11]))
     pick = np.sort(rng.choice(early, min(len(early), 4 * count), replace=False))
     beliefs, source = mixture_beliefs(np.asarray(data["belief"][pick]), count, rng)
@@ -295,8 +306,5 @@ def load_or_make_mixtures(spec: DataSpec, data: dict, rows: np.ndarray, count: i
     out["search"] = (-1 - np.arange(count)).astype(np.int32)
     out["controller"] = np.asarray(data["controller"])[pick][source].astype(np.int8)
     if cache:
-        folder.mkdir(parents=True, exist_ok=True)
-        for k, v in out.items():
-            np.save(folder / f"{k}.npy", v)
-        (folder / "spec.json").write_text(blob)
+        _store(folder, out, blob)
     return out
