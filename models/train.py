@@ -38,12 +38,12 @@ from models.checkpoint import MODELS_DIR, checkpoint_path, save_checkpoint
 from models.coefs import (
     from_vector,
     odd_q_negligible,
-    q_rows,
     reconstruction_kl,
     to_vectors,
     vector_size,
 )
 from models.data import DataSpec, load_or_generate
+from models.losses import coefficient_loss
 from models.nets import BeliefFeatures, CoefNetConfig, MapNetConfig, build, kl_loss
 from onboard.geometry import Grid
 from onboard.mappers import basis_for
@@ -301,93 +301,6 @@ def fit(net, loss_fn, x, y, x_val, y_val, settings: TrainSettings, gen: torch.Ge
     return history
 
 
-def reconstruction_kl_loss(basis, mean: np.ndarray, scale: float, l1_weight: float = 0.1,
-                           rel_floor: float = 1e-6, q_step: int = 1):
-    """``D(phi~ || phi~_nn)`` on clipped reconstructions plus ``l1_weight`` times the L1 loss.
-
-    The evaluation's coefficient metric, made a loss: reconstruction is linear, so one matrix
-    ``R`` (states x coefficients, from reconstructing unit vectors) maps normalised outputs to
-    maps. The L1 term keeps a gradient where the clip flattens the KL's. For an SE(2) basis
-    the states x coefficients matrix would be too big; ``se2_reconstruction_kl_loss``
-    factorises it.
-    """
-    if len(basis.shape) == 3:
-        return se2_reconstruction_kl_loss(basis, mean, scale, l1_weight, rel_floor, q_step)
-    if np.iscomplexobj(basis.reconstruct(np.zeros(basis.shape))) or len(basis.shape) != 2:
-        raise ValueError("the 'kl' coefficient loss needs a cosine or SE(2) basis")
-    eye = np.eye(mean.size).reshape((mean.size,) + basis.shape)
-    # Double precision: the clip floor (1e-6 of the peak) is at float32's resolution.
-    R = torch.tensor(np.stack([basis.reconstruct(e).ravel() for e in eye], 1),
-                     dtype=torch.float64)
-    mean_t = torch.as_tensor(mean, dtype=torch.float64)
-
-    def clipped(y):
-        rec = (y.double() * scale + mean_t) @ R.T
-        top = rec.max(dim=1, keepdim=True).values.clamp(min=1e-30)
-        rec = torch.maximum(rec, rel_floor * top)
-        return rec / rec.sum(dim=1, keepdim=True)
-
-    def loss(pred, target):
-        p = clipped(target)
-        q = clipped(pred)
-        kl = (p * (torch.log(p) - torch.log(q))).sum(1).mean()
-        return kl + l1_weight * (pred - target).abs().mean()
-
-    return loss
-
-
-def se2_reconstruction_kl_loss(basis, mean: np.ndarray, scale: float, l1_weight: float = 0.1,
-                               rel_floor: float = 1e-6, q_step: int = 1):
-    """The SE(2) version of ``reconstruction_kl_loss`` (FOV coefficients, ``q >= 0`` half).
-
-    ``basis.reconstruct`` in torch, real arithmetic, float32: the ``q = 0`` row is made
-    conjugate-symmetric as in ``models.coefs.full_coefficients``; ``G_q = sum_{l,s} phi_{q,l,s}
-    F_ls`` at the cell centres is one matrix product, and the sum over ``q`` at the ``H``
-    headings (``H irfft``) is a second, small one. About 70 MFLOP a sample.
-    """
-    K = basis.order
-    n2 = basis._pos.shape[0]
-    H = basis.grid.headings
-    L = 2 * K + 1
-    pos = basis._pos  # (n*n, (2K+1)*K) complex
-    # [re, im] (.., 2 (2K+1) K) @ P -> [G_re, G_im] (.., 2 n^2)
-    P = np.block([[pos.real.T, pos.imag.T], [-pos.imag.T, pos.real.T]])
-    P_t = torch.tensor(P, dtype=torch.float32)
-    z = 2 * np.pi * np.arange(H) / H
-    q = q_rows(K, q_step)  # the rows the vectors hold; the others are zero
-    Q = len(q)
-    w = np.where(q == 0, 1.0, 2.0)[:, None]
-    C = torch.tensor(w * np.cos(np.outer(q, z)) * basis._volume, dtype=torch.float32)  # (Q, H)
-    S = torch.tensor(-w * np.sin(np.outer(q, z)) * basis._volume, dtype=torch.float32)
-    mean_t = torch.as_tensor(mean, dtype=torch.float32)
-    rev = torch.arange(L - 1, -1, -1)
-
-    def clipped(y):
-        B = y.shape[0]
-        c = (y * scale + mean_t).view(B, 2, Q, L, K)
-        re, im = c[:, 0], c[:, 1]
-        re0 = 0.5 * (re[:, 0] + re[:, 0, rev])
-        im0 = 0.5 * (im[:, 0] - im[:, 0, rev])
-        re = torch.cat([re0[:, None], re[:, 1:]], 1).reshape(B, Q, L * K)
-        im = torch.cat([im0[:, None], im[:, 1:]], 1).reshape(B, Q, L * K)
-        g = torch.cat([re, im], 2) @ P_t  # (B, Q, 2 n^2)
-        g_re, g_im = g[..., :n2], g[..., n2:]
-        rec = g_re.transpose(1, 2) @ C + g_im.transpose(1, 2) @ S  # (B, n^2, H)
-        rec = rec.reshape(B, -1)
-        top = rec.max(dim=1, keepdim=True).values.clamp(min=1e-30)
-        rec = torch.maximum(rec, rel_floor * top)
-        return rec / rec.sum(dim=1, keepdim=True)
-
-    def loss(pred, target):
-        with torch.no_grad():
-            p = clipped(target)
-        qd = clipped(pred)
-        kl = (p * (torch.log(p) - torch.log(qd))).sum(1).mean()
-        return kl + l1_weight * (pred - target).abs().mean()
-
-    return loss
-
-
 class _RowSource:
     """Rows of several cached data sets, addressed by one global index (without loading whole
     arrays: an FOV set with its maps and coefficients runs to gigabytes)."""
@@ -425,19 +338,6 @@ def _normalise(vec: np.ndarray, mean: np.ndarray, scale: float) -> np.ndarray:
         vec[chunk] -= mean
         vec[chunk] /= scale
     return vec
-
-
-def coefficient_loss(name: str, basis, mean: np.ndarray, scale: float, q_step: int = 1,
-                     l1_weight: float = 0.1):
-    """The coefficient network's loss ``name`` on normalised vectors: l1, mse or kl (with
-    ``l1_weight`` times the L1 loss added)."""
-    if name == "l1":
-        return lambda pred, target: (pred - target).abs().mean()
-    if name == "mse":
-        return lambda pred, target: ((pred - target) ** 2).mean()
-    if name == "kl":
-        return reconstruction_kl_loss(basis, mean, scale, l1_weight, q_step=q_step)
-    raise ValueError(f"coef_loss must be 'l1', 'mse' or 'kl', got {name!r}")
 
 
 def train_case(grid: Grid, sensor: Sensor, metric: str, kind: str, *, seed: int = 0,

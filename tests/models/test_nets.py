@@ -109,29 +109,6 @@ def test_even_q_layout_round_trip_and_the_odd_rows_vanish(config, rng):
     assert not odd_q_negligible(c2[None, K:])
 
 
-@pytest.mark.parametrize("q_step", [1, 2])
-def test_se2_reconstruction_kl_loss_matches_the_metric(config, rng, q_step):
-    """The FOV 'kl' training loss (torch, float32) is the evaluation's reconstruction KL."""
-    from models.coefs import reconstruction_kl
-    from models.train import reconstruction_kl_loss
-
-    grid, sensor = config.grid_geometry, config.sensor_for("fov")
-    basis = basis_for(grid, sensor)
-    K = basis.order
-    exact = ExactMapper(grid, sensor, "mutual", basis)
-    coefs = np.stack([exact.coefficients(random_belief(rng, grid.n))[K:] for _ in range(3)])
-    vec = to_vectors(coefs, "fov", q_step).astype(np.float64)
-    noisy = vec + 0.1 * vec.std() * rng.standard_normal(vec.shape)
-    mean, scale = vec.mean(0), float(vec.std())
-    loss = reconstruction_kl_loss(basis, mean, scale, l1_weight=0.0, q_step=q_step)
-    got = float(loss(torch.tensor((noisy - mean) / scale, dtype=torch.float32),
-                     torch.tensor((vec - mean) / scale, dtype=torch.float32)))
-    want = np.mean([reconstruction_kl(basis, from_vector(a, "fov", K, q_step),
-                                      from_vector(b, "fov", K, q_step))
-                    for a, b in zip(vec, noisy, strict=True)])
-    assert got == pytest.approx(want, rel=1e-3)
-
-
 def test_coef_net_belief_coefficients_match_the_dct_sum():
     """The fixed DCT input of ``CoefNetConfig(belief_order=K)`` against the double sum
     ``c[k, l] = sum_ij a_k a_l cos(pi k (i + 1/2) / n) cos(pi l (j + 1/2) / n) x[i, j] / n``."""

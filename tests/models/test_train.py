@@ -141,24 +141,3 @@ def test_fit_in_bfloat16_learns_as_float32_does_and_keeps_float32_weights():
     with pytest.raises(ValueError, match="precision"):
         fit(net, loss, x, y, x, y, TrainSettings(precision="float16"), torch.Generator(),
             progress=False)
-
-
-@pytest.mark.parametrize("weight", [0.0, 0.01, 0.1])
-def test_kl_coefficient_loss_adds_l1_weight_times_the_l1(weight):
-    """``TrainSettings.kl_l1_weight`` reaches the 'kl' loss: it is the reconstruction KL plus
-    that weight times the mean absolute error of the normalised vectors."""
-    from models.train import coefficient_loss
-    from onboard.fourier.r2 import CosineBasis
-    from onboard.geometry import Grid
-
-    rng = np.random.default_rng()
-    basis = CosineBasis(Grid(size_m=80.0, n=8), order=3)
-    mean, scale = np.zeros(16), 1.0
-    mean[0] = 1.0 / 80.0  # a positive constant term: reconstructions near uniform
-    target = torch.tensor(0.002 * rng.standard_normal((4, 16)))
-    pred = target + torch.tensor(0.001 * rng.standard_normal((4, 16)))
-    kl_only = float(coefficient_loss("kl", basis, mean, scale, l1_weight=0.0)(pred, target))
-    got = float(coefficient_loss("kl", basis, mean, scale, l1_weight=weight)(pred, target))
-    assert kl_only > 0
-    assert got == pytest.approx(kl_only + weight * float((pred - target).abs().mean()),
-                                rel=1e-9)
