@@ -30,7 +30,7 @@ from models.augment import (
     transform_features,
     transform_maps,
 )
-from models.coefs import from_vector
+from models.coefs import from_vector, full_gather, symmetric_q0, symmetric_q0_rows
 from models.nets import BeliefFeatures, build
 from onboard.geometry import Grid
 from onboard.sensors import Sensor
@@ -269,16 +269,21 @@ class Inference:
         self.canonical = bool(ckpt.get("canonical", False))  # absent before canonical networks
         self.fp16_linear = fp16_linear
         self.int8_linear = int8_linear
-        if symmetry == "d4" and not self.canonical:
-            views = self.features(one).expand(8, -1, -1, -1).contiguous()
-            self._views = inference_graph(self.net, views, fp16_linear, int8_linear)
-        else:
-            self._single = inference_graph(_Featurised(self.features, self.net), one,
-                                           fp16_linear, int8_linear)
         if self.kind == "coef":
             self._mean = ckpt["coef_mean"]
             self._scale = ckpt["coef_scale"]
             self.q_step = int(ckpt.get("coef_q_step", 1))  # absent before even-q networks
+        # A canonical SE(2) coefficient network returns the full complex array by one gather
+        # from its output (``_move_back_tables``): its output layer makes the q = 0 row
+        # conjugate-symmetric itself, which ``from_vector`` would do after it.
+        self._gather_full = self.kind == "coef" and self.canonical and self.modality == "fov"
+        graph_net = self._full_output_net() if self._gather_full else self.net
+        if symmetry == "d4" and not self.canonical:
+            views = self.features(one).expand(8, -1, -1, -1).contiguous()
+            self._views = inference_graph(graph_net, views, fp16_linear, int8_linear)
+        else:
+            self._single = inference_graph(_Featurised(self.features, graph_net), one,
+                                           fp16_linear, int8_linear)
         self._back = self._move_back_tables() if self.canonical else None
         if self.canonical:
             self._perm = grid_permutations(self.n)
@@ -327,6 +332,30 @@ class Inference:
                                           self._scale, self.q_step)
         return transform_coefficients(y, back, self.modality, self.order, q_step=self.q_step)
 
+    def _full_output_net(self) -> torch.nn.Module:
+        """A copy of the (SE(2) coefficient) network whose output is ``symmetric_q0(y s +
+        m)[keep]`` for the original's ``y``: denormalised, with a conjugate-symmetric ``q = 0``
+        row, and without the entries of that row that repeat others (``symmetric_q0_rows``:
+        6 % of the output layer), all folded into its output layer (and the belief skip)."""
+        import copy
+
+        net = copy.deepcopy(self.net)
+        keep = torch.from_numpy(symmetric_q0_rows(self.order, self.q_step)[0])
+
+        def sym(a):
+            return torch.from_numpy(symmetric_q0(a, self.order, self.q_step))[keep].float()
+
+        with torch.no_grad():
+            w, b = net.fc3.weight, net.fc3.bias.numpy().astype(np.float64)
+            net.fc3 = torch.nn.Linear(w.shape[1], len(keep))
+            net.fc3.weight.copy_(sym(w.numpy()) * self._scale)
+            net.fc3.bias.copy_(sym(b * self._scale + self._mean.numpy()))
+            if hasattr(net, "skip"):
+                skip = net.skip.weight.numpy()
+                net.skip = torch.nn.Linear(skip.shape[1], len(keep), bias=False)
+                net.skip.weight.copy_(sym(skip) * self._scale)
+        return net
+
     def _move_back_tables(self) -> list:
         """Per element index ``e``: ``(index, gain, offset)`` moving a *normalised* output for
         a belief moved by ``ELEMENTS[e]`` back and denormalising it in one gather and one
@@ -344,6 +373,17 @@ class Inference:
                 lambda y, g=g: self._unmove(y, g, normalised=False), shape)
             if mean is None:
                 tables.append((index, None, None))
+            elif self._gather_full:
+                # The output is denormalised already and holds the entries ``keep`` of the
+                # vector: the full array (re and im interleaved) is one gather from ``[y, -y,
+                # 0]``.
+                src, conj = full_gather(self.order, self.q_step)
+                keep, rep, rsign = symmetric_q0_rows(self.order, self.q_step)
+                entry = index[src]
+                flip = sign[src] * conj * rsign[entry]
+                size = len(keep)
+                tables.append((np.where(flip > 0, rep[entry], np.where(flip < 0,
+                                        rep[entry] + size, 2 * size)), None, None))
             else:
                 tables.append((index, (self._scale * sign).astype(np.float32),
                                (mean[index] * sign).astype(np.float32)))
@@ -364,6 +404,13 @@ class Inference:
         with torch.inference_mode():
             y = self._single(torch.from_numpy(moved))[0].numpy()
         index, gain, offset = self._back[e]
+        if self._gather_full:
+            signed = np.empty(2 * y.size + 1)
+            signed[: y.size] = y
+            np.negative(y, out=signed[y.size : 2 * y.size])
+            signed[-1] = 0.0
+            K = self.order
+            return signed[index].view(np.complex128).reshape(2 * K + 1, 2 * K + 1, K)
         out = y.reshape(-1)[index]
         if gain is not None:
             out = out * gain + offset
@@ -389,7 +436,8 @@ class Inference:
         if self.kind != "coef":
             raise ValueError(f"{self.source} is a map network, not a coefficient network")
         if self.canonical:
-            return self.decode(self._run_canonical(belief))
+            out = self._run_canonical(belief)
+            return out if self._gather_full else self.decode(out)
         with torch.inference_mode():
             if self.symmetry == "d4":
                 y = symmetrised_vectors(self._views, self._input(belief), self.modality,

@@ -92,6 +92,31 @@ def test_canonical_raw_batch_agrees_with_single_inference(dry_models, kind):
             assert np.abs(got - want).max() <= 1e-5 * np.abs(want).max()
 
 
+def test_canonical_fov_coefficients_come_out_whole_from_one_gather(dry_models):
+    """A canonical SE(2) coefficient network symmetrises the q = 0 row in its output layer
+    and returns the full complex array by one gather: the same coefficients as the eager
+    network's output denormalised, moved back and decoded by ``from_vector``."""
+    from models.coefs import from_vector
+
+    net = _canonical(dry_models, "fov", "mutual", "coef", fp16_linear=False)
+    assert net._gather_full
+    # Weights whose q = 0 row is far from symmetric: the dry-run network's output is the mean.
+    gen = torch.Generator().manual_seed(int(np.random.default_rng().integers(1 << 31)))
+    ckpt = dict(net.ckpt, state_dict={k: (torch.randn(v.shape, generator=gen) / v.shape[-1] ** 0.5
+                                          if k.startswith("fc") else v)
+                                      for k, v in net.ckpt["state_dict"].items()})
+    net = Inference(ckpt, fp16_linear=False)
+    rng = np.random.default_rng()
+    beliefs = np.stack([random_belief(rng, net.n, kind) for kind in ("dirichlet", "peaked",
+                                                                    "sparse")])
+    raw = net.raw(torch.from_numpy(beliefs.astype(np.float32))).numpy()
+    for b, y in zip(beliefs, raw, strict=True):
+        want = from_vector(y * net._scale + net._mean.numpy(), "fov", net.order, net.q_step)
+        got = net.coefficients(b)
+        assert got.shape == want.shape and got.dtype == np.complex128
+        assert np.abs(got - want).max() <= 1e-5 * np.abs(want).max()
+
+
 def test_canonical_training_is_stored_and_kept_by_fine_tuning(tmp_path, config):
     from models.train import TrainSettings, train_case
 

@@ -88,6 +88,34 @@ def test_se2_half_round_trip(config, rng):
     np.testing.assert_allclose(full_coefficients(coef[K:], K), coef, atol=1e-12)
 
 
+@pytest.mark.parametrize("q_step", [1, 2])
+def test_full_gather_is_from_vector_of_a_symmetric_vector(q_step):
+    """``symmetric_q0`` is the symmetrisation ``from_vector`` does (so it changes nothing
+    there, and twice is once), and on such vectors ``full_gather`` is ``from_vector``."""
+    from models.coefs import full_gather, symmetric_q0, symmetric_q0_rows
+
+    rng = np.random.default_rng()
+    K = 5
+    y = rng.standard_normal(vector_size("fov", K, q_step))
+    ys = symmetric_q0(y, K, q_step)
+    np.testing.assert_allclose(from_vector(ys, "fov", K, q_step), from_vector(y, "fov", K, q_step),
+                               atol=1e-15)
+    np.testing.assert_array_equal(symmetric_q0(ys, K, q_step), ys)
+    # Along axis 0 of a weight matrix: column by column.
+    w = rng.standard_normal((y.size, 3))
+    np.testing.assert_array_equal(symmetric_q0(w, K, q_step)[:, 1], symmetric_q0(w[:, 1], K,
+                                                                                 q_step))
+    index, sign = full_gather(K, q_step)
+    want = from_vector(ys, "fov", K, q_step)
+    got = (ys[index] * sign).view(np.complex128).reshape(want.shape)
+    np.testing.assert_array_equal(got, want)
+    # Such a vector is its independent entries, repeated.
+    keep, rep, sign = symmetric_q0_rows(K, q_step)
+    # Of the q = 0 row, the re parts at l < 0 and the im parts at l <= 0 (each for K values of s).
+    assert keep.size == y.size - (2 * K + 1) * K
+    np.testing.assert_array_equal(sign * ys[keep][rep], ys)
+
+
 def test_even_q_layout_round_trip_and_the_odd_rows_vanish(config, rng):
     """The default FOV sensor's maps have period 180 degrees in heading: odd-q rows are zero,
     and the even-q vectors (half the size) lose nothing."""
