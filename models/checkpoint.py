@@ -31,7 +31,7 @@ from models.augment import (
     transform_maps,
 )
 from models.coefs import from_vector, full_gather, symmetric_q0, symmetric_q0_rows
-from models.nets import BeliefFeatures, build
+from models.nets import BeliefFeatures, build, strided_channels_last
 from onboard.geometry import Grid
 from onboard.sensors import Sensor
 
@@ -254,6 +254,8 @@ class Inference:
         self.order = ckpt["fourier_order"]
         self.net = build(self.kind, ckpt["net_config"]).eval()
         self.net.load_state_dict(ckpt["state_dict"])
+        if self.kind == "coef":
+            strided_channels_last(self.net)
         for p in self.net.parameters():
             p.requires_grad_(False)
         self.features = BeliefFeatures(**ckpt["features"])
@@ -334,9 +336,12 @@ class Inference:
 
     def _full_output_net(self) -> torch.nn.Module:
         """A copy of the (SE(2) coefficient) network whose output is ``symmetric_q0(y s +
-        m)[keep]`` for the original's ``y``: denormalised, with a conjugate-symmetric ``q = 0``
-        row, and without the entries of that row that repeat others (``symmetric_q0_rows``:
-        6 % of the output layer), all folded into its output layer (and the belief skip)."""
+        m)[keep] / s`` for the original's ``y``: with a conjugate-symmetric ``q = 0`` row,
+        without the entries of that row that repeat others (``symmetric_q0_rows``: 6 % of the
+        output layer), and the mean in the bias, all folded into its output layer (and the
+        belief skip). The scale ``s`` stays out: weights of ``s`` times their size (1e-5) fall
+        under the int8 observer's smallest step (float32's eps), which measured 9 times the
+        rounding error."""
         import copy
 
         net = copy.deepcopy(self.net)
@@ -348,12 +353,12 @@ class Inference:
         with torch.no_grad():
             w, b = net.fc3.weight, net.fc3.bias.numpy().astype(np.float64)
             net.fc3 = torch.nn.Linear(w.shape[1], len(keep))
-            net.fc3.weight.copy_(sym(w.numpy()) * self._scale)
-            net.fc3.bias.copy_(sym(b * self._scale + self._mean.numpy()))
+            net.fc3.weight.copy_(sym(w.numpy()))
+            net.fc3.bias.copy_(sym(b + self._mean.numpy() / self._scale))
             if hasattr(net, "skip"):
                 skip = net.skip.weight.numpy()
                 net.skip = torch.nn.Linear(skip.shape[1], len(keep), bias=False)
-                net.skip.weight.copy_(sym(skip) * self._scale)
+                net.skip.weight.copy_(sym(skip))
         return net
 
     def _move_back_tables(self) -> list:
@@ -374,8 +379,8 @@ class Inference:
             if mean is None:
                 tables.append((index, None, None))
             elif self._gather_full:
-                # The output is denormalised already and holds the entries ``keep`` of the
-                # vector: the full array (re and im interleaved) is one gather from ``[y, -y,
+                # The output holds the entries ``keep`` of the vector (over the scale ``s``):
+                # the full array (re and im interleaved) is one gather from ``[s y, -s y,
                 # 0]``.
                 src, conj = full_gather(self.order, self.q_step)
                 keep, rep, rsign = symmetric_q0_rows(self.order, self.q_step)
@@ -406,8 +411,8 @@ class Inference:
         index, gain, offset = self._back[e]
         if self._gather_full:
             signed = np.empty(2 * y.size + 1)
-            signed[: y.size] = y
-            np.negative(y, out=signed[y.size : 2 * y.size])
+            np.multiply(y, self._scale, out=signed[: y.size])
+            np.multiply(y, -self._scale, out=signed[y.size : 2 * y.size])
             signed[-1] = 0.0
             K = self.order
             return signed[index].view(np.complex128).reshape(2 * K + 1, 2 * K + 1, K)

@@ -125,9 +125,12 @@ class _Encoder(nn.Module):
         self.conv1 = nn.Conv2d(in_channels, c1, 3, padding=1)
         self.conv2 = nn.Conv2d(c1, c2, 3, stride=2, padding=1)
         self.conv3 = nn.Conv2d(c2, c3, 3, stride=2, padding=1)
+        self.strided_channels_last = False  # set by ``strided_channels_last``; not stored
 
     def forward(self, x):
         h1 = F.relu(self.conv1(x))
+        if self.strided_channels_last:
+            h1 = h1.contiguous(memory_format=torch.channels_last)
         h2 = F.relu(self.conv2(h1))
         h3 = F.relu(self.conv3(h2))
         return h1, h2, h3
@@ -208,6 +211,19 @@ class CoefNet(nn.Module):
             h = F.relu(self.fc1(torch.cat([h, c], dim=1)))
             return self._head(h) + self.skip(c)
         return self._head(F.relu(self.fc1(h)))
+
+
+def strided_channels_last(net: nn.Module) -> nn.Module:
+    """Run ``net``'s strided convolutions channels-last (in place; the same numbers up to
+    float32 rounding, other kernels). On one belief and one thread they are about twice as
+    fast so (8 -> 16 channels 31 -> 18 us, 16 -> 32 25 -> 13 us); the first convolution, from
+    2-4 input channels, is 3.5 times slower so and stays as it is. Training batches run all
+    of it channels-last already (``models.train.fit``)."""
+    enc = net.enc
+    enc.strided_channels_last = True
+    enc.conv2.to(memory_format=torch.channels_last)
+    enc.conv3.to(memory_format=torch.channels_last)
+    return net
 
 
 def build(kind: str, config: dict) -> nn.Module:

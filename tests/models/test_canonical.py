@@ -117,6 +117,38 @@ def test_canonical_fov_coefficients_come_out_whole_from_one_gather(dry_models):
         assert np.abs(got - want).max() <= 1e-5 * np.abs(want).max()
 
 
+def test_canonical_fov_coefficients_in_int8_keep_the_rounding_of_normalised_weights(dry_models):
+    """Folding the output's scale into int8 weights would shrink them under the observer's
+    smallest step (float32's eps): with the shipped networks' scale (1e-5) that was 9 times
+    the rounding error. The gathered coefficients' int8 error stays that of the network's
+    own normalised output layer, measured in the same units."""
+    from models.checkpoint import half_linear
+
+    net = _canonical(dry_models, "fov", "mutual", "coef", fp16_linear=False)
+    rng = np.random.default_rng()
+    gen = torch.Generator().manual_seed(int(rng.integers(1 << 31)))
+    state = {k: (torch.randn(v.shape, generator=gen) / v.shape[-1] ** 0.5 if k.startswith("fc")
+                 else v) for k, v in net.ckpt["state_dict"].items()}
+    ckpt = dict(net.ckpt, state_dict=state, coef_scale=1.4e-5,
+                coef_mean=torch.from_numpy(1e-3 * rng.standard_normal(net._mean.shape)
+                                           .astype(np.float32)))
+    exact, rounded = Inference(ckpt, fp16_linear=False), Inference(ckpt)
+    assert rounded.fp16_linear and rounded.int8_linear
+    own = half_linear(torch.nn.Sequential(exact.net.fc3))
+    inputs = []
+    hook = exact.net.fc3.register_forward_hook(lambda m, args, out: inputs.append(args[0]))
+    for kind in ("dirichlet", "peaked", "sparse"):
+        b = random_belief(rng, exact.n, kind)
+        exact.raw(torch.from_numpy(b.astype(np.float32))[None])  # the output layer's input
+        with torch.inference_mode():  # that layer's own int8 error, in coefficient units
+            h = inputs[-1]
+            own_err = float((own(h) - exact.net.fc3(h)).pow(2).mean().sqrt()) * exact._scale
+        err = np.sqrt(np.mean(np.abs(rounded.coefficients(b) - exact.coefficients(b)) ** 2))
+        # About half the full array is zero (odd q), so its RMS reads about 0.7 of the layer's.
+        assert err <= 1.5 * own_err, (kind, err, own_err)
+    hook.remove()
+
+
 def test_canonical_training_is_stored_and_kept_by_fine_tuning(tmp_path, config):
     from models.train import TrainSettings, train_case
 
