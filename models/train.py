@@ -86,7 +86,8 @@ def default_net(kind: str, modality: str, grid: Grid, order: int,
     # width bounds the rank of what the network can say: projected on the training maps' top
     # 96 principal components the greedy evaluation's true coefficients already read
     # D(phi~ || phi~_cut) 0.024, which is where the 96-wide network was (0.0236); 256 0.010,
-    # 384 0.0074, 512 0.0057. Trained, 384 read 0.0134 and 512 0.0129; 384 is kept, its
+    # 384 0.0074, 512 0.0057. Trained, 384 read 0.0134 and 512 0.0129 (tenth round); with
+    # the eleventh round's faster loss 384 read 0.0119 and 320 0.0128. 384 is kept, its
     # output layer in int8 (``models.checkpoint.half_linear``) for the time. The gate
     # (products of hidden features ahead of that layer) took the 96-wide network from 0.0250
     # to 0.0236.
@@ -591,6 +592,46 @@ ARCH_NOTES = {
 
 
 SIZES_TRIED = """\
+Eleventh round (the FOV coefficient network; the other five are the ninth and tenth rounds').
+One run from scratch per try, 840 s, each alone on two threads; greedy evaluation (the 2 000
+beliefs, `Inference` as shipped) and validation.
+
+The SE(2) reconstruction KL is now a quarter of its cost (`models/losses.py`, exact): a
+quarter turn about the field centre multiplies the position factors by ``i^l``, so the
+product over all cells is four products over a quarter of them; with even ``q`` only the
+headings past 180 degrees repeat the first half and are left out; the clip, renormalisation
+and divergence are one pass with a hand-written gradient. A training step of 128 went from
+185-190 ms to 94-105 (the MSE warm-up's is 46-53), a KL epoch from 57 to 31 s: 19 KL epochs
+in the time instead of 9.
+
+- The default recipe with it: 0.0119 (validation 0.0060), against 0.0134 (0.0070). Late
+  beliefs (step >= 10) 0.0216 against 0.0241, early 0.0022 against 0.0027. Shipped.
+- With 10 000 mixture beliefs (`--mixtures 10000`, as the Fisher network; 13 % more
+  beliefs per epoch): 0.0117 in a run that test runs slowed (14 KL epochs; validation
+  0.0064) and 0.0120 in a clean one on a slower hour (12; 0.0065). Level with the plain
+  recipe in fewer epochs: not taken.
+- 320 wide (the output layer a sixth smaller, for the time): 0.0128 (validation 0.0067).
+  About 0.04 ms faster; not taken.
+- Where the error is: the 35 beliefs of 2 000 with a peak of 0.5 or more hold 29 % of it
+  (0.20 each), the 268 with a peak of 0.1-0.5 39 % (0.034 each); the top 1 % of beliefs 23 %.
+- The output's low-variance numbers held at their training mean instead of predicted (for
+  the time): the 10 % with the smallest spread cost D(phi~ || phi~_cut) 0.0013, 20 % 0.0030.
+  The spectrum is flat: not taken.
+
+Bearing Fisher coefficients with the KL loss's L1 term at 0.01 instead of 0.1 (`--init-seed
+2`, otherwise the shipped recipe): 0.00062 (validation 0.00070; 27 epochs, the machine a
+little slower than for the shipped run's 30), against 0.00051 (0.00057). At 0.1 the L1 term
+is half of the loss at the end; it helps. Not taken.
+
+Inference (`models.checkpoint.Inference`): a canonical SE(2) coefficient network now returns
+the full complex array by one gather. Its output layer carries the q = 0 row's conjugate
+symmetry and the mean, and leaves out the 595 numbers of that row that repeat others (10 710
+-> 10 115 rows); the strided convolutions run channels-last. Interleaved in one process: FOV
+coefficients 0.668 -> 0.578 ms, bearing Fisher 0.495 -> 0.455. A first version with the
+scale folded into the int8 weights too read 0.0163 against 0.0119: weights of 1e-5 fell
+under the int8 observer's smallest step (float32's eps), 9 times the rounding error; the
+scale is now applied in the gather, and a test holds the error to the layer's own.
+
 Tenth round (the FOV and bearing Fisher coefficient networks; the other four are the ninth
 round's). One run from scratch per try, 840 s, each alone on two threads.
 
