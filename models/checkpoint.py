@@ -276,8 +276,9 @@ class Inference:
             self._scale = ckpt["coef_scale"]
             self.q_step = int(ckpt.get("coef_q_step", 1))  # absent before even-q networks
         # A canonical SE(2) coefficient network returns the full complex array by one gather
-        # from its output (``_move_back_tables``): its output layer makes the q = 0 row
-        # conjugate-symmetric itself, which ``from_vector`` would do after it.
+        # from its output (``_move_back_tables``): its graph runs ``_full_output_net``, whose
+        # output layer does what ``from_vector`` would do after it (the q = 0 row made
+        # conjugate-symmetric) and adds the mean.
         self._gather_full = self.kind == "coef" and self.canonical and self.modality == "fov"
         graph_net = self._full_output_net() if self._gather_full else self.net
         if symmetry == "d4" and not self.canonical:
@@ -354,7 +355,7 @@ class Inference:
             w, b = net.fc3.weight, net.fc3.bias.numpy().astype(np.float64)
             net.fc3 = torch.nn.Linear(w.shape[1], len(keep))
             net.fc3.weight.copy_(sym(w.numpy()))
-            net.fc3.bias.copy_(sym(b + self._mean.numpy() / self._scale))
+            net.fc3.bias.copy_(sym(b + self._mean.numpy().astype(np.float64) / self._scale))
             if hasattr(net, "skip"):
                 skip = net.skip.weight.numpy()
                 net.skip = torch.nn.Linear(skip.shape[1], len(keep), bias=False)
