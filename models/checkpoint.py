@@ -373,6 +373,9 @@ class Inference:
         else:
             shape = (1, len(self._mean))
         mean = None if self.kind == "map" else self._mean.numpy()
+        if self._gather_full:
+            src, conj = full_gather(self.order, self.q_step)
+            keep, rep, rsign = symmetric_q0_rows(self.order, self.q_step)
         tables = []
         for g in ELEMENTS:
             index, sign = signed_permutation(
@@ -383,8 +386,6 @@ class Inference:
                 # The output holds the entries ``keep`` of the vector (over the scale ``s``):
                 # the full array (re and im interleaved) is one gather from ``[s y, -s y,
                 # 0]``.
-                src, conj = full_gather(self.order, self.q_step)
-                keep, rep, rsign = symmetric_q0_rows(self.order, self.q_step)
                 entry = index[src]
                 flip = sign[src] * conj * rsign[entry]
                 size = len(keep)
