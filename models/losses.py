@@ -31,9 +31,14 @@ def clip_normalise(rec: torch.Tensor, rel_floor: float) -> torch.Tensor:
     return rec / rec.sum(dim=1, keepdim=True)
 
 
+def neg_entropy(p: torch.Tensor) -> torch.Tensor:
+    """``sum p log p`` per row, with ``0 log 0 = 0``."""
+    return (p * p.clamp(min=1e-45).log()).sum(1)
+
+
 class ClippedKL(torch.autograd.Function):
     """Per row, ``D(p || clip_normalise(r))``: ``p`` normalised rows (no gradient), ``r`` raw
-    reconstructions ``(B, S)``.
+    reconstructions ``(B, S)``; ``plogp``, if given, is ``neg_entropy(p)``.
 
     With ``c = max(r, f max r)`` and ``Z = sum c`` the divergence is ``sum p log p - sum p
     log c + log Z``, and its gradient ``1 / Z - p / c`` reaches ``r`` where it is above the
@@ -42,13 +47,15 @@ class ClippedKL(torch.autograd.Function):
     """
 
     @staticmethod
-    def forward(ctx, rec: torch.Tensor, p: torch.Tensor, rel_floor: float) -> torch.Tensor:
+    def forward(ctx, rec: torch.Tensor, p: torch.Tensor, rel_floor: float,
+                plogp: torch.Tensor | None = None) -> torch.Tensor:
         top, arg = rec.max(dim=1, keepdim=True)
         floor = rel_floor * top.clamp(min=1e-30)
         keep = (rec >= floor).to(rec.dtype)  # float: bool masks are slow on some builds
         clipped = torch.maximum(rec, floor)
         z = clipped.sum(dim=1, keepdim=True)
-        plogp = (p * p.clamp(min=1e-45).log()).sum(1)  # 0 log 0 = 0
+        if plogp is None:
+            plogp = neg_entropy(p)
         kl = plogp - (p * clipped.log()).sum(1) + z[:, 0].log()
         ctx.save_for_backward(p, clipped, keep, arg, z, top > 1e-30)
         ctx.rel_floor = rel_floor
@@ -61,14 +68,7 @@ class ClippedKL(torch.autograd.Function):
         grad = d * keep
         to_floor = (d - grad).sum(1, keepdim=True) * (ctx.rel_floor * live)  # d where clipped
         grad.scatter_add_(1, arg, to_floor)
-        return grad, None, None
-
-
-def clipped_kl(rec_pred: torch.Tensor, rec_true: torch.Tensor, rel_floor: float) -> torch.Tensor:
-    """Mean over rows of ``D(clip(rec_true) || clip(rec_pred))``."""
-    with torch.no_grad():
-        p = clip_normalise(rec_true, rel_floor)
-    return ClippedKL.apply(rec_pred, p, rel_floor).mean()
+        return grad, None, None, None
 
 
 def quarter_turn_orbits(grid) -> np.ndarray:
@@ -170,11 +170,56 @@ class Se2Reconstruction:
         return rec.reshape(B, -1)
 
 
-def reconstruction_kl_loss(basis, mean: np.ndarray, scale: float, l1_weight: float = 0.1,
-                           rel_floor: float = 1e-6, q_step: int = 1):
+class ReconstructionKL:
     """``D(phi~ || phi~_nn)`` on clipped reconstructions plus ``l1_weight`` times the L1 loss,
-    for a cosine basis (double precision: the clip floor, 1e-6 of the peak, is at float32's
-    resolution) or an SE(2) one (``Se2Reconstruction``, float32)."""
+    as ``loss(pred, target)`` on normalised vectors ``(B, D)``.
+
+    The true side needs no gradient and, for fixed targets (no augmentation), never changes:
+    ``prepare(targets)`` computes it once, as rows ``[target, p, sum p log p]`` (``p`` its
+    clipped, renormalised reconstruction), and ``prepared(pred, rows)`` is then the same loss
+    on such rows without reconstructing the targets again (for the FOV network a quarter of a
+    training step). ``reconstruct`` maps ``(B, D)`` to raw reconstructions ``(B, S)``.
+    """
+
+    def __init__(self, reconstruct, dim: int, l1_weight: float = 0.1, rel_floor: float = 1e-6):
+        self.reconstruct = reconstruct
+        self.dim = dim
+        self.l1_weight = l1_weight
+        self.rel_floor = rel_floor
+
+    def _truth(self, target: torch.Tensor) -> torch.Tensor:
+        with torch.no_grad():
+            return clip_normalise(self.reconstruct(target), self.rel_floor)
+
+    def _loss(self, pred, target, p, plogp) -> torch.Tensor:
+        kl = ClippedKL.apply(self.reconstruct(pred), p, self.rel_floor, plogp).mean()
+        return kl + self.l1_weight * (pred - target).abs().mean()
+
+    def __call__(self, pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        return self._loss(pred, target, self._truth(target), None)
+
+    def prepare(self, targets: torch.Tensor, chunk: int = 512) -> torch.Tensor:
+        """``(N, D)`` normalised targets -> ``(N, D + S + 1)`` rows for ``prepared``."""
+        first = self._truth(targets[:1])
+        rows = torch.empty(len(targets), self.dim + first.shape[1] + 1, dtype=first.dtype)
+        for i in range(0, len(targets), chunk):
+            block = targets[i : i + chunk]
+            p = self._truth(block)
+            rows[i : i + chunk, : self.dim] = block
+            rows[i : i + chunk, self.dim : -1] = p
+            rows[i : i + chunk, -1] = neg_entropy(p)
+        return rows
+
+    def prepared(self, pred: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
+        """The loss on rows of ``prepare``'s output."""
+        D = self.dim
+        return self._loss(pred, rows[:, :D], rows[:, D:-1], rows[:, -1])
+
+
+def reconstruction_kl_loss(basis, mean: np.ndarray, scale: float, l1_weight: float = 0.1,
+                           rel_floor: float = 1e-6, q_step: int = 1) -> ReconstructionKL:
+    """``ReconstructionKL`` for a cosine basis (double precision: the clip floor, 1e-6 of the
+    peak, is at float32's resolution) or an SE(2) one (``Se2Reconstruction``, float32)."""
     if len(basis.shape) == 3:
         reconstruct = Se2Reconstruction(basis, mean, scale, q_step)
     else:
@@ -188,13 +233,7 @@ def reconstruction_kl_loss(basis, mean: np.ndarray, scale: float, l1_weight: flo
         def reconstruct(y):
             return (y.double() * scale + mean_t) @ R.T
 
-    def loss(pred, target):
-        with torch.no_grad():
-            rec_true = reconstruct(target)
-        kl = clipped_kl(reconstruct(pred), rec_true, rel_floor)
-        return kl + l1_weight * (pred - target).abs().mean()
-
-    return loss
+    return ReconstructionKL(reconstruct, len(mean), l1_weight, rel_floor)
 
 
 def coefficient_loss(name: str, basis, mean: np.ndarray, scale: float, q_step: int = 1,

@@ -500,10 +500,20 @@ def train_case(grid: Grid, sensor: Sensor, metric: str, kind: str, *, seed: int 
     for name, phase in phases:
         spent = time.perf_counter() - t0
         phase = replace(phase, time_budget_s=max(settings.time_budget_s - spent, 0.0))
-        part = fit(net, losses[name], x_train, y_train, x_val, y_val, phase, gen,
-                   progress=progress, label=f"{label} [{name}]",
-                   augment=augment if settings.augment and not settings.canonical else None,
+        moved = augment if settings.augment and not settings.canonical else None
+        loss, y_fit, y_val_fit = losses[name], y_train, y_val
+        if moved is None and hasattr(loss, "prepare"):
+            # Fixed targets: the loss's true side once, inside the time budget (the KL's
+            # reconstruction of the targets; exact, ``ReconstructionKL.prepare``).
+            y_fit, y_val_fit, loss = loss.prepare(y_train), loss.prepare(y_val), loss.prepared
+            log.info("%s [%s]: targets prepared in %.0f s", label, name,
+                     time.perf_counter() - t0 - spent)
+            spent = time.perf_counter() - t0
+            phase = replace(phase, time_budget_s=max(settings.time_budget_s - spent, 0.0))
+        part = fit(net, loss, x_train, y_fit, x_val, y_val_fit, phase, gen,
+                   progress=progress, label=f"{label} [{name}]", augment=moved,
                    first_epoch=len(history) + 1, time_offset_s=spent)
+        del y_fit, y_val_fit
         history += [{**h, "loss": name} for h in part]
     train_s = time.perf_counter() - t0
 

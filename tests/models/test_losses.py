@@ -134,3 +134,28 @@ def test_kl_coefficient_loss_adds_l1_weight_times_the_l1(weight):
     assert kl_only > 0
     assert got == pytest.approx(kl_only + weight * float((pred - target).abs().mean()),
                                 rel=1e-9)
+
+
+@pytest.mark.parametrize("modality", ["bearing", "fov"])
+def test_prepared_targets_give_the_same_loss_and_gradient(config, modality):
+    """``ReconstructionKL.prepared`` on rows of ``prepare`` is the plain loss, value and
+    gradient, for both bases (the training loop prepares fixed targets once)."""
+    rng = np.random.default_rng()
+    grid, sensor = config.grid_geometry, config.sensor_for(modality)
+    basis = basis_for(grid, sensor)
+    q_step = 2 if modality == "fov" else 1
+    dim = vector_size(modality, basis.order, q_step)
+    mean = 0.01 * rng.standard_normal(dim)
+    mean[0] = 1.0
+    loss = reconstruction_kl_loss(basis, mean, 0.02, l1_weight=0.1, q_step=q_step)
+    target = torch.tensor(rng.standard_normal((7, dim)), dtype=torch.float32)
+    pred = (target + 0.3 * torch.randn(7, dim)).requires_grad_(True)
+    rows = loss.prepare(target, chunk=3)  # chunks that do not divide the rows
+    assert rows.shape[1] > dim + 1
+    plain = loss(pred, target)
+    (g_plain,) = torch.autograd.grad(plain, pred)
+    got = loss.prepared(pred, rows)
+    (g_got,) = torch.autograd.grad(got, pred)
+    assert plain.item() > 0
+    assert got.item() == pytest.approx(plain.item(), rel=1e-6)
+    torch.testing.assert_close(g_got, g_plain, rtol=1e-5, atol=1e-7 * float(g_plain.abs().max()))
