@@ -188,11 +188,15 @@ class ReconstructionKL:
         self.rel_floor = rel_floor
 
     def _truth(self, target: torch.Tensor) -> torch.Tensor:
-        with torch.no_grad():
+        with torch.no_grad(), torch.autocast("cpu", enabled=False):  # the truth is exact
             return clip_normalise(self.reconstruct(target), self.rel_floor)
 
     def _loss(self, pred, target, p, plogp) -> torch.Tensor:
-        kl = ClippedKL.apply(self.reconstruct(pred), p, self.rel_floor, plogp).mean()
+        # Under a bfloat16 autocast (``TrainSettings.loss_precision``) the reconstruction's
+        # products run in bfloat16; the divergence always in the reconstruction's own type.
+        rec = self.reconstruct(pred).to(p.dtype)
+        with torch.autocast("cpu", enabled=False):
+            kl = ClippedKL.apply(rec, p, self.rel_floor, plogp).mean()
         return kl + self.l1_weight * (pred - target).abs().mean()
 
     def __call__(self, pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:

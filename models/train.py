@@ -77,11 +77,13 @@ def default_net(kind: str, modality: str, grid: Grid, order: int,
         # Fisher also reads the belief's own cosine coefficients: with them (and late_repeat)
         # greedy-evaluation D(phi~ || phi~_nn) 0.0137 -> 0.0110 in the same 840 s. And the
         # gate: Fisher 0.00136 and 0.00162 in two runs against 0.00166-0.00189 in four
-        # without; bearing MI 0.0076 against 0.0070, so not for MI.
+        # without; bearing MI 0.0076 against 0.0070, so not for MI. Fisher's second hidden
+        # layer 384 wide, not 128: 0.00051 -> 0.00038 (256: 0.00045) for two small layers
+        # (twelfth round).
         fisher = metric == "fisher"
         return CoefNetConfig(n=grid.n, out_dim=vector_size(modality, order), c1=16, c2=32,
-                             c3=64, hidden=256, hidden2=128, belief_order=order if fisher else 0,
-                             gate=fisher)
+                             c3=64, hidden=256, hidden2=384 if fisher else 128,
+                             belief_order=order if fisher else 0, gate=fisher)
     # FOV: the output layer (hidden2 x 21 420, or x 10 710 for even q only) is the cost. Its
     # width bounds the rank of what the network can say: projected on the training maps' top
     # 96 principal components the greedy evaluation's true coefficients already read
@@ -138,12 +140,20 @@ class TrainSettings:
     # optimiser and validation stay float32; inference is float32 whatever the training); on a
     # CPU with bfloat16 matrix units a step takes about half the time.
     precision: str = "float32"
+    # The training batches' loss: "bfloat16" autocasts the KL loss's SE(2) reconstruction
+    # products (the divergence and validation stay float32; cosine reconstructions are float64
+    # and unaffected).
+    loss_precision: str = "float32"
     # Weight of the L1 term added to the "kl" coefficient loss (a gradient where the clip
     # flattens the KL's).
     kl_l1_weight: float = 0.1
     # This many mixture beliefs for training only: a peak on one cell plus an early belief's
     # spread (``models.data.mixture_beliefs``), the early concentration searches rarely make.
     mixtures: int = 0
+    # > 0: validate and keep an exponential moving average of the weights, updated after every
+    # step with this decay (0.999: a half-life of about 700 steps), instead of the weights
+    # themselves; training goes on from the raw weights. Main phase only (not the warm-up).
+    ema_decay: float = 0.0
 
 
 def default_settings(kind: str, modality: str, metric: str | None = None) -> TrainSettings:
@@ -172,9 +182,13 @@ warms up for two epochs, not four, and visits late beliefs once per epoch like t
     if modality == "fov" and kind == "map":  # canonical: greedy kl_map 0.036 -> 0.020
         return TrainSettings(lr=5e-4, canonical=True)
     if modality == "fov" and kind == "coef":
-        return TrainSettings(coef_loss="kl", warmup_loss="mse", warmup_epochs=12,
+        # bfloat16 network and reconstruction with the targets prepared once: a KL epoch 31
+        # -> 18 s, 32 KL epochs in the 840 s instead of 19 (0.0119 -> 0.0109; twelfth round).
+        # Time ends the phase, so the epoch count is set out of its way.
+        return TrainSettings(epochs=80, coef_loss="kl", warmup_loss="mse", warmup_epochs=12,
                              warmup_lr=5e-4, lr=2e-4, schedule="cosine", canonical=True,
-                             kl_l1_weight=0.01)
+                             kl_l1_weight=0.01, precision="bfloat16",
+                             loss_precision="bfloat16")
     if kind == "coef":  # the KL phase diverged at 2e-3; late greedy beliefs twice per epoch
         # Fisher: two warm-up epochs, not four, mixture beliefs (``TrainSettings.mixtures``)
         # and no late repeats (its error is on early beliefs now; the card's tenth round).
@@ -220,8 +234,10 @@ def fit(net, loss_fn, x, y, x_val, y_val, settings: TrainSettings, gen: torch.Ge
 
     if settings.schedule not in SCHEDULES:
         raise ValueError(f"schedule must be one of {SCHEDULES}, got {settings.schedule!r}")
-    if settings.precision not in PRECISIONS:
-        raise ValueError(f"precision must be one of {PRECISIONS}, got {settings.precision!r}")
+    for name in ("precision", "loss_precision"):
+        if getattr(settings, name) not in PRECISIONS:
+            raise ValueError(f"{name} must be one of {PRECISIONS}, got "
+                             f"{getattr(settings, name)!r}")
     cosine = settings.schedule == "cosine"
     # Channels-last convolutions (image batches) and the fused Adam step: the same arithmetic,
     # about 10 % faster.
@@ -229,6 +245,8 @@ def fit(net, loss_fn, x, y, x_val, y_val, settings: TrainSettings, gen: torch.Ge
     net.to(memory_format=torch.channels_last if images else torch.contiguous_format)
     opt = torch.optim.Adam(net.parameters(), lr=settings.lr, weight_decay=settings.weight_decay,
                            fused=True)
+    params = [p for p in net.parameters()]
+    average = [p.detach().clone() for p in params] if settings.ema_decay > 0 else None
 
     def forward(xb):
         if images:
@@ -262,13 +280,23 @@ def fit(net, loss_fn, x, y, x_val, y_val, settings: TrainSettings, gen: torch.Ge
             if augment is not None:
                 g = ELEMENTS[int(torch.randint(len(ELEMENTS), (1,), generator=gen))]
                 xb, yb = augment(xb, yb, g)
-            loss = loss_fn(forward(xb), yb)
+            pred = forward(xb)
+            with torch.autocast("cpu", dtype=torch.bfloat16,
+                                enabled=settings.loss_precision == "bfloat16"):
+                loss = loss_fn(pred, yb)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
+            if average is not None:
+                with torch.no_grad():
+                    torch._foreach_lerp_(average, params, 1.0 - settings.ema_decay)
             total += loss.item() * len(idx)
             count += len(idx)
         net.eval()
+        if average is not None:  # validate (and keep) the average; train on from the raw
+            raw = [p.detach().clone() for p in params]
+            with torch.no_grad():
+                torch._foreach_copy_(params, average)
         with torch.inference_mode():
             val = sum(
                 float(loss_fn(net(x_val[i]), y_val[i])) * len(i)
@@ -283,6 +311,9 @@ def fit(net, loss_fn, x, y, x_val, y_val, settings: TrainSettings, gen: torch.Ge
             best_state = {k: v.detach().clone() for k, v in net.state_dict().items()}
         else:
             since_best += 1
+        if average is not None:
+            with torch.no_grad():
+                torch._foreach_copy_(params, raw)
         lr = opt.param_groups[0]["lr"]
         history.append({"epoch": epoch, "train": total / count, "val": val,
                         "time_s": time_offset_s + elapsed, "lr": lr})
@@ -451,8 +482,10 @@ def train_case(grid: Grid, sensor: Sensor, metric: str, kind: str, *, seed: int 
         basis = basis_for(grid, sensor, r2_order, se2_order)
         phases = [(settings.coef_loss, settings)]
         if settings.warmup_epochs and init_from is None:
+            # The anneal and the weight average are the main phase's (an average over a
+            # couple of warm-up epochs would still hold much of the random start).
             warmup = replace(settings, epochs=settings.warmup_epochs, lr=settings.warmup_lr,
-                             schedule="plateau")  # the anneal is the main phase's
+                             schedule="plateau", ema_decay=0.0)
             phases.insert(0, (settings.warmup_loss, warmup))
         losses = {name: coefficient_loss(name, basis, mean, scale, q_step, settings.kl_l1_weight)
                   for name, _ in phases}
@@ -602,6 +635,48 @@ ARCH_NOTES = {
 
 
 SIZES_TRIED = """\
+Twelfth round (the FOV and bearing Fisher coefficient networks; the other four are the
+ninth and tenth rounds'). One run from scratch per try, 840 s, each alone on two threads;
+greedy evaluation (the 2 000 beliefs, `Inference` as shipped) and validation.
+
+The FOV KL epoch from 31 s to 18 s, three changes:
+- The targets' side of the KL (their reconstruction, clip, renormalisation and ``sum p log
+  p``) is computed once before the phase, inside the time budget (20-23 s), instead of every
+  step: exact (``ReconstructionKL.prepare``; tested against the plain loss, value and
+  gradient). It was a quarter of a step. The prepared rows take 4.4 GB; the run peaks near
+  14 GB.
+- The network's forward pass in bfloat16 (``precision``, as tried on Fisher in the eighth
+  round; weights, optimiser and validation float32).
+- The prediction's SE(2) reconstruction in bfloat16 too (``loss_precision``; the divergence
+  in float32 on the float32 truth).
+
+- Prepared targets and a bfloat16 network: 27 KL epochs, 0.0111 (validation 0.0055).
+- The same and the reconstruction in bfloat16: 32 KL epochs, 0.0109 (0.0054); late beliefs
+  0.0198, early 0.0019. Shipped. (With ``epochs`` 80, now the default: time, not the count
+  of 40, ends the phase.)
+- The same at ``lr`` 3e-4: 0.0109 (0.0054). Level: the rate stays.
+- Averaging the coefficients of two FOV networks (0.0119 and 0.0111) reads only 0.0103: the
+  FOV error is mostly what every run shares (underfitting: training greedy beliefs read
+  0.0112, held-out ones 0.0120), not scatter between runs.
+
+Bearing Fisher coefficients:
+- bfloat16 (49 epochs against 30): 0.00053 (validation 0.00055), against 0.00051 (0.00057).
+  Level: epochs do not bound it.
+- The same with a moving average of the weights (``ema_decay`` 0.9995, the main phase only;
+  a run slowed by test runs, 44 epochs): 0.00055 (0.00058). Not taken.
+- Averaging the shipped network's coefficients with the bfloat16 run's reads 0.00037 (their
+  errors correlate 0.55): an ensemble of two would beat the paper's 0.00045, but two
+  members cost about twice the time (one graph with both, grouped convolutions: 0.59 ms
+  against 0.27 for the single graph), over the 0.5 ms budget. Not taken.
+- A wider second hidden layer (``hidden2``, and the gate with it; 128 until now, never
+  varied since the gate came), `--init-seed 2`, otherwise the shipped recipe (float32):
+  256 wide 0.00045 (validation 0.00050, 27 epochs), random walk 0.00082; 384 wide 0.00038
+  (0.00039, 28 epochs). Shipped: 0.84 times the paper's 0.00045. The two layers it widens
+  are 256 x 384 each (float32: under the float16 threshold).
+- Inference precision: the Fisher network reads the same with float32 and float16 weights
+  (0.000505); the FOV network's int8 output layer costs 2.4 % (0.00760 against 0.00742 on
+  every fourth belief).
+
 Eleventh round (the FOV coefficient network; the other five are the ninth and tenth rounds').
 One run from scratch per try, 840 s, each alone on two threads; greedy evaluation (the 2 000
 beliefs, `Inference` as shipped) and validation.

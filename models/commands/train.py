@@ -58,12 +58,19 @@ def add_arguments(parser) -> None:
                         help="forward pass of the training batches: float32, or autocast to "
                         "bfloat16 (about twice as fast on a CPU with bfloat16 matrix units; "
                         "weights, loss and validation stay float32)")
+    parser.add_argument("--loss-precision", default=None, choices=["float32", "bfloat16"],
+                        help="the KL loss's SE(2) reconstruction of the training batches: "
+                        "float32, or autocast to bfloat16 (the divergence and validation "
+                        "stay float32)")
     parser.add_argument("--warmup-epochs", type=int, default=None,
                         help="coefficient networks: epochs of the warm-up loss (L1 or MSE) "
                         "before the reconstruction KL (default 2 bearing Fisher, 4 bearing "
                         "MI, 12 FOV)")
     parser.add_argument("--kl-l1-weight", type=float, default=None,
                         help="weight of the L1 term in the kl coefficient loss (default 0.1)")
+    parser.add_argument("--ema-decay", type=float, default=None, metavar="D",
+                        help="validate and keep a moving average of the weights, updated every "
+                        "step with this decay (e.g. 0.999; default 0: the weights themselves)")
     parser.add_argument("--mixtures", type=int, default=None, metavar="N",
                         help="also train on N mixture beliefs: a peak on one cell plus an early "
                         "belief's spread, made from the training searches with their exact "
@@ -100,9 +107,11 @@ def run(args) -> int:
                                    ("canonical", args.canonical), ("residual", args.residual),
                                    ("residual_linear", args.residual_linear),
                                    ("precision", args.precision),
+                                   ("loss_precision", args.loss_precision),
                                    ("warmup_epochs", args.warmup_epochs),
                                    ("kl_l1_weight", args.kl_l1_weight),
-                                   ("mixtures", args.mixtures))
+                                   ("mixtures", args.mixtures),
+                                   ("ema_decay", args.ema_decay))
                  if v is not None}
     if args.controllers:
         overrides["controllers"] = tuple(args.controllers.split(","))

@@ -159,3 +159,24 @@ def test_prepared_targets_give_the_same_loss_and_gradient(config, modality):
     assert plain.item() > 0
     assert got.item() == pytest.approx(plain.item(), rel=1e-6)
     torch.testing.assert_close(g_got, g_plain, rtol=1e-5, atol=1e-7 * float(g_plain.abs().max()))
+
+
+def test_se2_kl_loss_under_bfloat16_autocast_stays_close_and_exact_on_the_truth(config):
+    """``loss_precision="bfloat16"``: the prediction's reconstruction runs in bfloat16 (close
+    to the float32 loss), the targets' does not (``prepare`` gives the same rows)."""
+    rng = np.random.default_rng()
+    grid, sensor = config.grid_geometry, config.sensor_for("fov")
+    basis = basis_for(grid, sensor)
+    dim = vector_size("fov", basis.order, 2)
+    mean = 0.01 * rng.standard_normal(dim)
+    mean[0] = 1.0
+    loss = reconstruction_kl_loss(basis, mean, 0.02, l1_weight=0.1, q_step=2)
+    target = torch.tensor(rng.standard_normal((4, dim)), dtype=torch.float32)
+    pred = target + 0.3 * torch.randn(4, dim)
+    exact = loss(pred, target).item()
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        low = loss(pred, target)
+        rows = loss.prepare(target)
+    assert low.dtype == torch.float32
+    assert low.item() == pytest.approx(exact, rel=0.02)
+    torch.testing.assert_close(rows, loss.prepare(target), rtol=0, atol=0)

@@ -141,3 +141,38 @@ def test_fit_in_bfloat16_learns_as_float32_does_and_keeps_float32_weights():
     with pytest.raises(ValueError, match="precision"):
         fit(net, loss, x, y, x, y, TrainSettings(precision="float16"), torch.Generator(),
             progress=False)
+    with pytest.raises(ValueError, match="loss_precision"):
+        fit(net, loss, x, y, x, y, TrainSettings(loss_precision="float16"), torch.Generator(),
+            progress=False)
+
+
+def test_fit_keeps_the_moving_average_of_the_weights():
+    """``ema_decay``: after every step ``a <- d a + (1 - d) w``; the weights validated and
+    returned are ``a``, while training itself runs on ``w`` (here against a plain loop of the
+    same Adam steps on the same batches)."""
+    from models.train import TrainSettings, _batches, fit
+
+    x = torch.randn(50, 3)
+    y = x @ torch.tensor([[1.0], [-2.0], [0.5]]) + 0.1 * torch.randn(50, 1)
+    loss = lambda p, t: ((p - t) ** 2).mean()  # noqa: E731
+    torch.manual_seed(3)
+    net = torch.nn.Linear(3, 1)
+    start = {k: v.clone() for k, v in net.state_dict().items()}
+    settings = TrainSettings(epochs=1, batch=8, lr=5e-2, time_budget_s=1e9, schedule="plateau",
+                             ema_decay=0.7)
+    fit(net, loss, x, y, x[:10], y[:10], settings, torch.Generator().manual_seed(1),
+        progress=False)
+
+    ref = torch.nn.Linear(3, 1)
+    ref.load_state_dict(start)
+    opt = torch.optim.Adam(ref.parameters(), lr=5e-2, fused=True)
+    average = [p.detach().clone() for p in ref.parameters()]
+    for idx in _batches(len(x), 8, torch.Generator().manual_seed(1)):
+        opt.zero_grad()
+        loss(ref(x[idx]), y[idx]).backward()
+        opt.step()
+        average = [0.7 * a + 0.3 * p.detach() for a, p in zip(average, ref.parameters(),
+                                                               strict=True)]
+    for got, want, raw in zip(net.parameters(), average, ref.parameters(), strict=True):
+        torch.testing.assert_close(got.detach(), want, rtol=1e-5, atol=1e-6)
+        assert not torch.allclose(got, raw)  # the average, not the last weights
