@@ -183,7 +183,7 @@ warms up for two epochs, not four, and visits late beliefs once per epoch like t
         return TrainSettings(lr=5e-4, canonical=True)
     if modality == "fov" and kind == "coef":
         # bfloat16 network and reconstruction with the targets prepared once: a KL epoch 31
-        # -> 18 s, 32 KL epochs in the 840 s instead of 19 (0.0119 -> 0.0109; twelfth round).
+        # -> 18 s, 32 KL epochs in the 840 s instead of 19 (0.0119 -> 0.0108; twelfth round).
         # Time ends the phase, so the epoch count is set out of its way.
         return TrainSettings(epochs=80, coef_loss="kl", warmup_loss="mse", warmup_epochs=12,
                              warmup_lr=5e-4, lr=2e-4, schedule="cosine", canonical=True,
@@ -245,7 +245,7 @@ def fit(net, loss_fn, x, y, x_val, y_val, settings: TrainSettings, gen: torch.Ge
     net.to(memory_format=torch.channels_last if images else torch.contiguous_format)
     opt = torch.optim.Adam(net.parameters(), lr=settings.lr, weight_decay=settings.weight_decay,
                            fused=True)
-    params = [p for p in net.parameters()]
+    params = list(net.parameters())
     average = [p.detach().clone() for p in params] if settings.ema_decay > 0 else None
 
     def forward(xb):
@@ -651,10 +651,13 @@ The FOV KL epoch from 31 s to 18 s, three changes:
   in float32 on the float32 truth).
 
 - Prepared targets and a bfloat16 network: 27 KL epochs, 0.0111 (validation 0.0055).
-- The same and the reconstruction in bfloat16: 32 KL epochs, 0.0109 (0.0054); late beliefs
+- The same and the reconstruction in bfloat16: 32 KL epochs, 0.0108 (0.0054); late beliefs
   0.0198, early 0.0019. Shipped. (With ``epochs`` 80, now the default: time, not the count
   of 40, ends the phase.)
 - The same at ``lr`` 3e-4: 0.0109 (0.0054). Level: the rate stays.
+- The same with the first hidden layer 256 wide instead of 128 (`hidden`): 0.0107 (0.0053),
+  2 % better for 8 % more time (0.691 against 0.639 ms interleaved, in a slow hour). Not
+  taken: the network sits at its 0.5 ms budget.
 - Averaging the coefficients of two FOV networks (0.0119 and 0.0111) reads only 0.0103: the
   FOV error is mostly what every run shares (underfitting: training greedy beliefs read
   0.0112, held-out ones 0.0120), not scatter between runs.
@@ -663,7 +666,7 @@ Bearing Fisher coefficients:
 - bfloat16 (49 epochs against 30): 0.00053 (validation 0.00055), against 0.00051 (0.00057).
   Level: epochs do not bound it.
 - The same with a moving average of the weights (``ema_decay`` 0.9995, the main phase only;
-  a run slowed by test runs, 44 epochs): 0.00055 (0.00058). Not taken.
+  a run slowed by other jobs, 44 epochs): 0.00055 (0.00058). Not taken.
 - Averaging the shipped network's coefficients with the bfloat16 run's reads 0.00037 (their
   errors correlate 0.55): an ensemble of two would beat the paper's 0.00045, but two
   members cost about twice the time (one graph with both, grouped convolutions: 0.59 ms
