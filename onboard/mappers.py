@@ -66,7 +66,8 @@ class ExactMapper:
 # tenth round's FOV coefficient network (D(phi~ || phi~_nn) 0.013 against 0.023 projected)
 # median time to a 10 m radius 35.5 s against 34.0 s projected (exact maps 34.0 s), p90 final
 # error 3.9 m against 4.2 m (exact 4.8), plan 26 ms against 34; the fifth round's had read
-# 38.5 s against 36.5, the eleventh round's (0.0119) reads 33.0 s, p90 4.6 m. Bearing
+# 38.5 s against 36.5, the eleventh round's (0.0119) 33.0 s, p90 4.6 m, the twelfth
+# round's (0.0108) reads 33.5 s, p90 4.0 m. Bearing
 # planning is at parity with exact maps with its coefficient network (17.0-18.0 s against
 # 18.0 s).
 NETWORK_COEFFICIENTS = {"bearing": "network", "fov": "network"}
