@@ -178,5 +178,6 @@ def test_se2_kl_loss_under_bfloat16_autocast_stays_close_and_exact_on_the_truth(
         low = loss(pred, target)
         rows = loss.prepare(target)
     assert low.dtype == torch.float32
+    assert low.item() != exact  # the bfloat16 products did run
     assert low.item() == pytest.approx(exact, rel=0.02)
     torch.testing.assert_close(rows, loss.prepare(target), rtol=0, atol=0)
