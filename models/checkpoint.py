@@ -100,7 +100,8 @@ def half_linear(module: torch.nn.Module, int8_min_weights: int | None = INT8_MIN
 
     Layers with at least ``int8_min_weights`` weights (None: none) get int8 weights instead,
     one scale per output row, and their input is rounded to 8 bits on the fly (fbgemm's
-    dynamic per-channel quantisation): a quarter of the bytes. Only the FOV coefficient
+    dynamic per-channel quantisation; 7 bits where the CPU lacks VNNI, ``full_range_int8``):
+    a quarter of the bytes. Only the FOV coefficient
     network's output layer is that big. The error is bounded by half a step of each rounding
     (checked in ``tests/models/test_inference.py``); on the FOV coefficient networks it moved
     D(phi~ || phi~_nn) by 2-4 % (``models/README.md``).
@@ -122,9 +123,54 @@ def half_linear(module: torch.nn.Module, int8_min_weights: int | None = INT8_MIN
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # torch.ao.quantization is deprecated for torchao
         try:
-            return ao.quantize_dynamic(copy.deepcopy(module).eval(), configs)
+            out = ao.quantize_dynamic(copy.deepcopy(module).eval(), configs)
         except (RuntimeError, NotImplementedError):  # no fp16 kernel on this engine
             return module
+    return _full_range_inputs(out) if full_range_int8() else out
+
+
+def full_range_int8() -> bool:
+    """Whether int8 layers may round their input to all 8 bits, not 7: on fbgemm (the ``x86``
+    / ``fbgemm`` engines) with AVX-512 VNNI, which sums the u8 x s8 products in 32 bits.
+
+    ``torch.ao``'s dynamic layers pass ``reduce_range=True`` on every engine, because fbgemm's
+    AVX2 kernel sums pairs of products in saturating 16 bits (2 x 255 x 127 overflows). Where
+    VNNI does the sum, the eighth bit halves the input's rounding step: on the twelfth round's
+    FOV coefficient network D(phi~ || phi~_nn) 0.00743 with 7 bits, 0.00733 with 8, 0.00726
+    with float16 weights (every fourth greedy evaluation belief), at the same time.
+    """
+    if torch.backends.quantized.engine not in ("x86", "fbgemm"):
+        return False
+    try:
+        flags = Path("/proc/cpuinfo").read_text().split()
+    except OSError:
+        return False
+    return "avx512_vnni" in flags
+
+
+class _FullRangeInt8Linear(torch.nn.Module):
+    """A ``torch.ao`` dynamic int8 ``Linear`` whose input is rounded over 8 bits
+    (``reduce_range=False``; see ``full_range_int8``)."""
+
+    def __init__(self, layer: torch.nn.Module):
+        super().__init__()
+        self.packed = layer._packed_params
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.ops.quantized.linear_dynamic(x, self.packed._packed_params,
+                                                  reduce_range=False)
+
+
+def _full_range_inputs(module: torch.nn.Module) -> torch.nn.Module:
+    """``module`` with its int8 dynamic layers wrapped by ``_FullRangeInt8Linear``."""
+    from torch.ao.nn.quantized.dynamic import Linear as DynamicLinear
+
+    for name, child in list(module.named_modules()):
+        if isinstance(child, DynamicLinear) and child._packed_params.dtype == torch.qint8:
+            parent, _, leaf = name.rpartition(".")
+            setattr(module.get_submodule(parent) if parent else module, leaf,
+                    _FullRangeInt8Linear(child))
+    return module
 
 
 def inference_graph(module: torch.nn.Module, example: torch.Tensor,

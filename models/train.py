@@ -154,6 +154,9 @@ class TrainSettings:
     # step with this decay (0.999: a half-life of about 700 steps), instead of the weights
     # themselves; training goes on from the raw weights. Main phase only (not the warm-up).
     ema_decay: float = 0.0
+    # Coefficient networks: start the output layer from the training targets' principal
+    # directions (``principal_output_layer``) instead of at random.
+    pca_init: bool = False
 
 
 def default_settings(kind: str, modality: str, metric: str | None = None) -> TrainSettings:
@@ -356,6 +359,37 @@ class _RowSource:
         return np.concatenate(out)
 
 
+PCA_ROWS = 16_000  # targets the principal directions are estimated from
+
+
+def principal_output_layer(layer: torch.nn.Linear, targets: torch.Tensor, gen: torch.Generator,
+                           rows: int = PCA_ROWS) -> None:
+    """Set ``layer`` (``in -> D``) to the ``in`` leading principal directions of ``targets``
+    ``(N, D)`` (of ``rows`` of them drawn with ``gen``), each scaled by its standard deviation,
+    and its bias to their mean: an input of independent unit-variance coordinates then gives
+    targets with the data's leading covariance.
+
+    The directions come from a randomised SVD (``torch.svd_lowrank``, four power iterations);
+    the FOV targets' spectrum falls steeply (the 384 leading directions leave 0.09 % of their
+    variance), which is where that is accurate. A coefficient network's output layer is its
+    largest (384 x 10 710 for FOV): from random weights most of the warm-up goes to finding
+    this subspace, which the data gives at once.
+    """
+    k = layer.in_features
+    if k > min(targets.shape):
+        raise ValueError(f"principal_output_layer: {k} directions from targets of shape "
+                         f"{tuple(targets.shape)}")
+    pick = torch.randperm(len(targets), generator=gen)[: min(rows, len(targets))]
+    y = targets[pick].float()
+    mean = y.mean(0)
+    with torch.random.fork_rng():
+        torch.manual_seed(int(torch.randint(2**31, (1,), generator=gen)))
+        _, s, v = torch.svd_lowrank(y - mean, q=min(k + 16, *y.shape), niter=4)
+    with torch.no_grad():
+        layer.weight.copy_(v[:, :k] * (s[:k] / math.sqrt(len(y) - 1)))
+        layer.bias.copy_(mean)
+
+
 def search_steps(search: np.ndarray) -> np.ndarray:
     """Step of each row within its search (rows of one search are stored consecutively)."""
     search = np.asarray(search)
@@ -526,6 +560,10 @@ def train_case(grid: Grid, sensor: Sensor, metric: str, kind: str, *, seed: int 
         net.load_state_dict(init["state_dict"])
     gen = torch.Generator().manual_seed(run_seed)
     t0 = time.perf_counter()
+    if settings.pca_init and kind == "coef" and init is None:
+        principal_output_layer(net.fc3, y_train, gen)
+        log.info("%s: output layer from the targets' principal directions in %.0f s", label,
+                 time.perf_counter() - t0)
     x_train, x_val = x_all[train_idx[visits]], x_all[val_idx]
     if len(visits) > len(train_idx):
         y_train = y_train[torch.from_numpy(visits)]

@@ -71,6 +71,9 @@ def add_arguments(parser) -> None:
     parser.add_argument("--ema-decay", type=float, default=None, metavar="D",
                         help="validate and keep a moving average of the weights, updated every "
                         "step with this decay (e.g. 0.999; default 0: the weights themselves)")
+    parser.add_argument("--pca-init", action=argparse.BooleanOptionalAction, default=None,
+                        help="coefficient networks: start the output layer from the training "
+                        "targets' principal directions instead of at random")
     parser.add_argument("--mixtures", type=int, default=None, metavar="N",
                         help="also train on N mixture beliefs: a peak on one cell plus an early "
                         "belief's spread, made from the training searches with their exact "
@@ -111,7 +114,8 @@ def run(args) -> int:
                                    ("warmup_epochs", args.warmup_epochs),
                                    ("kl_l1_weight", args.kl_l1_weight),
                                    ("mixtures", args.mixtures),
-                                   ("ema_decay", args.ema_decay))
+                                   ("ema_decay", args.ema_decay),
+                                   ("pca_init", args.pca_init))
                  if v is not None}
     if args.controllers:
         overrides["controllers"] = tuple(args.controllers.split(","))

@@ -106,21 +106,21 @@ def test_fp16_linear_inference_equals_the_eager_network_with_rounded_weights(
             assert ratio <= 0.4, (shape, ratio)
 
 
-def int8_error_bound(weight: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+def int8_error_bound(weight: torch.Tensor, x: torch.Tensor, steps: int = 127) -> torch.Tensor:
     """Per output, the most that int8 weights (symmetric, one scale per row: max |w| / 127)
-    and an input rounded to 8 bits over its range (at most 2^7 steps, should the kernel
-    reduce the range) can move ``W x``: half a step of each rounding,
+    and an input rounded over its range in ``steps`` steps (255 for 8 bits, 127 where the
+    kernel reduces the range to 7) can move ``W x``: half a step of each rounding,
     ``|W - W^| |x| + |W^| |x - x^|``, plus float32 accumulation."""
     weight = weight.detach()
     w_step = weight.abs().amax(1, keepdim=True) / 127
-    x_step = (x.max().clamp(min=0) - x.min().clamp(max=0)) / 127
+    x_step = (x.max().clamp(min=0) - x.min().clamp(max=0)) / steps
     w_hat = weight.abs() + w_step / 2
     return ((w_step / 2) @ x.abs().sum(1, keepdim=True).T).squeeze(1) + \
         (w_hat.sum(1) * x_step / 2) + 1e-5 * (weight.abs() @ x.abs().T).squeeze(1)
 
 
 def test_int8_layers_stay_within_the_rounding_bound_and_smaller_ones_float16():
-    from models.checkpoint import FP16_MIN_WEIGHTS, INT8_MIN_WEIGHTS, half_linear
+    from models.checkpoint import FP16_MIN_WEIGHTS, INT8_MIN_WEIGHTS, full_range_int8, half_linear
 
     assert FP16_MIN_WEIGHTS <= 40 * (INT8_MIN_WEIGHTS // 100 + 1) < INT8_MIN_WEIGHTS
 
@@ -138,7 +138,9 @@ def test_int8_layers_stay_within_the_rounding_bound_and_smaller_ones_float16():
         with torch.inference_mode():
             got = graph[0](x)
             err = (got - big(x)).abs()[0]
-            assert bool((err <= int8_error_bound(big.weight, x)).all())
+            # With VNNI the input's rounding has 255 steps (``full_range_int8``), else 127.
+            steps = 255 if full_range_int8() else 127
+            assert bool((err <= int8_error_bound(big.weight, x, steps)).all())
             assert float(err.max()) > 0  # it really is rounded
             h = torch.relu(got)
             np.testing.assert_allclose(graph[2](h).numpy(), rounded_small(h).numpy(),
@@ -152,6 +154,35 @@ def test_int8_layers_stay_within_the_rounding_bound_and_smaller_ones_float16():
     with torch.inference_mode():
         err16 = (plain[0](x) - big(x)).abs()[0]
     assert float(err16.max()) <= 0.05 * float(int8_error_bound(big.weight, x).min())
+
+
+def test_full_range_int8_rounds_the_input_more_finely_than_seven_bits():
+    """Where the CPU allows it, the int8 layer's input gets 8 bits: its error against float32
+    is well under that of the same packed weights with the 7-bit input ``torch.ao`` uses."""
+    from models.checkpoint import INT8_MIN_WEIGHTS, full_range_int8, half_linear
+
+    if not full_range_int8():
+        pytest.skip("this CPU's int8 kernels need the 7-bit input (no AVX-512 VNNI)")
+    torch.manual_seed(np.random.default_rng().integers(1 << 31))
+    layer = torch.nn.Linear(500, INT8_MIN_WEIGHTS // 500 + 1)
+    graph = half_linear(torch.nn.Sequential(layer))
+    x = torch.randn(16, 500)
+    with torch.inference_mode():
+        exact = layer(x)
+        full = graph[0](x)
+        seven = torch.ops.quantized.linear_dynamic(x, graph[0].packed._packed_params,
+                                                   reduce_range=True)
+        rms = [float(((y - exact) ** 2).mean().sqrt()) for y in (full, seven)]
+    assert rms[0] < 0.85 * rms[1], rms
+
+
+def test_full_range_int8_only_on_fbgemm(monkeypatch):
+    from models.checkpoint import full_range_int8
+
+    if "qnnpack" not in torch.backends.quantized.supported_engines:
+        pytest.skip("no qnnpack engine in this torch")
+    monkeypatch.setattr(torch.backends.quantized, "engine", "qnnpack")
+    assert not full_range_int8()
 
 
 def test_frozen_falls_back_to_the_eager_module_without_torchscript(monkeypatch):

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from models.train import _normalise, _RowSource
+from models.train import _normalise, _RowSource, principal_output_layer
 
 
 def test_row_source_gathers_across_parts_like_a_concatenation():
@@ -176,3 +176,30 @@ def test_fit_keeps_the_moving_average_of_the_weights():
     for got, want, raw in zip(net.parameters(), average, ref.parameters(), strict=True):
         torch.testing.assert_close(got.detach(), want, rtol=1e-5, atol=1e-6)
         assert not torch.allclose(got, raw)  # the average, not the last weights
+
+
+def test_principal_output_layer_spans_the_leading_principal_directions():
+    """Against numpy's full SVD, written out: targets with a known steep spectrum; the layer's
+    columns are the leading right singular vectors (up to sign) times the standard deviation
+    along them, and its bias the targets' mean."""
+    rng = np.random.default_rng(int(np.random.SeedSequence().entropy % 2**32))
+    n, d, k = 600, 40, 5
+    basis = np.linalg.qr(rng.normal(size=(d, d)))[0]
+    spread = 2.0 ** -np.arange(d)  # well separated, so the directions are well defined
+    y = rng.normal(size=(n, d)) * spread @ basis.T + rng.normal(size=d)
+    layer = torch.nn.Linear(k, d)
+    principal_output_layer(layer, torch.from_numpy(y).float(), torch.Generator().manual_seed(0))
+    mean = y.mean(0)
+    _, s, vt = np.linalg.svd(y - mean, full_matrices=False)
+    w = layer.weight.detach().double().numpy()
+    np.testing.assert_allclose(layer.bias.detach().numpy(), mean, atol=1e-5)
+    for j in range(k):
+        expect = vt[j] * s[j] / np.sqrt(n - 1)
+        sign = np.sign(w[:, j] @ expect)
+        np.testing.assert_allclose(sign * w[:, j], expect, atol=2e-3 * s[0] / np.sqrt(n))
+
+
+def test_principal_output_layer_refuses_more_directions_than_the_targets_have():
+    with pytest.raises(ValueError, match="directions"):
+        principal_output_layer(torch.nn.Linear(8, 6), torch.zeros(100, 6),
+                               torch.Generator().manual_seed(0))
