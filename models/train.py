@@ -63,7 +63,26 @@ TRAIN_COUNTS = {
 EXTRA_GREEDY = {"bearing": 4800, "fov": 1500}
 DRY_RUN_COUNTS = {"greedy": 2, "random": 1, "lawnmower": 1}
 SCHEDULES = ("plateau", "cosine")  # TrainSettings.schedule
-PRECISIONS = ("float32", "bfloat16")  # TrainSettings.precision
+PRECISIONS = ("float32", "bfloat16", "auto")  # TrainSettings.precision, .loss_precision
+
+
+def native_bfloat16() -> bool:
+    """Whether this CPU multiplies bfloat16 matrices natively (AVX-512 BF16, AMX, or Arm's
+    BF16), as oneDNN finds it. Without, bfloat16 is emulated: on an AVX2-only CPU (thirteenth
+    round) a 128 x 384 -> 10 710 layer's forward and backward took 1.49 s in bfloat16 against
+    0.057 s in float32, where a CPU with AMX had halved the float32 time."""
+    try:
+        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    except (AttributeError, RuntimeError):
+        return False
+
+
+def resolve_precision(settings: TrainSettings) -> TrainSettings:
+    """``settings`` with each "auto" precision made "bfloat16" where the CPU has it natively
+    (``native_bfloat16``) and "float32" elsewhere; the card then says which ran."""
+    native = "bfloat16" if native_bfloat16() else "float32"
+    return replace(settings, **{name: native for name in ("precision", "loss_precision")
+                                if getattr(settings, name) == "auto"})
 
 
 def default_net(kind: str, modality: str, grid: Grid, order: int,
@@ -88,7 +107,9 @@ def default_net(kind: str, modality: str, grid: Grid, order: int,
     # width bounds the rank of what the network can say: projected on the training maps' top
     # 96 principal components the greedy evaluation's true coefficients already read
     # D(phi~ || phi~_cut) 0.024, which is where the 96-wide network was (0.0236); 256 0.010,
-    # 384 0.0074, 512 0.0057. Trained, 384 read 0.0134 and 512 0.0129 (tenth round); with
+    # 384 0.0074, 512 0.0057 (tenth round, in the beliefs' own orientations; in the canonical
+    # one the networks see, every fourth belief: 128 0.0042, 256 0.0019, 384 0.0011, 512
+    # 0.0007, thirteenth round). Trained, 384 read 0.0134 and 512 0.0129 (tenth round); with
     # the eleventh round's faster loss 384 read 0.0119 and 320 0.0128. 384 is kept, its
     # output layer in int8 (``models.checkpoint.half_linear``) for the time. The gate
     # (products of hidden features ahead of that layer) took the 96-wide network from 0.0250
@@ -138,11 +159,12 @@ class TrainSettings:
     residual_linear: bool = False
     # The training batches' forward pass: "bfloat16" autocasts it (the weights, the loss, the
     # optimiser and validation stay float32; inference is float32 whatever the training); on a
-    # CPU with bfloat16 matrix units a step takes about half the time.
+    # CPU with bfloat16 matrix units a step takes about half the time, on one without many
+    # times longer. "auto": bfloat16 where the CPU has it natively (``resolve_precision``).
     precision: str = "float32"
     # The training batches' loss: "bfloat16" autocasts the KL loss's SE(2) reconstruction
     # products (the divergence and validation stay float32; cosine reconstructions are float64
-    # and unaffected).
+    # and unaffected). "auto" as for ``precision``.
     loss_precision: str = "float32"
     # Weight of the L1 term added to the "kl" coefficient loss (a gradient where the clip
     # flattens the KL's).
@@ -187,11 +209,16 @@ warms up for two epochs, not four, and visits late beliefs once per epoch like t
     if modality == "fov" and kind == "coef":
         # bfloat16 network and reconstruction with the targets prepared once: a KL epoch 31
         # -> 18 s, 32 KL epochs in the 840 s instead of 19 (0.0119 -> 0.0108; twelfth round).
-        # Time ends the phase, so the epoch count is set out of its way.
-        return TrainSettings(epochs=80, coef_loss="kl", warmup_loss="mse", warmup_epochs=12,
+        # Time ends the phase, so the epoch count is set out of its way. Thirteenth round:
+        # the output layer starts from the targets' principal directions (``pca_init``;
+        # 0.0108 -> 0.0082 with AMX bfloat16), bfloat16 only where the CPU has it ("auto";
+        # emulated, it was 26 times slower than float32 on an AVX2-only CPU), and 20 MSE
+        # warm-up epochs, not 12 (on that CPU, float32: 0.0110 -> 0.0100; 4 read worse, 28
+        # too). ``SIZES_TRIED`` has the runs.
+        return TrainSettings(epochs=80, coef_loss="kl", warmup_loss="mse", warmup_epochs=20,
                              warmup_lr=5e-4, lr=2e-4, schedule="cosine", canonical=True,
-                             kl_l1_weight=0.01, precision="bfloat16",
-                             loss_precision="bfloat16")
+                             kl_l1_weight=0.01, precision="auto", loss_precision="auto",
+                             pca_init=True)
     if kind == "coef":  # the KL phase diverged at 2e-3; late greedy beliefs twice per epoch
         # Fisher: two warm-up epochs, not four, mixture beliefs (``TrainSettings.mixtures``)
         # and no late repeats (its error is on early beliefs now; the card's tenth round).
@@ -231,16 +258,33 @@ def fit(net, loss_fn, x, y, x_val, y_val, settings: TrainSettings, gen: torch.Ge
     ``time_budget_s`` (of this call). Epochs are numbered from ``first_epoch`` and timed from
     ``time_offset_s``, so a second phase continues the first one's history.
     """
-    from tqdm import tqdm
-
-    from models.augment import ELEMENTS
-
     if settings.schedule not in SCHEDULES:
         raise ValueError(f"schedule must be one of {SCHEDULES}, got {settings.schedule!r}")
     for name in ("precision", "loss_precision"):
         if getattr(settings, name) not in PRECISIONS:
             raise ValueError(f"{name} must be one of {PRECISIONS}, got "
                              f"{getattr(settings, name)!r}")
+    # Flush subnormal floats (under float32's 1.2e-38) to zero while training: arithmetic on
+    # them is microcoded, many times slower, and a training step makes them (squares of tiny
+    # gradients, for one). The FOV coefficient network's MSE warm-up epochs took 13-14 s with
+    # them and 5 s without, to the same losses at five figures (thirteenth round). ``fit``
+    # turns it off again on return.
+    settings = resolve_precision(settings)
+    flushing = torch.set_flush_denormal(True)
+    try:
+        return _fit(net, loss_fn, x, y, x_val, y_val, settings, gen, progress, label, augment,
+                    first_epoch, time_offset_s)
+    finally:
+        if flushing:
+            torch.set_flush_denormal(False)
+
+
+def _fit(net, loss_fn, x, y, x_val, y_val, settings, gen, progress, label, augment,
+         first_epoch, time_offset_s):
+    from tqdm import tqdm
+
+    from models.augment import ELEMENTS
+
     cosine = settings.schedule == "cosine"
     # Channels-last convolutions (image batches) and the fused Adam step: the same arithmetic,
     # about 10 % faster.
@@ -367,7 +411,8 @@ def principal_output_layer(layer: torch.nn.Linear, targets: torch.Tensor, gen: t
     """Set ``layer`` (``in -> D``) to the ``in`` leading principal directions of ``targets``
     ``(N, D)`` (of ``rows`` of them drawn with ``gen``), each scaled by its standard deviation,
     and its bias to their mean: an input of independent unit-variance coordinates then gives
-    targets with the data's leading covariance.
+    targets with the data's leading covariance. With fewer directions than inputs (fewer
+    targets, as in a dry run) the weights of the inputs left over stay as they were.
 
     The directions come from a randomised SVD (``torch.svd_lowrank``, four power iterations);
     the FOV targets' spectrum falls steeply (the 384 leading directions leave 0.09 % of their
@@ -375,18 +420,17 @@ def principal_output_layer(layer: torch.nn.Linear, targets: torch.Tensor, gen: t
     largest (384 x 10 710 for FOV): from random weights most of the warm-up goes to finding
     this subspace, which the data gives at once.
     """
-    k = layer.in_features
-    if k > min(targets.shape):
-        raise ValueError(f"principal_output_layer: {k} directions from targets of shape "
-                         f"{tuple(targets.shape)}")
+    if len(targets) < 2:
+        raise ValueError(f"principal_output_layer needs two targets or more, got {len(targets)}")
     pick = torch.randperm(len(targets), generator=gen)[: min(rows, len(targets))]
     y = targets[pick].float()
     mean = y.mean(0)
+    k = min(layer.in_features, len(y) - 1, y.shape[1])
     with torch.random.fork_rng():
         torch.manual_seed(int(torch.randint(2**31, (1,), generator=gen)))
         _, s, v = torch.svd_lowrank(y - mean, q=min(k + 16, *y.shape), niter=4)
     with torch.no_grad():
-        layer.weight.copy_(v[:, :k] * (s[:k] / math.sqrt(len(y) - 1)))
+        layer.weight[:, :k] = v[:, :k] * (s[:k] / math.sqrt(len(y) - 1))
         layer.bias.copy_(mean)
 
 
@@ -425,6 +469,7 @@ def train_case(grid: Grid, sensor: Sensor, metric: str, kind: str, *, seed: int 
     if dry_run:
         settings = replace(settings, epochs=min(settings.epochs, 2),
                            warmup_epochs=min(settings.warmup_epochs, 1))
+    settings = resolve_precision(settings)
     spec = DataSpec.make(grid, sensor, seed=seed, counts=counts, steps=steps,
                          r2_order=r2_order, se2_order=se2_order)
     data = load_or_generate(spec, workers=1 if dry_run else workers, progress=progress,
@@ -673,6 +718,40 @@ ARCH_NOTES = {
 
 
 SIZES_TRIED = """\
+Thirteenth round (the FOV coefficient network; the other five are the ninth, tenth and twelfth
+rounds'). One run from scratch per try, 840 s alone on two threads; greedy evaluation (the
+2 000 beliefs, `Inference` as shipped) and validation. The round ran on two machines: its
+first part on the twelfth round's (bfloat16 matrix units, AVX-512 VNNI), the rest on an
+AVX2-only CPU (no native bfloat16, no VNNI; about 1.9 times slower at inference).
+
+- What bounds the FOV network: the greedy beliefs' true coefficients projected on the top k
+  principal directions of the training targets, in the canonical orientation the network
+  sees (every fourth belief), read D(phi~ || phi~_cut) 0.0042 (k = 128), 0.0019 (256),
+  0.0011 (384), 0.0007 (512): the 384-wide layer before the output is not the limit of the
+  0.0108 it read.
+- The output layer started from those directions (``pca_init``,
+  ``principal_output_layer``: weights the leading directions scaled by their standard
+  deviations, bias the targets' mean) instead of at random, on the first machine: 53 KL
+  epochs, validation 0.0038 (against 0.0054), greedy 0.0082 (early beliefs 0.0013, late
+  0.0152). From random weights most of the warm-up goes into finding that subspace. That
+  checkpoint was lost with the machine before it was copied.
+- Subnormal floats flushed to zero while training (``fit``): on the first machine the MSE
+  warm-up epochs took 13-14 s with them and 5 s without, to the same losses at five figures.
+- Four warm-up epochs instead of 12, from random weights (first machine): validation 0.0068
+  against 0.0054. The MSE warm-up is worth its time.
+- On the AVX2 machine bfloat16 is emulated: a 128 x 384 -> 10 710 layer's forward and
+  backward took 1.49 s against 0.057 s in float32, so the recipe's precisions are now "auto"
+  (bfloat16 where oneDNN finds native support, ``native_bfloat16``). In float32 there an MSE
+  epoch took 27 s and a KL epoch 51 s (5 and 14 s on the first machine). With ``pca_init``
+  and 12 warm-up epochs (9 KL epochs): validation 0.0051, greedy 0.01095 against the shipped
+  network's 0.01085 on the same machine. 4 warm-up epochs (14 KL epochs): validation 0.0062.
+  20 (6 KL epochs): validation 0.0047, greedy 0.00996. Shipped: the paper's 0.010 beaten.
+  28 (one KL epoch, the warm-up's rate halved on a plateau at epoch 25; 875 s): validation
+  0.0054. On this CPU an MSE epoch costs half a KL epoch and lowers the divergence faster
+  until late in the run.
+- The same with the second hidden layer 256 wide (first machine, a run cut off at 270 s):
+  validation 0.0096 against 0.0104 for 384 at 303 s, with faster epochs; not finished.
+
 Twelfth round (the FOV and bearing Fisher coefficient networks; the other four are the
 ninth and tenth rounds'). One run from scratch per try, 840 s, each alone on two threads;
 greedy evaluation (the 2 000 beliefs, `Inference` as shipped) and validation.

@@ -54,14 +54,18 @@ def add_arguments(parser) -> None:
                         default=None, help="another input channel: that residual without the "
                         "log, in which the map of a concentrated belief is linear to first "
                         "order (default: on for the bearing networks)")
-    parser.add_argument("--precision", default=None, choices=["float32", "bfloat16"],
+    parser.add_argument("--precision", default=None,
+                        choices=["float32", "bfloat16", "auto"],
                         help="forward pass of the training batches: float32, or autocast to "
-                        "bfloat16 (about twice as fast on a CPU with bfloat16 matrix units; "
-                        "weights, loss and validation stay float32)")
-    parser.add_argument("--loss-precision", default=None, choices=["float32", "bfloat16"],
+                        "bfloat16 (about twice as fast on a CPU with bfloat16 matrix units, "
+                        "many times slower on one without; weights, loss and validation stay "
+                        "float32), or auto: bfloat16 where the CPU has it natively (the "
+                        "default for the FOV coefficient network; else float32)")
+    parser.add_argument("--loss-precision", default=None,
+                        choices=["float32", "bfloat16", "auto"],
                         help="the KL loss's SE(2) reconstruction of the training batches: "
-                        "float32, or autocast to bfloat16 (the divergence and validation "
-                        "stay float32)")
+                        "float32, bfloat16 (the divergence and validation stay float32) or "
+                        "auto, as --precision")
     parser.add_argument("--warmup-epochs", type=int, default=None,
                         help="coefficient networks: epochs of the warm-up loss (L1 or MSE) "
                         "before the reconstruction KL (default 2 bearing Fisher, 4 bearing "

@@ -69,18 +69,23 @@ def test_shipped_checkpoints_were_trained_with_the_default_recipe(modality, metr
     """``onboard train`` with its defaults reproduces each shipped network's recipe: the
     settings in the checkpoint are ``default_settings`` for its case (bar the thread count, a
     command-line choice of the machine, and the initialisation seed, which draws one run of the
-    recipe and is on the card; settings added since a run read as their defaults)."""
+    recipe and is on the card; settings added since a run read as their defaults; an "auto"
+    precision is whichever it resolved to on the training machine)."""
     from dataclasses import asdict
 
-    from models.train import default_settings
+    from models.train import TrainSettings, default_settings
 
     path = checkpoint_path(modality, metric, kind)
     if not path.is_file():
         pytest.skip("no shipped checkpoint")
-    recorded = read_checkpoint(path)["meta"]["settings"]
+    recorded = {**asdict(TrainSettings()), **read_checkpoint(path)["meta"]["settings"]}
     want = asdict(default_settings(kind, modality, metric))
+
+    def same(k, v):  # "auto" precisions are recorded as what they resolved to on the machine
+        return want[k] == v or (want[k] == "auto" and v in ("float32", "bfloat16"))
+
     differ = {k: (v, want[k]) for k, v in recorded.items()
-              if k not in ("threads", "init_seed") and want[k] != v}
+              if k not in ("threads", "init_seed") and not same(k, v)}
     assert not differ, f"{path.name}: recorded vs default {differ}"
 
 

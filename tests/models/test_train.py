@@ -146,6 +146,40 @@ def test_fit_in_bfloat16_learns_as_float32_does_and_keeps_float32_weights():
             progress=False)
 
 
+def test_fit_flushes_subnormals_to_zero_while_it_runs_and_not_after():
+    from models.train import TrainSettings, fit
+
+    seen = []
+
+    def loss(p, t):
+        seen.append(float(torch.tensor([1e-39]) * 2.0))  # a subnormal float32 product
+        return ((p - t) ** 2).mean()
+
+    x, y = torch.randn(16, 3), torch.randn(16, 2)
+    fit(torch.nn.Linear(3, 2), loss, x, y, x, y, TrainSettings(epochs=1, batch=8),
+        torch.Generator().manual_seed(0), progress=False)
+    assert seen and all(v == 0.0 for v in seen), seen
+    assert float(torch.tensor([1e-39]) * 2.0) == pytest.approx(2e-39, rel=1e-6)
+
+
+def test_auto_precision_is_bfloat16_only_where_the_cpu_multiplies_it_natively(monkeypatch):
+    """"auto" resolves by the CPU (emulated bfloat16 was 26 times slower than float32 on an
+    AVX2 CPU); an explicit precision is kept either way. The FOV coefficient network, the one
+    trained in bfloat16, asks for "auto"."""
+    from models import train
+    from models.train import TrainSettings, default_settings, resolve_precision
+
+    for native, expect in ((True, "bfloat16"), (False, "float32")):
+        monkeypatch.setattr(train, "native_bfloat16", lambda native=native: native)
+        got = resolve_precision(TrainSettings(precision="auto", loss_precision="auto"))
+        assert (got.precision, got.loss_precision) == (expect, expect)
+        kept = resolve_precision(TrainSettings(precision="bfloat16", loss_precision="float32"))
+        assert (kept.precision, kept.loss_precision) == ("bfloat16", "float32")
+    fov = default_settings("coef", "fov", "mutual")
+    assert (fov.precision, fov.loss_precision) == ("auto", "auto")
+    assert isinstance(train.native_bfloat16(), bool)
+
+
 def test_fit_keeps_the_moving_average_of_the_weights():
     """``ema_decay``: after every step ``a <- d a + (1 - d) w``; the weights validated and
     returned are ``a``, while training itself runs on ``w`` (here against a plain loop of the
@@ -199,7 +233,16 @@ def test_principal_output_layer_spans_the_leading_principal_directions():
         np.testing.assert_allclose(sign * w[:, j], expect, atol=2e-3 * s[0] / np.sqrt(n))
 
 
-def test_principal_output_layer_refuses_more_directions_than_the_targets_have():
-    with pytest.raises(ValueError, match="directions"):
-        principal_output_layer(torch.nn.Linear(8, 6), torch.zeros(100, 6),
-                               torch.Generator().manual_seed(0))
+def test_principal_output_layer_with_fewer_targets_than_inputs_sets_what_they_give():
+    """Five targets have four directions about their mean: the first four inputs get them,
+    the other inputs' weights stay as they were."""
+    layer = torch.nn.Linear(8, 6)
+    before = layer.weight.detach().clone()
+    y = torch.randn(5, 6)
+    principal_output_layer(layer, y, torch.Generator().manual_seed(0))
+    w = layer.weight.detach()
+    assert torch.equal(w[:, 4:], before[:, 4:])
+    _, s, _ = np.linalg.svd((y - y.mean(0)).numpy(), full_matrices=False)
+    np.testing.assert_allclose(w[:, :4].norm(dim=0).numpy(), s[:4] / 2.0, rtol=1e-4)
+    with pytest.raises(ValueError, match="two targets"):
+        principal_output_layer(layer, y[:1], torch.Generator().manual_seed(0))
