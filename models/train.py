@@ -70,7 +70,7 @@ def native_bfloat16() -> bool:
     """Whether this CPU multiplies bfloat16 matrices natively (AVX-512 BF16, AMX, or Arm's
     BF16), as oneDNN finds it. Without, bfloat16 is emulated: on an AVX2-only CPU (thirteenth
     round) a 128 x 384 -> 10 710 layer's forward and backward took 1.49 s in bfloat16 against
-    0.057 s in float32, where a CPU with AMX had halved the float32 time."""
+    0.057 s in float32, where a CPU with bfloat16 matrix units had halved the float32 time."""
     try:
         return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
     except (AttributeError, RuntimeError):
@@ -211,10 +211,10 @@ warms up for two epochs, not four, and visits late beliefs once per epoch like t
         # -> 18 s, 32 KL epochs in the 840 s instead of 19 (0.0119 -> 0.0108; twelfth round).
         # Time ends the phase, so the epoch count is set out of its way. Thirteenth round:
         # the output layer starts from the targets' principal directions (``pca_init``;
-        # 0.0108 -> 0.0082 with AMX bfloat16), bfloat16 only where the CPU has it ("auto";
-        # emulated, it was 26 times slower than float32 on an AVX2-only CPU), and 20 MSE
-        # warm-up epochs, not 12 (on that CPU, float32: 0.0110 -> 0.0100; 4 read worse, 28
-        # too). ``SIZES_TRIED`` has the runs.
+        # 0.0108 -> 0.0082 with bfloat16 matrix units), bfloat16 only where the CPU has it
+        # ("auto"; emulated, it was 26 times slower than float32 on an AVX2-only CPU), and 20
+        # MSE warm-up epochs, not 12 (on that CPU, float32: 0.0110 -> 0.0100; 4 read worse,
+        # 28 too). ``SIZES_TRIED`` has the runs.
         return TrainSettings(epochs=80, coef_loss="kl", warmup_loss="mse", warmup_epochs=20,
                              warmup_lr=5e-4, lr=2e-4, schedule="cosine", canonical=True,
                              kl_l1_weight=0.01, precision="auto", loss_precision="auto",
@@ -264,12 +264,12 @@ def fit(net, loss_fn, x, y, x_val, y_val, settings: TrainSettings, gen: torch.Ge
         if getattr(settings, name) not in PRECISIONS:
             raise ValueError(f"{name} must be one of {PRECISIONS}, got "
                              f"{getattr(settings, name)!r}")
+    settings = resolve_precision(settings)
     # Flush subnormal floats (under float32's 1.2e-38) to zero while training: arithmetic on
     # them is microcoded, many times slower, and a training step makes them (squares of tiny
     # gradients, for one). The FOV coefficient network's MSE warm-up epochs took 13-14 s with
     # them and 5 s without, to the same losses at five figures (thirteenth round). ``fit``
     # turns it off again on return.
-    settings = resolve_precision(settings)
     flushing = torch.set_flush_denormal(True)
     try:
         return _fit(net, loss_fn, x, y, x_val, y_val, settings, gen, progress, label, augment,
