@@ -749,8 +749,13 @@ AVX2-only CPU (no native bfloat16, no VNNI; about 1.9 times slower at inference)
   28 (one KL epoch, the warm-up's rate halved on a plateau at epoch 25; 875 s): validation
   0.0054. On this CPU an MSE epoch costs half a KL epoch and lowers the divergence faster
   until late in the run.
-- The same with the second hidden layer 256 wide (first machine, a run cut off at 270 s):
-  validation 0.0096 against 0.0104 for 384 at 303 s, with faster epochs; not finished.
+- The shipped recipe with the second hidden layer 256 wide instead of 384 (AVX2 machine,
+  ``net_overrides``): MSE epochs 21 s, KL epochs 46 s, so 8 KL epochs; 809 s, validation
+  0.0049, greedy 0.00994 against 0.00996, at 0.945 ms a call in the evaluation against
+  1.07 (3.0 M weights against 4.4 M). Level accuracy, 12 % less time: the next candidate to
+  ship (not taken this round, for want of time to rerun the evaluations and the search
+  benchmark on it). On the first machine a run of it cut off at 270 s had read validation
+  0.0096 against 0.0104 for 384 at 303 s.
 
 Twelfth round (the FOV and bearing Fisher coefficient networks; the other four are the
 ninth and tenth rounds'). One run from scratch per try, 840 s, each alone on two threads;
