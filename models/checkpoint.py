@@ -31,24 +31,12 @@ from models.augment import (
     transform_maps,
 )
 from models.coefs import from_vector, full_gather, symmetric_q0, symmetric_q0_rows
-from models.nets import BeliefFeatures, build, strided_channels_last
+from models.nets import BeliefFeatures, build, strided_channels_last, subpixel_upsampling
 from onboard.geometry import Grid
 from onboard.sensors import Sensor
 
 MODELS_DIR = Path(__file__).resolve().parent
 SYMMETRIES = ("none", "d4")  # Inference: the network as trained, or averaged over D4
-
-
-class _Featurised(torch.nn.Module):
-    """Input features then the network: one module, so that one frozen graph holds both."""
-
-    def __init__(self, features: BeliefFeatures, net: torch.nn.Module):
-        super().__init__()
-        self.features = features
-        self.net = net
-
-    def forward(self, beliefs: torch.Tensor) -> torch.Tensor:
-        return self.net(self.features(beliefs))
 
 
 def frozen(module: torch.nn.Module, example: torch.Tensor) -> torch.nn.Module:
@@ -189,6 +177,24 @@ def inference_graph(module: torch.nn.Module, example: torch.Tensor,
     return frozen(module, example)
 
 
+# Above this, float32's exp is good to about an ulp (1e-7 relative); the network's log-map is
+# float32 itself, so good only to |log q| times 6e-8: a float64 exp of it buys nothing. Below,
+# float32 underflows (its smallest normal is exp(-87.3)); the peaky Fisher maps get there.
+EXP32_MIN = -87.0
+
+
+def distribution(log_q: np.ndarray) -> np.ndarray:
+    """Float32 log-probabilities (any shape) -> the float64 distribution they stand for, summing
+    to one: exp in float32 (torch's vectorised exp; numpy's float64 one took 0.19 ms on a
+    28 224-state FOV map, this 0.04 ms) where no entry is below ``EXP32_MIN``, else in float64."""
+    if float(log_q.min()) > EXP32_MIN:
+        q = torch.exp(torch.from_numpy(log_q)).numpy().astype(np.float64)
+    else:
+        q = np.exp(log_q.astype(np.float64))
+    q /= q.sum()
+    return q
+
+
 class CheckpointMismatch(ValueError):
     """A checkpoint was trained for another grid, sensor, metric or Fourier order."""
 
@@ -302,6 +308,8 @@ class Inference:
         self.net.load_state_dict(ckpt["state_dict"])
         if self.kind == "coef":
             strided_channels_last(self.net)
+        else:
+            subpixel_upsampling(self.net)
         for p in self.net.parameters():
             p.requires_grad_(False)
         self.features = BeliefFeatures(**ckpt["features"])
@@ -310,9 +318,9 @@ class Inference:
         if symmetry == "d4" and self.modality == "fov" and self.headings % 4:
             raise ValueError(f"symmetry 'd4' needs FOV headings divisible by 4, {self.source} "
                              f"has {self.headings} (use symmetry 'none')")
-        # The inference path runs one frozen graph: belief -> output for the single pass,
-        # features -> outputs for the batch of eight D4 views (``raw`` keeps the eager network
-        # for batches of any size).
+        # The inference path computes the input features in numpy (``BeliefFeatures.numpy``)
+        # and runs one frozen graph: features -> output, for the single pass or for the batch
+        # of eight D4 views (``raw`` keeps the eager network for batches of any size).
         one = torch.full((1, self.n, self.n), 1.0 / self.n**2)
         self.canonical = bool(ckpt.get("canonical", False))  # absent before canonical networks
         self.fp16_linear = fp16_linear
@@ -331,7 +339,7 @@ class Inference:
             views = self.features(one).expand(8, -1, -1, -1).contiguous()
             self._views = inference_graph(graph_net, views, fp16_linear, int8_linear)
         else:
-            self._single = inference_graph(_Featurised(self.features, graph_net), one,
+            self._single = inference_graph(graph_net, self._input_np(one[0].numpy()),
                                            fp16_linear, int8_linear)
         self._back = self._move_back_tables() if self.canonical else None
         if self.canonical:
@@ -359,6 +367,11 @@ class Inference:
 
     def _input(self, belief: np.ndarray) -> torch.Tensor:
         return self.features(self._belief(belief))
+
+    def _input_np(self, belief: np.ndarray) -> torch.Tensor:
+        """``(1, C, n, n)`` features of one float32 belief, computed in numpy: what the single
+        pass feeds its graph."""
+        return torch.from_numpy(self.features.numpy(belief))
 
     def raw(self, beliefs: torch.Tensor) -> torch.Tensor:
         """Batch forward on ``(B, n, n)`` float32 beliefs (log-map or normalised coefficients,
@@ -453,9 +466,9 @@ class Inference:
         denormalisation folded together per element)."""
         b = self._belief_np(belief)
         e = canonical_element(b)
-        moved = b.reshape(-1)[self._perm[e]].reshape(1, self.n, self.n)
+        moved = b.reshape(-1)[self._perm[e]].reshape(self.n, self.n)
         with torch.inference_mode():
-            y = self._single(torch.from_numpy(moved))[0].numpy()
+            y = self._single(self._input_np(moved))[0].numpy()
         index, gain, offset = self._back[e]
         if self._gather_full:
             signed = np.empty(2 * y.size + 1)
@@ -480,10 +493,9 @@ class Inference:
                     log_q = symmetrised_log_maps(self._views, self._input(belief),
                                                  self.modality)
                 else:
-                    log_q = self._single(self._belief(belief))[0]
+                    log_q = self._single(self._input_np(self._belief_np(belief)))[0]
             log_q = log_q.numpy()
-        q = np.exp(log_q.astype(np.float64))
-        return q / q.sum()
+        return distribution(log_q)
 
     def coefficients(self, belief: np.ndarray) -> np.ndarray:
         if self.kind != "coef":
@@ -496,7 +508,7 @@ class Inference:
                 y = symmetrised_vectors(self._views, self._input(belief), self.modality,
                                         self.order, self._mean, self._scale, self.q_step)
             else:
-                y = self._single(self._belief(belief))[0]
+                y = self._single(self._input_np(self._belief_np(belief)))[0]
             y = y * self._scale + self._mean
         return self.decode(y.numpy())
 

@@ -26,6 +26,7 @@ from __future__ import annotations
 import math
 from dataclasses import asdict, dataclass
 
+import numpy as np
 import torch
 from torch import nn
 from torch.nn import functional as F
@@ -72,6 +73,36 @@ class BeliefFeatures:
             if self.residual_linear:
                 channels.append(rest)
         return torch.stack(channels, dim=1)
+
+    def numpy(self, belief: np.ndarray) -> np.ndarray:
+        """One float32 belief ``(n, n)`` -> ``(1, channels, n, n)`` float32 features: ``__call__``
+        in numpy, for single-belief inference. The same steps, each written into the output;
+        equal to ``__call__`` up to float32 rounding (the sums' order, the log's
+        implementation; ``tests/models/test_nets.py``). On one belief it is a dozen steps on
+        784 numbers, each cheaper as a numpy call than as a TorchScript op: the four bearing
+        channels took 0.110 ms in the frozen graph and about 0.05 ms so (AVX2 CPU)."""
+        b = np.asarray(belief, dtype=np.float32)
+        n2 = np.float32(b.size)
+        out = np.empty((1, self.channels) + b.shape, dtype=np.float32)
+        b = np.divide(b, b.sum(dtype=np.float32))
+        np.multiply(b, n2, out=out[0, 0])
+        self._log_np(out[0, 0], out[0, 1])
+        if self.residual or self.residual_linear:
+            rest = b * (b < b.max())  # every cell at the maximum goes, as above
+            mass = rest.sum(dtype=np.float32)
+            if mass > 0:
+                rest /= mass
+            rest *= n2
+            if self.residual:
+                self._log_np(rest, out[0, 2])
+            if self.residual_linear:
+                out[0, -1] = rest
+        return out
+
+    def _log_np(self, x: np.ndarray, dst: np.ndarray) -> None:
+        np.maximum(x, np.float32(math.exp(-self.log_clip)), out=dst)
+        np.log(dst, out=dst)
+        dst /= np.float32(self.log_scale)
 
 
 @dataclass(frozen=True)
@@ -223,6 +254,56 @@ def strided_channels_last(net: nn.Module) -> nn.Module:
     enc.strided_channels_last = True
     enc.conv2.to(memory_format=torch.channels_last)
     enc.conv3.to(memory_format=torch.channels_last)
+    return net
+
+
+class SubpixelUp(nn.Module):
+    """A ``ConvTranspose2d(kernel 4, stride 2, padding 1)`` computed as a 3 x 3 convolution to four
+    times the channels and a pixel shuffle: the same products and sums, in another order, so
+    the same output up to float32 rounding (``tests/models/test_nets.py``).
+
+    Output pixel ``(2i + a, 2j + b)`` of the transposed convolution reads input pixels
+    ``(i + d, j + e)`` through tap ``(a + 1 - 2d, b + 1 - 2e)`` of its kernel, for the offsets
+    ``d, e`` in ``{-1, 0, 1}`` whose tap lies in ``0..3`` (two of the three): so each output
+    phase ``(a, b)`` is a 3 x 3 convolution of the input with those taps (zero elsewhere), and
+    the four phases interleave as ``pixel_shuffle`` does. On one belief and one thread the
+    batch-of-one transposed kernel is the slower (AVX2 CPU: 32 -> 16 channels at 7 x 7 0.19 ->
+    0.10 ms, 16 -> 8 at 14 x 14 0.21 -> 0.10, measured under load).
+    """
+
+    def __init__(self, up: nn.ConvTranspose2d):
+        super().__init__()
+        if (up.kernel_size, up.stride, up.padding, up.output_padding, up.dilation,
+                up.groups) != ((4, 4), (2, 2), (1, 1), (0, 0), (1, 1), 1):
+            raise ValueError("SubpixelUp needs ConvTranspose2d(kernel 4, stride 2, padding 1)")
+        w = up.weight.detach()  # (in, out, 4, 4)
+        c_in, c_out = w.shape[:2]
+        sub = w.new_zeros(c_out, 2, 2, c_in, 3, 3)
+        for a in (0, 1):
+            for d in (-1, 0, 1):
+                ky = a + 1 - 2 * d
+                if not 0 <= ky < 4:
+                    continue
+                for b in (0, 1):
+                    for e in (-1, 0, 1):
+                        kx = b + 1 - 2 * e
+                        if 0 <= kx < 4:
+                            sub[:, a, b, :, d + 1, e + 1] = w[:, :, ky, kx].T
+        self.conv = nn.Conv2d(c_in, 4 * c_out, 3, padding=1, bias=up.bias is not None)
+        with torch.no_grad():
+            self.conv.weight.copy_(sub.reshape(4 * c_out, c_in, 3, 3))
+            if up.bias is not None:
+                self.conv.bias.copy_(up.bias.detach().repeat_interleave(4))
+
+    def forward(self, x):
+        return F.pixel_shuffle(self.conv(x), 2)
+
+
+def subpixel_upsampling(net: MapNet) -> MapNet:
+    """``net``'s transposed convolutions replaced by ``SubpixelUp`` (in place; inference only:
+    the checkpoint keeps the transposed layers' weights)."""
+    net.up1 = SubpixelUp(net.up1)
+    net.up2 = SubpixelUp(net.up2)
     return net
 
 

@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from models.augment import symmetrised_log_maps, symmetrised_vectors
-from models.checkpoint import Inference, checkpoint_path
+from models.checkpoint import Inference, checkpoint_path, distribution
 from tests.conftest import random_belief
 from tests.models.conftest import CASES
 
@@ -36,16 +36,18 @@ def _rounded(net: torch.nn.Module) -> torch.nn.Module:
 
 
 def _eager(net, belief, module=None):
-    """The network's output written out with the eager module and no frozen graph."""
+    """The network's output written out with the eager module and no frozen graph, on the
+    features that inference computes (numpy for the single pass, torch for the D4 views)."""
     module = net.net if module is None else module
-    features = net.features(torch.from_numpy(belief.astype(np.float32))[None])
+    b32 = belief.astype(np.float32)
     with torch.inference_mode():
-        if net.symmetry == "d4" and net.kind == "map":
-            return symmetrised_log_maps(module, features, net.modality)
         if net.symmetry == "d4":
+            features = net.features(torch.from_numpy(b32)[None])
+            if net.kind == "map":
+                return symmetrised_log_maps(module, features, net.modality)
             return symmetrised_vectors(module, features, net.modality, net.order, net._mean,
                                        net._scale, net.q_step)
-        return module(features)[0]
+        return module(torch.from_numpy(net.features.numpy(b32)))[0]
 
 
 @pytest.mark.parametrize("symmetry", ["none", "d4"])
@@ -59,8 +61,7 @@ def test_frozen_inference_equals_the_eager_network(dry_models, config, modality,
         belief = random_belief(rng, config.grid.n, shape)
         want = _eager(net, belief)
         if kind == "map":
-            q = np.exp(want.numpy().astype(np.float64))
-            np.testing.assert_array_equal(net.map(belief), q / q.sum())
+            np.testing.assert_array_equal(net.map(belief), distribution(want.numpy()))
         else:
             y = (want * net._scale + net._mean).numpy()
             np.testing.assert_array_equal(net.coefficients(belief), net.decode(y))
@@ -88,8 +89,7 @@ def test_fp16_linear_inference_equals_the_eager_network_with_rounded_weights(
 
     def output(y):
         if kind == "map":
-            q = np.exp(y.numpy().astype(np.float64))
-            return q / q.sum()
+            return distribution(y.numpy())
         return net.decode((y * net._scale + net._mean).numpy())
 
     for shape in ("dirichlet", "peaked", "sparse"):
@@ -192,3 +192,20 @@ def test_frozen_falls_back_to_the_eager_module_without_torchscript(monkeypatch):
     assert isinstance(frozen(module, torch.zeros(1, 2)), torch.jit.ScriptModule)
     monkeypatch.delattr(torch.jit, "freeze")
     assert frozen(module, torch.zeros(1, 2)) is module
+
+
+def test_distribution_exponentiates_in_float32_only_above_its_underflow():
+    from models.checkpoint import EXP32_MIN
+
+    rng = np.random.default_rng()
+    for low in (-20.0, -86.0, -300.0):  # the last underflows float32: the float64 path
+        log_q = rng.uniform(low, 0.0, (28, 28, 36)).astype(np.float32)
+        want = np.exp(log_q.astype(np.float64))
+        want /= want.sum()
+        got = distribution(log_q.copy())
+        assert got.dtype == np.float64 and got.shape == log_q.shape
+        assert abs(got.sum() - 1.0) < 1e-12
+        # float32's exp within a few ulp; far inside the log-map's own float32 rounding
+        np.testing.assert_allclose(got, want, rtol=5e-7, atol=0)
+        if low < EXP32_MIN:
+            assert got.min() < 1e-100  # the tail below float32's range is kept

@@ -201,3 +201,65 @@ def test_coef_net_gate_matches_its_equation_and_starts_as_the_plain_network():
         for o in range(5):
             want = float(w["fc3.bias"][o] + w["fc3.weight"][o] @ h2 + w["skip.weight"][o] @ c[b])
             assert abs(float(got[b, o]) - want) < 1e-4 * (1 + abs(want))
+
+
+def _feature_beliefs(rng, n=28):
+    """Fresh beliefs for the feature tests: the three random shapes, one with two cells tied at
+    its peak, one whose residual sits far below the log clip, the uniform one (all cells tied:
+    no residual), float64 and unnormalised."""
+    out = [random_belief(rng, n, shape) for shape in ("dirichlet", "peaked", "sparse")]
+    tied = random_belief(rng, n, "sparse")
+    tied.flat[rng.choice(n * n, 2, replace=False)] = 2 * tied.max()
+    deep = np.zeros((n, n))
+    deep.flat[rng.integers(n * n)] = 1.0
+    deep.flat[rng.choice(n * n, 30, replace=False)] += 10.0 ** rng.uniform(-30, -12, 30)
+    return out + [tied, deep, np.full((n, n), 3.0)]
+
+
+@pytest.mark.parametrize(("residual", "residual_linear"),
+                         [(False, False), (True, False), (True, True)])
+def test_numpy_features_match_the_torch_features(residual, residual_linear):
+    features = BeliefFeatures(residual=residual, residual_linear=residual_linear)
+    for belief in _feature_beliefs(np.random.default_rng()):
+        b32 = belief.astype(np.float32)
+        want = features(torch.from_numpy(b32)[None]).numpy()
+        got = features.numpy(b32)
+        assert got.shape == want.shape == (1, features.channels, 28, 28)
+        assert got.dtype == np.float32
+        # Float32 rounding: the sums' order and the log's implementation (a few ulp).
+        np.testing.assert_allclose(got, want, rtol=2e-6, atol=1e-7)
+
+
+def _transposed_conv_loop(x, weight, bias):
+    """``ConvTranspose2d(kernel 4, stride 2, padding 1)`` from its definition: input pixel
+    ``(m, n)`` adds ``x[c, m, n] W[c, o, ky, kx]`` to output pixel ``(2m - 1 + ky, 2n - 1 + kx)``
+    where that lies inside the ``2H x 2W`` output."""
+    c_in, h, w = x.shape
+    out = np.tile(bias[:, None, None], (1, 2 * h, 2 * w)).astype(np.float64)
+    for c in range(c_in):
+        for m in range(h):
+            for n in range(w):
+                for ky in range(4):
+                    for kx in range(4):
+                        y, z = 2 * m - 1 + ky, 2 * n - 1 + kx
+                        if 0 <= y < 2 * h and 0 <= z < 2 * w:
+                            out[:, y, z] += x[c, m, n] * weight[c, :, ky, kx]
+    return out
+
+
+def test_subpixel_up_equals_the_transposed_convolution():
+    from models.nets import SubpixelUp
+
+    torch.manual_seed(int(np.random.default_rng().integers(1 << 31)))
+    up = torch.nn.ConvTranspose2d(3, 5, 4, stride=2, padding=1)
+    sub = SubpixelUp(up)
+    x = torch.randn(2, 3, 5, 6)
+    with torch.no_grad():
+        got, want = sub(x), up(x)
+    assert got.shape == want.shape == (2, 5, 10, 12)
+    torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-6)
+    loop = _transposed_conv_loop(x[1].double().numpy(), up.weight.detach().double().numpy(),
+                                 up.bias.detach().double().numpy())
+    np.testing.assert_allclose(got[1].numpy(), loop, rtol=1e-5, atol=1e-6)
+    with pytest.raises(ValueError, match="kernel 4, stride 2"):
+        SubpixelUp(torch.nn.ConvTranspose2d(3, 5, 3, stride=2, padding=1))
