@@ -98,10 +98,14 @@ def default_net(kind: str, modality: str, grid: Grid, order: int,
         # gate: Fisher 0.00136 and 0.00162 in two runs against 0.00166-0.00189 in four
         # without; bearing MI 0.0076 against 0.0070, so not for MI. Fisher's second hidden
         # layer 384 wide, not 128: 0.00051 -> 0.00038 (256: 0.00045) for two small layers
-        # (twelfth round).
+        # (twelfth round). MI's encoder is back to the default widths (fourteenth round): on
+        # two threads its epochs take half the time, and 23 of them in the 840 s read
+        # 0.0036 against the wide encoder's 11 on one thread, 0.0035, at 0.43 ms a call
+        # against 0.58 (AVX2 CPU).
         fisher = metric == "fisher"
-        return CoefNetConfig(n=grid.n, out_dim=vector_size(modality, order), c1=16, c2=32,
-                             c3=64, hidden=256, hidden2=384 if fisher else 128,
+        widths = dict(c1=16, c2=32, c3=64) if fisher else {}
+        return CoefNetConfig(n=grid.n, out_dim=vector_size(modality, order), **widths,
+                             hidden=256, hidden2=384 if fisher else 128,
                              belief_order=order if fisher else 0, gate=fisher)
     # FOV: the output layer (hidden2 x 21 420, or x 10 710 for even q only) is the cost. Its
     # width bounds the rank of what the network can say: projected on the training maps' top
@@ -110,12 +114,14 @@ def default_net(kind: str, modality: str, grid: Grid, order: int,
     # 384 0.0074, 512 0.0057 (tenth round, in the beliefs' own orientations; in the canonical
     # one the networks see, every fourth belief: 128 0.0042, 256 0.0019, 384 0.0011, 512
     # 0.0007, thirteenth round). Trained, 384 read 0.0134 and 512 0.0129 (tenth round); with
-    # the eleventh round's faster loss 384 read 0.0119 and 320 0.0128. 384 is kept, its
-    # output layer in int8 (``models.checkpoint.half_linear``) for the time. The gate
+    # the eleventh round's faster loss 384 read 0.0119 and 320 0.0128. With the thirteenth
+    # round's recipe (float32, PCA start) 256 read 0.00994 and 384 0.00996: the KL steps that
+    # fit in the 840 s bound it, not the width, and 256 is a third fewer weights (its output
+    # layer in int8, ``models.checkpoint.half_linear``, for the time). The gate
     # (products of hidden features ahead of that layer) took the 96-wide network from 0.0250
     # to 0.0236.
     return CoefNetConfig(n=grid.n, out_dim=vector_size(modality, order, q_step), hidden=128,
-                         hidden2=384 if q_step == 2 else 192, gate=True)
+                         hidden2=256 if q_step == 2 else 192, gate=True)
 
 
 @dataclass(frozen=True)
