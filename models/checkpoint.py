@@ -177,6 +177,19 @@ def inference_graph(module: torch.nn.Module, example: torch.Tensor,
     return frozen(module, example)
 
 
+class _HeadingsFirst(torch.nn.Module):
+    """A FOV map network's log-probabilities ``(B, H n^2)`` in its output convolution's own
+    order, headings first: ``MapNet.forward`` without the copy that puts headings last (a
+    canonical network's move back is a gather anyway, and takes the reordering with it)."""
+
+    def __init__(self, net: torch.nn.Module):
+        super().__init__()
+        self.net = net
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.log_softmax(self.net.logits(x).flatten(1), dim=1)
+
+
 # Above this, float32's exp is good to about an ulp (1e-7 relative); the network's log-map is
 # float32 itself, so good only to |log q| times 6e-8: a float64 exp of it buys nothing. Below,
 # float32 underflows (its smallest normal is exp(-87.3)); the peaky Fisher maps get there.
@@ -291,6 +304,11 @@ class Inference:
     ``TrainSettings.canonical``) is always run on the belief moved to its canonical orientation,
     its output moved back (``models.augment.canonical_elements``). That is already exactly
     equivariant, so ``"d4"`` runs it once too (the eight views would all give the same input).
+
+    The single pass computes its input features in numpy (``BeliefFeatures.numpy``) and the map
+    networks' transposed convolutions as sub-pixel convolutions (``models.nets.SubpixelUp``):
+    both the same numbers up to float32 rounding, and each about half the time of its torch
+    form on one belief. Maps are exponentiated by ``distribution``.
     """
 
     def __init__(self, ckpt: dict, source: str = "checkpoint", symmetry: str = "none",
@@ -334,7 +352,11 @@ class Inference:
         # output layer does what ``from_vector`` would do after it (the q = 0 row made
         # conjugate-symmetric) and adds the mean.
         self._gather_full = self.kind == "coef" and self.canonical and self.modality == "fov"
-        graph_net = self._full_output_net() if self._gather_full else self.net
+        # A canonical FOV map network's graph leaves its output headings first
+        # (``_HeadingsFirst``); the move back's gather puts them last.
+        self._headings_first = self.kind == "map" and self.canonical and self.modality == "fov"
+        graph_net = (self._full_output_net() if self._gather_full else
+                     _HeadingsFirst(self.net) if self._headings_first else self.net)
         if symmetry == "d4" and not self.canonical:
             views = self.features(one).expand(8, -1, -1, -1).contiguous()
             self._views = inference_graph(graph_net, views, fp16_linear, int8_linear)
@@ -435,12 +457,16 @@ class Inference:
         if self._gather_full:
             src, conj = full_gather(self.order, self.q_step)
             keep, rep, rsign = symmetric_q0_rows(self.order, self.q_step)
+        if self._headings_first:
+            # Entry (i, j, h) of the headings-last map is entry (h, i, j) of the graph's output.
+            first = np.arange(int(np.prod(shape))).reshape(self.headings, self.n, self.n)
+            first = first.transpose(1, 2, 0).reshape(-1)
         tables = []
         for g in ELEMENTS:
             index, sign = signed_permutation(
                 lambda y, g=g: self._unmove(y, g, normalised=False), shape)
             if mean is None:
-                tables.append((index, None, None))
+                tables.append((first[index] if self._headings_first else index, None, None))
             elif self._gather_full:
                 # The output holds the entries ``keep`` of the vector (over the scale ``s``):
                 # the full array (re and im interleaved) is one gather from ``[s y, -s y,
@@ -480,6 +506,8 @@ class Inference:
         out = y.reshape(-1)[index]
         if gain is not None:
             out = out * gain + offset
+        if self._headings_first:
+            return out.reshape(self.n, self.n, self.headings)
         return out.reshape(y.shape)
 
     def map(self, belief: np.ndarray) -> np.ndarray:

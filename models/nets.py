@@ -186,14 +186,18 @@ class MapNet(nn.Module):
         nn.init.zeros_(self.out.weight)
         nn.init.zeros_(self.out.bias)
 
-    def forward(self, x):
+    def logits(self, x):
+        """``(B, C, n, n)`` unnormalised log-probabilities, channels (FOV headings) first."""
         h1, h2, h3 = self.enc(x)
         b = F.relu(self.fc1(h3.flatten(1)))
         b = self.fc2(b).view_as(h3)
         # Additive skips from the encoder (U-Net style, cheaper than concatenation).
         u = F.relu(self.up1(F.relu(b + h3)) + h2)
         u = F.relu(self.up2(u) + h1)
-        logits = self.out(u)  # (B, C, n, n)
+        return self.out(u)
+
+    def forward(self, x):
+        logits = self.logits(x)  # (B, C, n, n)
         if self.cfg.out_channels > 1:
             logits = logits.permute(0, 2, 3, 1)  # heading last
         else:

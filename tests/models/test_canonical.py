@@ -74,10 +74,14 @@ def test_canonical_inference_is_exactly_equivariant(dry_models, modality, metric
                                                   d4.coefficients)(belief)), _as_array(net, out))
 
 
-@pytest.mark.parametrize("kind", ["map", "coef"])
-def test_canonical_raw_batch_agrees_with_single_inference(dry_models, kind):
-    # float32 weights: ``raw`` is the float32 eager network (float16 weights differ by ~1e-4)
-    net = _canonical(dry_models, "bearing", "mutual", kind, fp16_linear=False)
+@pytest.mark.parametrize(("modality", "kind"),
+                         [("bearing", "map"), ("bearing", "coef"), ("fov", "map")])
+def test_canonical_raw_batch_agrees_with_single_inference(dry_models, modality, kind):
+    # float32 weights: ``raw`` is the float32 eager network (float16 weights differ by ~1e-4).
+    # The FOV map's single pass leaves its graph's output headings first and puts them last
+    # in the move back's gather; ``raw`` runs ``MapNet.forward`` (headings last). (The FOV
+    # coefficients' one gather has its own test below.)
+    net = _canonical(dry_models, modality, "mutual", kind, fp16_linear=False)
     rng = np.random.default_rng()
     beliefs = np.stack([random_belief(rng, net.n, "peaked") for _ in range(6)])
     raw = net.raw(torch.from_numpy(beliefs.astype(np.float32))).numpy()
