@@ -724,6 +724,42 @@ ARCH_NOTES = {
 
 
 SIZES_TRIED = """\
+Fourteenth round (the bearing MI and FOV coefficient networks; the other four are the ninth,
+twelfth and thirteenth rounds'), on the thirteenth round's AVX2-only CPU. Times are medians
+of single-belief calls on one thread, in microseconds unless marked.
+
+- Bearing MI coefficients with the default encoder widths (c1 8, c2 16, c3 32; 445 k
+  parameters against 864 k), alone on two threads: 23 epochs in 836 s (the wide encoder had
+  11 on one thread), validation D(phi~ || phi~_nn) 0.00177 against 0.00177, greedy 0.0036
+  against 0.0035 (both every greedy evaluation belief; D4-averaged 0.0018 against 0.0015;
+  random walk 0.0028 against 0.0027, lawnmower 0.0027 against 0.0025), at 0.43 ms a call
+  against 0.60. Shipped: it meets the 0.5 ms budget and half the paper's 0.0074.
+- The 256-wide FOV network of the thirteenth round (below), shipped.
+- Where a call's time went, this CPU: the input features in the frozen graph 110 (four
+  bearing channels) and 57 (two FOV channels), in numpy 54 and 22 (``BeliefFeatures.numpy``,
+  kept); the transposed convolutions 188 (32 -> 16 channels, 7 x 7) and 207 (16 -> 8,
+  14 x 14), as a 3 x 3 convolution to four times the channels and a pixel shuffle 102 and
+  103 (``SubpixelUp``, kept; both under load); numpy's float64 exp of a 28 224-state FOV map
+  189, torch's float32 exp 37 (``distribution``, kept, with a float64 fallback below
+  float32's underflow); the canonical FOV map's graph leaving its output headings first for
+  the move back's gather to reorder, one copy of the map fewer (bench 1.00 -> 0.96 ms, kept).
+  Bench, the thirteenth round's networks and path against this round's: maps 0.89 / 0.89 /
+  1.34 ms -> 0.70 / 0.70 / 0.97, coefficients 0.76 / 0.61 / 1.02 -> 0.73 / 0.43 / 0.83-0.93
+  (bearing Fisher, bearing MI, FOV).
+- Not kept: oneDNN (``torch.jit.optimize_for_inference``: bearing MI coefficient graph 391
+  -> 711, FOV map 871 -> 1 176; ``mkldnn_convolution`` alone 137 against 70 for the first
+  bearing convolution: at a batch of one torch's own kernel wins); the first convolution as a
+  gather and a product (161 against 70); the map encoders' strided convolutions
+  channels-last (520 -> 511, FOV 693 -> 685: 1.5 %); the FOV coefficients' gather in torch
+  with an int32 index (740 against 739); the FOV map's move back as numpy views and a
+  heading take instead of one gather (151-191 against 99 on cold caches).
+- Half-precision and int8 weights on this CPU (one 3 172 x 256 layer, float32 / float16 /
+  int8): 100 / 127 / 60; the float16 kernel is slower than float32 here, where it was twice
+  as fast on the last machine. int8 in the bearing networks' first fully connected layer
+  (the int8 threshold at 300 000 weights) read Fisher 0.000411 against 0.000383, MI (wide
+  encoder) 0.003567 against 0.003539, MI (shipped) 0.00370 against 0.00362, on every greedy
+  evaluation belief: not taken (Fisher, which it would help most, stays over budget anyway).
+
 Thirteenth round (the FOV coefficient network; the other five are the ninth, tenth and twelfth
 rounds'). One run from scratch per try, 840 s alone on two threads; greedy evaluation (the
 2 000 beliefs, `Inference` as shipped) and validation. The round ran on two machines: its
@@ -758,8 +794,8 @@ AVX2-only CPU (no native bfloat16, no VNNI; about 1.9 times slower at inference)
 - The shipped recipe with the second hidden layer 256 wide instead of 384 (AVX2 machine,
   ``net_overrides``): MSE epochs 21 s, KL epochs 46 s, so 8 KL epochs; 809 s, validation
   0.0049, greedy 0.00994 against 0.00996, at 0.945 ms a call in the evaluation against
-  1.07 (3.0 M weights against 4.4 M). Level accuracy, 12 % less time: the next candidate to
-  ship (not taken this round, for want of time to rerun the evaluations and the search
+  1.07 (3.0 M weights against 4.4 M). Level accuracy, 12 % less time: shipped in the
+  fourteenth round (this round had no time left to rerun the evaluations and the search
   benchmark on it). On the first machine a run of it cut off at 270 s had read validation
   0.0096 against 0.0104 for 384 at 303 s.
 
