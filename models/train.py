@@ -734,6 +734,12 @@ of single-belief calls on one thread, in microseconds unless marked.
   against 0.0035 (both every greedy evaluation belief; D4-averaged 0.0018 against 0.0015;
   random walk 0.0028 against 0.0027, lawnmower 0.0027 against 0.0025), at 0.43 ms a call
   against 0.60. Shipped: it meets the 0.5 ms budget and half the paper's 0.0074.
+- Bearing Fisher coefficients with the default encoder widths too (c1 8, c2 16, c3 32; 630 k
+  parameters against 1.05 M; the shipped recipe, `--init-seed 2`): its epochs are not
+  cheaper (32 s against 30: the loss and the data cost more than the encoder), 26 in 827 s,
+  validation D(phi~ || phi~_nn) 0.00054 against 0.00039, greedy 0.00056 against 0.00038
+  (int8 first layer 0.00059), at 0.55 ms a call against 0.74. Worse than the paper's
+  0.00045 and still over 0.5 ms: not taken.
 - The 256-wide FOV network of the thirteenth round (below), shipped.
 - Where a call's time went, this CPU: the input features in the frozen graph 110 (four
   bearing channels) and 57 (two FOV channels), in numpy 54 and 22 (``BeliefFeatures.numpy``,
