@@ -101,7 +101,7 @@ def default_net(kind: str, modality: str, grid: Grid, order: int,
         # (twelfth round). MI's encoder is back to the default widths (fourteenth round): on
         # two threads its epochs take half the time, and 23 of them in the 840 s read
         # 0.0036 against the wide encoder's 11 on one thread, 0.0035, at 0.43 ms a call
-        # against 0.58 (AVX2 CPU).
+        # against 0.60 (AVX2 CPU).
         fisher = metric == "fisher"
         widths = dict(c1=16, c2=32, c3=64) if fisher else {}
         return CoefNetConfig(n=grid.n, out_dim=vector_size(modality, order), **widths,

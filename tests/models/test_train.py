@@ -169,6 +169,8 @@ def test_auto_precision_is_bfloat16_only_where_the_cpu_multiplies_it_natively(mo
     from models import train
     from models.train import TrainSettings, default_settings, resolve_precision
 
+    # The real probe answers a bool on this CPU (asked before it is replaced below).
+    assert isinstance(train.native_bfloat16(), bool)
     for native, expect in ((True, "bfloat16"), (False, "float32")):
         monkeypatch.setattr(train, "native_bfloat16", lambda native=native: native)
         got = resolve_precision(TrainSettings(precision="auto", loss_precision="auto"))
@@ -177,7 +179,6 @@ def test_auto_precision_is_bfloat16_only_where_the_cpu_multiplies_it_natively(mo
         assert (kept.precision, kept.loss_precision) == ("bfloat16", "float32")
     fov = default_settings("coef", "fov", "mutual")
     assert (fov.precision, fov.loss_precision) == ("auto", "auto")
-    assert isinstance(train.native_bfloat16(), bool)
 
 
 def test_fit_keeps_the_moving_average_of_the_weights():
