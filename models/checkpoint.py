@@ -31,7 +31,13 @@ from models.augment import (
     transform_maps,
 )
 from models.coefs import from_vector, full_gather, symmetric_q0, symmetric_q0_rows
-from models.nets import BeliefFeatures, build, strided_channels_last, subpixel_upsampling
+from models.nets import (
+    BeliefFeatures,
+    FusedCoefNet,
+    build,
+    strided_channels_last,
+    subpixel_upsampling,
+)
 from onboard.geometry import Grid
 from onboard.sensors import Sensor
 
@@ -308,7 +314,9 @@ class Inference:
     The single pass computes its input features in numpy (``BeliefFeatures.numpy``) and the map
     networks' transposed convolutions as sub-pixel convolutions (``models.nets.SubpixelUp``):
     both the same numbers up to float32 rounding, and each about half the time of its torch
-    form on one belief. Maps are exponentiated by ``distribution``.
+    form on one belief. The coefficient networks run with their small layers merged
+    (``models.nets.FusedCoefNet``; also float32 rounding). Maps are exponentiated by
+    ``distribution``. ``graph_module`` is the eager module the graphs are traced from.
     """
 
     def __init__(self, ckpt: dict, source: str = "checkpoint", symmetry: str = "none",
@@ -357,6 +365,9 @@ class Inference:
         self._headings_first = self.kind == "map" and self.canonical and self.modality == "fov"
         graph_net = (self._full_output_net() if self._gather_full else
                      _HeadingsFirst(self.net) if self._headings_first else self.net)
+        if self.kind == "coef":
+            graph_net = FusedCoefNet(graph_net)
+        self.graph_module = graph_net  # the eager module the graphs are traced from
         if symmetry == "d4" and not self.canonical:
             views = self.features(one).expand(8, -1, -1, -1).contiguous()
             self._views = inference_graph(graph_net, views, fp16_linear, int8_linear)

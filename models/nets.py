@@ -83,26 +83,33 @@ class BeliefFeatures:
         channels took 0.110 ms in the frozen graph and about 0.05 ms so (AVX2 CPU)."""
         b = np.asarray(belief, dtype=np.float32)
         n2 = np.float32(b.size)
-        out = np.empty((1, self.channels) + b.shape, dtype=np.float32)
-        b = np.divide(b, b.sum(dtype=np.float32))
-        np.multiply(b, n2, out=out[0, 0])
-        self._log_np(out[0, 0], out[0, 1])
-        if self.residual or self.residual_linear:
-            rest = b * (b < b.max())  # every cell at the maximum goes, as above
-            mass = rest.sum(dtype=np.float32)
-            if mass > 0:
-                rest /= mass
-            rest *= n2
-            if self.residual:
-                self._log_np(rest, out[0, 2])
-            if self.residual_linear:
-                out[0, -1] = rest
+        residual = self.residual or self.residual_linear
+        # A residual without its linear channel is made in a scratch plane after the output's.
+        scratch = int(self.residual and not self.residual_linear)
+        full = np.empty((1, self.channels + scratch) + b.shape, dtype=np.float32)
+        out = full[:, : self.channels]
+        x = out[0, 0]
+        np.multiply(b, n2 / b.sum(dtype=np.float32), out=x)
+        if not residual:
+            self._log_np(x, out[0, 1])
+            return out
+        rest = full[0, -1]
+        # Every cell at the maximum goes, as above; ``rest`` is ``x`` without them, rescaled
+        # to sum to n^2 (all zero where nothing is left).
+        np.multiply(x, x < x.max(), out=rest)
+        mass = rest.sum(dtype=np.float32)
+        if mass > 0:
+            rest *= n2 / mass
+        if self.residual:  # both logs in one pass: planes (0, last) -> (1, 2)
+            self._log_np(full[0, :: full.shape[1] - 1], full[0, 1:3])
+        else:
+            self._log_np(x, out[0, 1])
         return out
 
     def _log_np(self, x: np.ndarray, dst: np.ndarray) -> None:
         np.maximum(x, np.float32(math.exp(-self.log_clip)), out=dst)
         np.log(dst, out=dst)
-        dst /= np.float32(self.log_scale)
+        dst *= np.float32(1.0 / self.log_scale)
 
 
 @dataclass(frozen=True)
@@ -246,6 +253,62 @@ class CoefNet(nn.Module):
             h = F.relu(self.fc1(torch.cat([h, c], dim=1)))
             return self._head(h) + self.skip(c)
         return self._head(F.relu(self.fc1(h)))
+
+
+class FusedCoefNet(nn.Module):
+    """A ``CoefNet`` for inference with its small layers merged: the same sums, fewer ops.
+
+    On one belief each op of the frozen graph costs a few microseconds whatever its size, and
+    the head after the encoder is mostly such ops. So: the belief's cosine coefficients are one
+    product with ``kron(D, D) / n`` (``(D x D^T) / n`` flattened, instead of two products, a
+    flatten and a division); the second hidden layer and its gate are one layer of twice the
+    width, split; and the output layer and the belief skip are one layer on their
+    concatenated inputs. The same output up to float32 rounding (``tests/models/test_nets.py``).
+    """
+
+    def __init__(self, net: CoefNet):
+        super().__init__()
+        cfg = net.cfg
+        self.enc = net.enc
+        self.fc1 = net.fc1
+        self.gated = cfg.gate
+        self.hidden2 = cfg.hidden2
+        self.with_belief = bool(cfg.belief_order)
+        with torch.no_grad():
+            if cfg.gate:
+                self.fc2 = nn.Linear(cfg.hidden, 2 * cfg.hidden2)
+                self.fc2.weight.copy_(torch.cat([net.fc2.weight, net.gate.weight]))
+                self.fc2.bias.copy_(torch.cat([net.fc2.bias, net.gate.bias + 1.0]))
+            else:
+                self.fc2 = net.fc2
+            if self.with_belief:
+                d = net.dct.double()
+                self.belief = nn.Linear(cfg.n * cfg.n, d.shape[0] ** 2, bias=False)
+                self.belief.weight.copy_((torch.kron(d, d) / cfg.n).float())
+                w3, skip = net.fc3.weight, net.skip.weight
+                self.fc3 = nn.Linear(w3.shape[1] + skip.shape[1], w3.shape[0])
+                self.fc3.weight.copy_(torch.cat([w3, skip], dim=1))
+                self.fc3.bias.copy_(net.fc3.bias)
+            else:
+                self.fc3 = net.fc3
+        for p in self.parameters():
+            p.requires_grad_(False)
+
+    def forward(self, x):
+        h = self.enc(x)[-1].flatten(1)
+        if self.with_belief:
+            c = self.belief(x[:, 0].flatten(1))
+            h = torch.cat([h, c], dim=1)
+        h = F.relu(self.fc1(h))
+        h2 = self.fc2(h)
+        if self.gated:
+            # ``1 + gate(h1)`` with the 1 in the gate half's bias.
+            h2 = F.relu(h2[:, : self.hidden2]) * h2[:, self.hidden2 :]
+        else:
+            h2 = F.relu(h2)
+        if self.with_belief:
+            h2 = torch.cat([h2, c], dim=1)
+        return self.fc3(h2)
 
 
 def strided_channels_last(net: nn.Module) -> nn.Module:

@@ -36,9 +36,10 @@ def _rounded(net: torch.nn.Module) -> torch.nn.Module:
 
 
 def _eager(net, belief, module=None):
-    """The network's output written out with the eager module and no frozen graph, on the
-    features that inference computes (numpy for the single pass, torch for the D4 views)."""
-    module = net.net if module is None else module
+    """The network's output written out with the eager module (by default the one the graphs
+    are traced from, ``Inference.graph_module``) and no frozen graph, on the features that
+    inference computes (numpy for the single pass, torch for the D4 views)."""
+    module = net.graph_module if module is None else module
     b32 = belief.astype(np.float32)
     with torch.inference_mode():
         if net.symmetry == "d4":
@@ -84,7 +85,7 @@ def test_fp16_linear_inference_equals_the_eager_network_with_rounded_weights(
     assert any(w.ndim == 2 and w.numel() >= FP16_MIN_WEIGHTS
                for w in ckpt["state_dict"].values()) or kind == "map"
     net = Inference(ckpt, symmetry=symmetry, fp16_linear=True, int8_linear=False)
-    rounded = _rounded(net.net)
+    rounded = _rounded(net.graph_module)
     rng = np.random.default_rng()
 
     def output(y):
@@ -95,7 +96,7 @@ def test_fp16_linear_inference_equals_the_eager_network_with_rounded_weights(
     for shape in ("dirichlet", "peaked", "sparse"):
         belief = random_belief(rng, config.grid.n, shape)
         want = output(_eager(net, belief, rounded))
-        full = output(_eager(net, belief))
+        full = output(_eager(net, belief, net.net))
         got = net.map(belief) if kind == "map" else net.coefficients(belief)
         if kind == "map":  # no layer of a map network is big enough for float16
             np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-9 * want.max())

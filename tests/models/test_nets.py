@@ -203,6 +203,33 @@ def test_coef_net_gate_matches_its_equation_and_starts_as_the_plain_network():
             assert abs(float(got[b, o]) - want) < 1e-4 * (1 + abs(want))
 
 
+@pytest.mark.parametrize(("belief_order", "gate"),
+                         [(0, False), (0, True), (2, False), (5, True)])
+def test_fused_coef_net_computes_what_the_coef_net_computes(belief_order, gate):
+    """``FusedCoefNet`` merges layers (the DCT into one product, the gate into the second
+    layer, the skip into the output layer): the same output as ``CoefNet`` up to float32
+    rounding, on fresh random weights (gate and skip too) and inputs, in batches and alone."""
+    from models.nets import FusedCoefNet
+
+    rng = np.random.default_rng()
+    torch.manual_seed(int(rng.integers(1 << 31)))
+    net = build("coef", {"n": 12, "out_dim": 9, "c1": 4, "c2": 6, "c3": 8, "hidden": 10,
+                         "hidden2": 7, "belief_order": belief_order, "in_channels": 3,
+                         "gate": gate}).eval()
+    with torch.no_grad():
+        for p in net.parameters():
+            p.copy_(torch.from_numpy(rng.normal(size=tuple(p.shape)) / 3).float())
+    fused = FusedCoefNet(net).eval()
+    assert not any(p.requires_grad for p in fused.parameters())
+    x = torch.from_numpy(rng.random((5, 3, 12, 12))).float()
+    with torch.no_grad():
+        want = net(x)
+        for got in (fused(x), torch.cat([fused(x[i : i + 1]) for i in range(5)])):
+            torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5 * float(want.abs().max()))
+        # ... and the network's weights are untouched (the fused layers are copies).
+        torch.testing.assert_close(net(x), want, rtol=0, atol=0)
+
+
 def _feature_beliefs(rng, n=28):
     """Fresh beliefs for the feature tests: the three random shapes, one with two cells tied at
     its peak, one whose residual sits far below the log clip, the uniform one (all cells tied:
