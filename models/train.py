@@ -724,6 +724,55 @@ ARCH_NOTES = {
 
 
 SIZES_TRIED = """\
+Fifteenth round: no network retrained; the coefficient networks' inference path, on the same
+AVX2-only CPU. Microseconds, medians of single-belief calls on one thread.
+
+- The coefficient networks run with their small layers merged (``models.nets.FusedCoefNet``,
+  kept): the belief's cosine coefficients one product with ``kron(D, D) / n`` instead of two
+  products, a flatten and a division; the second hidden layer and its gate one layer twice as
+  wide, split; the output layer and the belief skip one layer on their concatenated inputs.
+  The same sums up to float32 rounding (tested against ``CoefNet``). The shipped Fisher
+  architecture's graph alone, random weights: 537 -> 484 (float32 first layer), 527 -> 489
+  (float16), 454 -> 411 (int8); about 0.045 ms off every variant tried. The shipped Fisher
+  call 0.73 -> 0.69 ms; bench Fisher 0.73 -> 0.70-0.72 ms, MI 0.43 -> 0.42, FOV 0.83-0.93
+  -> 0.83-0.93 (level: it has no skip and a small gate).
+- The numpy input features in fewer passes (both logs in one, the residual made in its own
+  plane): 52 -> 46 alone, kept.
+- Where the Fisher call's 0.69 ms goes: the graph 0.49-0.53 ms alone, the rest 0.12 ms run
+  without the graph, and about 0.07 ms more in sequence: each numpy step after the graph
+  runs on cold caches (the features take 46 alone, about 110 right after the graph or after
+  writing 8 MB).
+- What a Fisher-like network costs a call on this CPU with the merged layers (the shipped
+  checkpoint's path, random weights of each shape): encoder 8 / 16 / 32 with the 256 / 384
+  head 0.51 ms; 256 / 512 0.52; 192 / 512 0.49-0.50; 256 / 768 0.54. The default-width
+  encoder alone is about 0.2 ms of the graph, the features and the rest of the call about 0.2.
+  So no network of this family meets 0.5 ms here: the narrowest read 0.00056 (fourteenth
+  round), worse than the paper's 0.00045.
+- int8 in the Fisher network's first layer (the int8 threshold at 800 000 weights): 0.60 ms
+  a call against 0.69, D(phi~ || phi~_nn) 0.000411 against 0.000383 on all 2 000 greedy
+  evaluation beliefs. Not taken: still over 0.5 ms, and 7 % worse.
+- A correction to the fourteenth round's entry: "its epochs were not cheaper" compared epochs
+  on two machines. On this CPU a training step (batch 128, two threads, the KL loss)
+  takes 55.6 ms with the wide encoder and 29.1 ms with the default one (batch 256: 215 us a
+  sample, 512: 198, against 238). The shipped wide network's 28 epochs in 833 s ran on the
+  faster machine; here the 840 s would hold about 14.
+- Not kept: the single pass outside ``torch.inference_mode`` (Fisher 695 against 683-684
+  inside: the ops pay more autograd bookkeeping than entering the context costs); static int8
+  convolutions (fbgemm ``quantized::conv2d``, x86 engine), slower than float32 at every shape
+  (4 -> 16 channels at 28 x 28: 151-163 against 73; 16 -> 32 strided: 116-133 against 102
+  channels-last; 32 -> 64 strided: 102-118 against 112); convolutions as a numpy gather
+  (``np.take``) and an OpenBLAS product, faster for the default encoder's strided ones (8 ->
+  16: 54 against 65; 16 -> 32 at 14 x 14: 42 against 59) but slower for the first (78 and
+  97 against 71 and 84, 8 and 16 channels) and the wide 16 -> 32 (175 against 102), and a
+  second library in every call;
+  torch's weight-only int8 product (``_weight_int8pack_mm``), 2 760 for the FOV output layer
+  against 230 for the dynamic int8 one (no fast float32 path here); glibc malloc thresholds
+  (no change). One 3 172 x 256 layer alone, hot caches: float32 87, float16 175, int8 111;
+  inside the Fisher graph float32 and float16 are level and int8 saves 0.08 ms (its weights
+  come from memory there).
+- The exact Fisher coefficients (the map and its projection) take 0.31 ms in the evaluation,
+  less than the network there (0.80).
+
 Fourteenth round (the bearing MI and FOV coefficient networks; the other four are the ninth,
 twelfth and thirteenth rounds'), on the thirteenth round's AVX2-only CPU. Times are medians
 of single-belief calls on one thread, in microseconds unless marked.
