@@ -138,6 +138,9 @@ class CoefNetConfig:
     # layer and, linearly, to the output.
     belief_order: int = 0
     in_channels: int = 2  # BeliefFeatures.channels
+    # 3: convolutions of strides 1, 2, 2 (c1, c2, c3 channels); 2: strides 2, 2 (c1, c2; c3
+    # unused), the paper's two, a quarter of the first one's work and one op fewer.
+    convs: int = 3
     # Multiply the second hidden layer by ``1 + W h1`` (a gate from the first, zero-initialised,
     # so training starts from the plain network): products of features, which a ReLU layer
     # builds only piecewise; a Fisher map is a quadratic form of the belief.
@@ -154,15 +157,20 @@ def dct_matrix(n: int, order: int) -> torch.Tensor:
 
 
 class _Encoder(nn.Module):
-    """Convolutions ``n -> n/2 -> n/4`` (n divisible by 4)."""
+    """3 x 3 convolutions ``n -> n -> n/2 -> n/4`` (``convs=3``) or ``n -> n/2 -> n/4``
+    (``convs=2``; n divisible by 4); returns every layer's output, the last one last."""
 
-    def __init__(self, n: int, c1: int, c2: int, c3: int, in_channels: int = 2):
+    def __init__(self, n: int, c1: int, c2: int, c3: int, in_channels: int = 2,
+                 convs: int = 3):
         super().__init__()
         if n % 4:
             raise ValueError(f"networks need the grid n divisible by 4, got {n}")
-        self.conv1 = nn.Conv2d(in_channels, c1, 3, padding=1)
+        if convs not in (2, 3):
+            raise ValueError(f"the encoder has 2 or 3 convolutions, got {convs}")
+        self.conv1 = nn.Conv2d(in_channels, c1, 3, stride=4 - convs, padding=1)
         self.conv2 = nn.Conv2d(c1, c2, 3, stride=2, padding=1)
-        self.conv3 = nn.Conv2d(c2, c3, 3, stride=2, padding=1)
+        self.conv3 = nn.Conv2d(c2, c3, 3, stride=2, padding=1) if convs == 3 else None
+        self.out_channels = c3 if convs == 3 else c2
         self.strided_channels_last = False  # set by ``strided_channels_last``; not stored
 
     def forward(self, x):
@@ -170,8 +178,9 @@ class _Encoder(nn.Module):
         if self.strided_channels_last:
             h1 = h1.contiguous(memory_format=torch.channels_last)
         h2 = F.relu(self.conv2(h1))
-        h3 = F.relu(self.conv3(h2))
-        return h1, h2, h3
+        if self.conv3 is None:
+            return h1, h2
+        return h1, h2, F.relu(self.conv3(h2))
 
 
 class MapNet(nn.Module):
@@ -220,9 +229,9 @@ class CoefNet(nn.Module):
         super().__init__()
         self.cfg = cfg
         m = cfg.n // 4
-        self.enc = _Encoder(cfg.n, cfg.c1, cfg.c2, cfg.c3, cfg.in_channels)
+        self.enc = _Encoder(cfg.n, cfg.c1, cfg.c2, cfg.c3, cfg.in_channels, cfg.convs)
         extra = (cfg.belief_order + 1) ** 2 if cfg.belief_order else 0
-        self.fc1 = nn.Linear(cfg.c3 * m * m + extra, cfg.hidden)
+        self.fc1 = nn.Linear(self.enc.out_channels * m * m + extra, cfg.hidden)
         self.fc2 = nn.Linear(cfg.hidden, cfg.hidden2)
         self.fc3 = nn.Linear(cfg.hidden2, cfg.out_dim)
         if cfg.gate:
@@ -320,7 +329,8 @@ def strided_channels_last(net: nn.Module) -> nn.Module:
     enc = net.enc
     enc.strided_channels_last = True
     enc.conv2.to(memory_format=torch.channels_last)
-    enc.conv3.to(memory_format=torch.channels_last)
+    if enc.conv3 is not None:
+        enc.conv3.to(memory_format=torch.channels_last)
     return net
 
 

@@ -715,7 +715,8 @@ ARCH_NOTES = {
             "(zero-initialised) -> log-softmax over all states; ReLU throughout"),
     "coef": ("input in_channels x n x n (b n^2, log[, residual log][, residual]) -> conv3 c1 "
              "-> conv3/2 c2 -> conv3/2 c3 -> FC hidden -> FC hidden2 -> FC out (normalised "
-             "coefficients); ReLU throughout; with belief_order K > 0 the belief's (K+1)^2 "
+             "coefficients), or with convs 2 conv3/2 c1 -> conv3/2 c2 -> FC hidden (c3 "
+             "unused); ReLU throughout; with belief_order K > 0 the belief's (K+1)^2 "
              "cosine coefficients (fixed DCT of b n^2, over n) join the first FC input and "
              "reach the output through a linear skip (zero-initialised); with gate the second "
              "hidden layer is multiplied by 1 + a linear function of the first "
@@ -748,6 +749,13 @@ AVX2-only CPU. Microseconds, medians of single-belief calls on one thread.
   encoder alone is about 0.2 ms of the graph, the features and the rest of the call about 0.2.
   So no network of this family meets 0.5 ms here: the narrowest read 0.00056 (fourteenth
   round), worse than the paper's 0.00045.
+- A Fisher network with the paper's two convolutions (``CoefNetConfig(convs=2)``: strides 2
+  and 2, c1 16, c2 32, the shipped head; 629 k parameters; the shipped recipe, `--init-seed
+  2`), which costs 0.45 ms a call here: its training steps are cheaper (21.9 ms against 28.9
+  for the default three-convolution encoder and 55.0 for the wide one), 34 epochs in 823 s,
+  but validation D(phi~ || phi~_nn) 0.00066 and greedy 0.00077, against 0.00054 / 0.00056
+  for the default encoder and 0.00039 / 0.00038 shipped. Not taken: the full-resolution
+  first convolution is worth its time.
 - int8 in the Fisher network's first layer (the int8 threshold at 800 000 weights): 0.60 ms
   a call against 0.69, D(phi~ || phi~_nn) 0.000411 against 0.000383 on all 2 000 greedy
   evaluation beliefs. Not taken: still over 0.5 ms, and 7 % worse.

@@ -36,6 +36,29 @@ def test_coef_net_shape():
     assert MapNetConfig().n == 28
 
 
+def test_two_convolution_encoder_is_strides_two_and_two():
+    """``convs=2``: conv1 (stride 2, c1) -> conv2 (stride 2, c2) -> the fully connected layers,
+    written out here with ``F.conv2d``; no third convolution, nothing stored for it."""
+    import torch.nn.functional as F
+
+    rng = np.random.default_rng()
+    torch.manual_seed(int(rng.integers(1 << 31)))
+    net = build("coef", {"n": 12, "out_dim": 5, "c1": 3, "c2": 4, "c3": 0, "hidden": 6,
+                         "hidden2": 7, "in_channels": 2, "convs": 2}).eval()
+    assert net.enc.conv3 is None and not any(k.startswith("enc.conv3") for k in net.state_dict())
+    x = torch.from_numpy(rng.random((3, 2, 12, 12))).float()
+    e = net.enc
+    h = F.relu(F.conv2d(x, e.conv1.weight, e.conv1.bias, stride=2, padding=1))
+    h = F.relu(F.conv2d(h, e.conv2.weight, e.conv2.bias, stride=2, padding=1))
+    assert h.shape == (3, 4, 3, 3)
+    h = F.relu(net.fc1(h.flatten(1)))
+    want = net.fc3(F.relu(net.fc2(h)))
+    with torch.no_grad():
+        torch.testing.assert_close(net(x), want)
+    with pytest.raises(ValueError, match="2 or 3 convolutions"):
+        build("coef", {"n": 12, "convs": 4})
+
+
 @pytest.mark.parametrize(("modality", "metric"), CASES, ids=lambda v: str(v))
 def test_network_mapper_contract(dry_models, config, modality, metric, rng):
     grid, sensor = config.grid_geometry, config.sensor_for(modality)
@@ -203,9 +226,9 @@ def test_coef_net_gate_matches_its_equation_and_starts_as_the_plain_network():
             assert abs(float(got[b, o]) - want) < 1e-4 * (1 + abs(want))
 
 
-@pytest.mark.parametrize(("belief_order", "gate"),
-                         [(0, False), (0, True), (2, False), (5, True)])
-def test_fused_coef_net_computes_what_the_coef_net_computes(belief_order, gate):
+@pytest.mark.parametrize(("belief_order", "gate", "convs"),
+                         [(0, False, 3), (0, True, 3), (2, False, 3), (5, True, 3), (5, True, 2)])
+def test_fused_coef_net_computes_what_the_coef_net_computes(belief_order, gate, convs):
     """``FusedCoefNet`` merges layers (the DCT into one product, the gate into the second
     layer, the skip into the output layer): the same output as ``CoefNet`` up to float32
     rounding, on fresh random weights (gate and skip too) and inputs, in batches and alone."""
@@ -215,7 +238,7 @@ def test_fused_coef_net_computes_what_the_coef_net_computes(belief_order, gate):
     torch.manual_seed(int(rng.integers(1 << 31)))
     net = build("coef", {"n": 12, "out_dim": 9, "c1": 4, "c2": 6, "c3": 8, "hidden": 10,
                          "hidden2": 7, "belief_order": belief_order, "in_channels": 3,
-                         "gate": gate}).eval()
+                         "gate": gate, "convs": convs}).eval()
     with torch.no_grad():
         for p in net.parameters():
             p.copy_(torch.from_numpy(rng.normal(size=tuple(p.shape)) / 3).float())
