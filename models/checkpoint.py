@@ -210,12 +210,25 @@ def distribution(log_q: np.ndarray) -> np.ndarray:
         q = torch.exp(torch.from_numpy(log_q)).numpy().astype(np.float64)
     else:
         q = np.exp(log_q.astype(np.float64))
-    q /= q.sum()
+    total = q.sum()
+    if not (np.isfinite(total) and total > 0):
+        raise NonFiniteOutput(f"log-probabilities without a finite positive total ({total})")
+    q /= total
     return q
 
 
 class CheckpointMismatch(ValueError):
     """A checkpoint was trained for another grid, sensor, metric or Fourier order."""
+
+
+class NonFiniteOutput(ValueError):
+    """A network's output on one belief is not finite (NaN or infinite), so neither is the map
+    or the coefficient vector made from it. Checked on a sum, so it costs a scalar."""
+
+
+def _check_finite(y: np.ndarray, source: str) -> None:
+    if not np.isfinite(y.sum()):
+        raise NonFiniteOutput(f"{source}: the network's output is not finite on this belief")
 
 
 def checkpoint_path(modality: str, metric: str, kind: str, folder: Path | None = None) -> Path:
@@ -506,6 +519,8 @@ class Inference:
         moved = b.reshape(-1)[self._perm[e]].reshape(self.n, self.n)
         with torch.inference_mode():
             y = self._single(self._input_np(moved))[0].numpy()
+        if self.kind == "coef":  # maps: ``distribution`` checks its total
+            _check_finite(y, self.source)
         index, gain, offset = self._back[e]
         if self._gather_full:
             signed = np.empty(2 * y.size + 1)
@@ -534,7 +549,10 @@ class Inference:
                 else:
                     log_q = self._single(self._input_np(self._belief_np(belief)))[0]
             log_q = log_q.numpy()
-        return distribution(log_q)
+        try:
+            return distribution(log_q)
+        except NonFiniteOutput as err:
+            raise NonFiniteOutput(f"{self.source}: {err}") from None
 
     def coefficients(self, belief: np.ndarray) -> np.ndarray:
         if self.kind != "coef":
@@ -548,8 +566,9 @@ class Inference:
                                         self.order, self._mean, self._scale, self.q_step)
             else:
                 y = self._single(self._input_np(self._belief_np(belief)))[0]
-            y = y * self._scale + self._mean
-        return self.decode(y.numpy())
+            y = (y * self._scale + self._mean).numpy()
+        _check_finite(y, self.source)
+        return self.decode(y)
 
     def decode(self, y: np.ndarray) -> np.ndarray:
         """Denormalised flat network output -> the basis' coefficient array."""

@@ -89,7 +89,10 @@ class BeliefFeatures:
         full = np.empty((1, self.channels + scratch) + b.shape, dtype=np.float32)
         out = full[:, : self.channels]
         x = out[0, 0]
-        np.multiply(b, n2 / b.sum(dtype=np.float32), out=x)
+        # Divide, then scale: ``n2 / sum`` (or ``n2 / mass`` below) overflows float32 for a
+        # sum under about 2e-36, which a residual reaches (a fresh evaluation belief did).
+        np.divide(b, b.sum(dtype=np.float32), out=x)
+        x *= n2
         if not residual:
             self._log_np(x, out[0, 1])
             return out
@@ -99,7 +102,8 @@ class BeliefFeatures:
         np.multiply(x, x < x.max(), out=rest)
         mass = rest.sum(dtype=np.float32)
         if mass > 0:
-            rest *= n2 / mass
+            rest /= mass
+            rest *= n2
         if self.residual:  # both logs in one pass: planes (0, last) -> (1, 2)
             self._log_np(full[0, :: full.shape[1] - 1], full[0, 1:3])
         else:

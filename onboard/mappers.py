@@ -7,6 +7,7 @@ states ((n, n) for bearing, (n, n, H) for FOV) and the Fourier coefficients of t
 
 from __future__ import annotations
 
+import logging
 from typing import Protocol
 
 import numpy as np
@@ -15,6 +16,8 @@ from onboard.fourier import CosineBasis, Se2Basis
 from onboard.geometry import Grid
 from onboard.infomaps import ExactMaps
 from onboard.sensors import Sensor
+
+log = logging.getLogger(__name__)
 
 
 def basis_for(grid: Grid, sensor: Sensor, r2_order: int = 5, se2_order: int = 17):
@@ -86,6 +89,10 @@ class NetworkMapper:
     Loading refuses a checkpoint whose grid, sensor parameters, metric or Fourier order differ
     from the ones given (``models.checkpoint.CheckpointMismatch``, a ``ValueError``); a missing
     checkpoint raises ``FileNotFoundError``. Inference runs single-threaded without gradients.
+
+    A network output that is not finite on some belief (``models.checkpoint.NonFiniteOutput``)
+    is never passed on: that belief's map or coefficients are computed exactly instead, counted
+    in ``fallbacks`` and logged.
     """
 
     name = "network"
@@ -118,18 +125,37 @@ class NetworkMapper:
         if self.coefficient_source not in ("network", "projected"):
             raise ValueError("coefficients must be 'network' or 'projected', got "
                              f"{self.coefficient_source!r}")
+        from models.checkpoint import NonFiniteOutput
+
+        self._non_finite = NonFiniteOutput
+        self.fallbacks = 0  # beliefs computed exactly because a network's output was not
+        self._exact: ExactMapper | None = None  # finite (made at the first)
         self._coef = None  # the coefficient network, loaded only when it is used
         if self.coefficient_source == "network":
             self._coef = Inference.load(checkpoint_path(m, k, "coef", folder), grid, sensor, k,
                                         order, self.symmetry)
 
     def map(self, belief: np.ndarray) -> np.ndarray:
-        return self._map.map(belief)
+        try:
+            return self._map.map(belief)
+        except self._non_finite as err:
+            return self._exact_fallback(err).map(belief)
 
     def coefficients(self, belief: np.ndarray) -> np.ndarray:
-        if self.coefficient_source == "projected":
-            return self.basis.coefficients(self._map.map(belief))
-        return self._coef.coefficients(belief)
+        try:
+            if self.coefficient_source == "projected":
+                return self.basis.coefficients(self._map.map(belief))
+            return self._coef.coefficients(belief)
+        except self._non_finite as err:
+            return self._exact_fallback(err).coefficients(belief)
+
+    def _exact_fallback(self, err: Exception) -> ExactMapper:
+        self.fallbacks += 1
+        log.warning("%s; using the exact computation for this belief (%d so far)", err,
+                    self.fallbacks)
+        if self._exact is None:
+            self._exact = ExactMapper(self.grid, self.sensor, self.metric, self.basis)
+        return self._exact
 
 
 def make_mapper(method: str, grid: Grid, sensor: Sensor, metric: str, basis=None,

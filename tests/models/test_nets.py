@@ -101,6 +101,40 @@ def test_network_mapper_coefficient_sources(dry_models, config, modality, metric
         NetworkMapper(grid, sensor, metric, basis, folder=dry_models, coefficients="exact")
 
 
+@pytest.mark.parametrize(("modality", "metric"), CASES, ids=lambda v: str(v))
+def test_network_mapper_computes_exactly_where_a_network_output_is_not_finite(
+        dry_models, config, modality, metric, rng, caplog):
+    """A network whose output is NaN (or infinite) on a belief never reaches the planner: that
+    belief's map and coefficients come from ``ExactMapper``, counted and logged; the next
+    finite output is the network's again."""
+    import torch
+
+    grid, sensor = config.grid_geometry, config.sensor_for(modality)
+    basis = basis_for(grid, sensor)
+    belief = random_belief(rng, grid.n, "peaked")
+    exact = ExactMapper(grid, sensor, metric, basis)
+    for source in ("network", "projected"):
+        net = NetworkMapper(grid, sensor, metric, basis, folder=dry_models, coefficients=source,
+                            symmetry="none")
+        want_map, want_coef = net.map(belief), net.coefficients(belief)
+        graphs = [net._map] + ([net._coef] if source == "network" else [])
+        real = [g._single for g in graphs]
+        for bad in (float("nan"), float("inf")):
+            for g, r in zip(graphs, real, strict=True):
+                g._single = lambda x, r=r, bad=bad: torch.full_like(r(x), bad)
+            with caplog.at_level("WARNING", logger="onboard.mappers"):
+                np.testing.assert_array_equal(net.map(belief), exact.map(belief))
+                np.testing.assert_array_equal(net.coefficients(belief),
+                                              exact.coefficients(belief))
+            assert "not finite" in caplog.text
+        assert net.fallbacks == 4
+        for g, r in zip(graphs, real, strict=True):
+            g._single = r
+        np.testing.assert_array_equal(net.map(belief), want_map)
+        np.testing.assert_array_equal(net.coefficients(belief), want_coef)
+        assert net.fallbacks == 4
+
+
 def test_se2_half_round_trip(config, rng):
     grid, sensor = config.grid_geometry, config.sensor_for("fov")
     basis = basis_for(grid, sensor)
@@ -263,7 +297,12 @@ def _feature_beliefs(rng, n=28):
     deep = np.zeros((n, n))
     deep.flat[rng.integers(n * n)] = 1.0
     deep.flat[rng.choice(n * n, 30, replace=False)] += 10.0 ** rng.uniform(-30, -12, 30)
-    return out + [tied, deep, np.full((n, n), 3.0)]
+    # A residual of float32 subnormals: its mass is under n^2 / float32's largest number, so
+    # dividing by it must come before scaling by n^2 (a fresh evaluation belief had one).
+    subnormal = np.zeros((n, n))
+    subnormal.flat[rng.integers(n * n)] = 1.0
+    subnormal.flat[rng.choice(n * n, 5, replace=False)] += 10.0 ** rng.uniform(-44, -39, 5)
+    return out + [tied, deep, subnormal, np.full((n, n), 3.0)]
 
 
 @pytest.mark.parametrize(("residual", "residual_linear"),
@@ -275,7 +314,7 @@ def test_numpy_features_match_the_torch_features(residual, residual_linear):
         want = features(torch.from_numpy(b32)[None]).numpy()
         got = features.numpy(b32)
         assert got.shape == want.shape == (1, features.channels, 28, 28)
-        assert got.dtype == np.float32
+        assert got.dtype == np.float32 and np.all(np.isfinite(got))
         # Float32 rounding: the sums' order and the log's implementation (a few ulp).
         np.testing.assert_allclose(got, want, rtol=2e-6, atol=1e-7)
 
