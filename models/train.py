@@ -220,11 +220,14 @@ warms up for two epochs, not four, and visits late beliefs once per epoch like t
         # 0.0108 -> 0.0082 with bfloat16 matrix units), bfloat16 only where the CPU has it
         # ("auto"; emulated, it was 26 times slower than float32 on an AVX2-only CPU), and 20
         # MSE warm-up epochs, not 12 (on that CPU, float32: 0.0110 -> 0.0100; 4 read worse,
-        # 28 too). ``SIZES_TRIED`` has the runs.
+        # 28 too). Fifteenth round: the late greedy beliefs twice per epoch (``late_repeat``;
+        # their error dominates): greedy 0.00994 -> 0.00937, on two more evaluation sets
+        # 0.00970 -> 0.00895 and 0.01100 -> 0.01106, in 3 KL epochs instead of 8. ``SIZES_TRIED``
+        # has the runs.
         return TrainSettings(epochs=80, coef_loss="kl", warmup_loss="mse", warmup_epochs=20,
                              warmup_lr=5e-4, lr=2e-4, schedule="cosine", canonical=True,
                              kl_l1_weight=0.01, precision="auto", loss_precision="auto",
-                             pca_init=True)
+                             pca_init=True, late_repeat=2)
     if kind == "coef":  # the KL phase diverged at 2e-3; late greedy beliefs twice per epoch
         # Fisher: two warm-up epochs, not four, mixture beliefs (``TrainSettings.mixtures``)
         # and no late repeats (its error is on early beliefs now; the card's tenth round).
@@ -725,8 +728,24 @@ ARCH_NOTES = {
 
 
 SIZES_TRIED = """\
-Fifteenth round: no network retrained; the coefficient networks' inference path, on the same
+Fifteenth round (the FOV coefficient network; the other five are the ninth, twelfth,
+thirteenth and fourteenth rounds'), and the coefficient networks' inference path, on the same
 AVX2-only CPU. Microseconds, medians of single-belief calls on one thread.
+
+- Two more fresh evaluation sets (`onboard evaluate --seed 1`, `--seed 2`, 100 greedy
+  searches each), the fourteenth round's networks: FOV coefficients 0.00970 and 0.01100
+  against seed 0's 0.00994, so level with the paper's 0.010, not under it; bearing Fisher
+  coefficients 0.00044 and 0.00041 (0.00038); bearing MI 0.0038 / 0.0035 (0.0036). In seed
+  2 one search (88) holds a fifth of the FOV error: four beliefs with 97-99.7 % of their mass
+  on one cell read D(phi~ || phi~_nn) 0.5-1.4 each; the 44 beliefs with a peak of 0.5 or
+  more hold 38 % of it, the 1 655 under 0.1 23 %.
+- FOV coefficients with the late greedy beliefs (step >= 10) twice per epoch
+  (``late_repeat=2``), otherwise the shipped recipe: MSE epochs 29 s against 21, so 3 KL
+  epochs in the time instead of 8; 825 s, validation D(phi~ || phi~_nn) 0.00455 against
+  0.00489; greedy evaluation seeds 0 / 1 / 2: 0.00937 / 0.00895 / 0.01106 against 0.00994 /
+  0.00970 / 0.01100 (mean 0.00979 against 0.01021). Shipped; the same architecture, so the
+  same time. Seed 2's concentrated beliefs are no better (search 88 0.26 of the error against
+  0.19).
 
 - The coefficient networks run with their small layers merged (``models.nets.FusedCoefNet``,
   kept): the belief's cosine coefficients one product with ``kron(D, D) / n`` instead of two
@@ -735,8 +754,8 @@ AVX2-only CPU. Microseconds, medians of single-belief calls on one thread.
   The same sums up to float32 rounding (tested against ``CoefNet``). The shipped Fisher
   architecture's graph alone, random weights: 537 -> 484 (float32 first layer), 527 -> 489
   (float16), 454 -> 411 (int8); about 0.045 ms off every variant tried. The shipped Fisher
-  call 0.73 -> 0.69 ms; bench Fisher 0.73 -> 0.70-0.72 ms, MI 0.43 -> 0.42, FOV 0.83-0.93
-  -> 0.83-0.93 (level: it has no skip and a small gate).
+  call 0.73 -> 0.69 ms; bench Fisher 0.73 -> 0.70-0.72 ms, MI 0.43 -> 0.42-0.44, FOV
+  0.83-0.93 -> 0.83-0.93 (level: no skip, and a small gate or none).
 - The numpy input features in fewer passes (both logs in one, the residual made in its own
   plane): 52 -> 46 alone, kept.
 - Where the Fisher call's 0.69 ms goes: the graph 0.49-0.53 ms alone, the rest 0.12 ms run
