@@ -277,6 +277,8 @@ class FusedCoefNet(nn.Module):
     flatten and a division); the second hidden layer and its gate are one layer of twice the
     width, split; and the output layer and the belief skip are one layer on their
     concatenated inputs. The same output up to float32 rounding (``tests/models/test_nets.py``).
+    It shares the encoder and first layer with ``net`` (they stop requiring gradients) and
+    copies the rest.
     """
 
     def __init__(self, net: CoefNet):
