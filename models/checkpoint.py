@@ -10,6 +10,7 @@ normalisation), ``fourier_order``, ``coef_mean`` / ``coef_scale`` (coefficient n
 
 from __future__ import annotations
 
+import logging
 import warnings
 from pathlib import Path
 
@@ -38,8 +39,11 @@ from models.nets import (
     strided_channels_last,
     subpixel_upsampling,
 )
+from models.runtime import RUNTIMES, onnx_graph
 from onboard.geometry import Grid
 from onboard.sensors import Sensor
+
+log = logging.getLogger(__name__)
 
 MODELS_DIR = Path(__file__).resolve().parent
 SYMMETRIES = ("none", "d4")  # Inference: the network as trained, or averaged over D4
@@ -315,9 +319,15 @@ class Inference:
     (``models.augment.symmetrised_log_maps`` / ``symmetrised_vectors``): one batch of eight,
     more accurate, 3-5 times the time of a single inference.
 
-    ``fp16_linear`` (default) runs the big fully connected layers with float16 weights, and
-    with ``int8_linear`` (default) the few big enough for it with int8 weights
-    (``half_linear``); ``raw`` is always the float32 eager network.
+    ``runtime`` picks what runs the graphs: ``"onnx"`` (ONNX Runtime, ``models.runtime``),
+    ``"torchscript"`` (frozen TorchScript graphs), or ``"auto"`` (default): ONNX Runtime, or
+    TorchScript where ONNX Runtime is missing or cannot take a network (logged). ``runtime``
+    is set to the one that does. ``fp16_linear`` (default) lets the big fully connected layers
+    take smaller weights: with ``int8_linear`` (default) the few of at least
+    ``INT8_MIN_WEIGHTS`` weights get int8 weights, on either runtime, and TorchScript runs the
+    other big ones with float16 weights (``half_linear``; ONNX Runtime keeps them float32).
+    Without ``fp16_linear`` every layer is float32. ``raw`` is always the float32 eager
+    network.
 
     A network trained on canonical beliefs (``canonical`` in the checkpoint,
     ``TrainSettings.canonical``) is always run on the belief moved to its canonical orientation,
@@ -333,9 +343,12 @@ class Inference:
     """
 
     def __init__(self, ckpt: dict, source: str = "checkpoint", symmetry: str = "none",
-                 fp16_linear: bool = True, int8_linear: bool = True):
+                 fp16_linear: bool = True, int8_linear: bool = True, runtime: str = "auto"):
         if symmetry not in SYMMETRIES:
             raise ValueError(f"symmetry must be one of {SYMMETRIES}, got {symmetry!r}")
+        if runtime not in RUNTIMES:
+            raise ValueError(f"runtime must be one of {RUNTIMES}, got {runtime!r}")
+        self.runtime = runtime
         self.ckpt = ckpt
         self.source = source
         self.symmetry = symmetry
@@ -383,22 +396,39 @@ class Inference:
         self.graph_module = graph_net  # the eager module the graphs are traced from
         if symmetry == "d4" and not self.canonical:
             views = self.features(one).expand(8, -1, -1, -1).contiguous()
-            self._views = inference_graph(graph_net, views, fp16_linear, int8_linear)
+            self._views = self._graph(graph_net, views)
         else:
-            self._single = inference_graph(graph_net, self._input_np(one[0].numpy()),
-                                           fp16_linear, int8_linear)
+            self._single = self._graph(graph_net, self._input_np(one[0].numpy()))
         self._back = self._move_back_tables() if self.canonical else None
         if self.canonical:
             self._perm = grid_permutations(self.n)
 
+    def _graph(self, module: torch.nn.Module, example: torch.Tensor):
+        """The graph of ``module`` on inputs shaped like ``example``, on ``self.runtime``
+        (settling ``"auto"``)."""
+        if self.runtime != "torchscript":
+            try:
+                int8 = self.fp16_linear and self.int8_linear
+                graph = onnx_graph(module, example, INT8_MIN_WEIGHTS if int8 else None)
+                self.runtime = "onnx"
+                return graph
+            except Exception as err:  # noqa: BLE001 - any failure to export or load falls back
+                if self.runtime == "onnx":
+                    raise
+                log.warning("%s: ONNX Runtime cannot run this network (%s: %s); running it "
+                            "on TorchScript", self.source, type(err).__name__, err)
+                self.runtime = "torchscript"
+        return inference_graph(module, example, self.fp16_linear, self.int8_linear)
+
     @classmethod
     def load(cls, path: Path, grid: Grid, sensor: Sensor, metric: str | None = None,
              fourier_order: int | None = None, symmetry: str = "none",
-             fp16_linear: bool = True, int8_linear: bool = True) -> Inference:
+             fp16_linear: bool = True, int8_linear: bool = True,
+             runtime: str = "auto") -> Inference:
         ckpt = read_checkpoint(path)
         check_compatible(ckpt, grid, sensor, metric, fourier_order, source=str(path))
         return cls(ckpt, source=str(path), symmetry=symmetry, fp16_linear=fp16_linear,
-                   int8_linear=int8_linear)
+                   int8_linear=int8_linear, runtime=runtime)
 
     def _belief_np(self, belief: np.ndarray) -> np.ndarray:
         """A float32 copy of one belief, shape checked (a copy: torch wants writable memory)."""

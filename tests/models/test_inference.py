@@ -1,7 +1,8 @@
-"""``Inference`` runs frozen TorchScript graphs; they must compute exactly what the eager
-network computes, single pass and D4-averaged, on fresh random beliefs; with float16 weights in
-the fully connected layers (the default), what the eager network computes with its weights
-rounded so."""
+"""``Inference(runtime="torchscript")`` runs frozen TorchScript graphs; they must compute
+exactly what the eager network computes, single pass and D4-averaged, on fresh random beliefs;
+with float16 weights in the fully connected layers (the default), what the eager network
+computes with its weights rounded so. (ONNX Runtime, the default where installed, is checked
+against this path in ``test_runtime.py``.)"""
 
 import copy
 
@@ -19,7 +20,8 @@ def _load(dry_models, config, modality, metric, kind, symmetry, fp16_linear=Fals
           int8_linear=False):
     path = checkpoint_path(modality, metric, kind, dry_models)
     return Inference.load(path, config.grid_geometry, config.sensor_for(modality), metric,
-                          symmetry=symmetry, fp16_linear=fp16_linear, int8_linear=int8_linear)
+                          symmetry=symmetry, fp16_linear=fp16_linear, int8_linear=int8_linear,
+                          runtime="torchscript")
 
 
 def _rounded(net: torch.nn.Module) -> torch.nn.Module:
@@ -84,7 +86,8 @@ def test_fp16_linear_inference_equals_the_eager_network_with_rounded_weights(
             ckpt["state_dict"][key] = torch.randn(w.shape, generator=gen) / w.shape[1] ** 0.5
     assert any(w.ndim == 2 and w.numel() >= FP16_MIN_WEIGHTS
                for w in ckpt["state_dict"].values()) or kind == "map"
-    net = Inference(ckpt, symmetry=symmetry, fp16_linear=True, int8_linear=False)
+    net = Inference(ckpt, symmetry=symmetry, fp16_linear=True, int8_linear=False,
+                    runtime="torchscript")
     rounded = _rounded(net.graph_module)
     rng = np.random.default_rng()
 
