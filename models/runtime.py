@@ -72,22 +72,21 @@ def big_layers(model, min_weights: int) -> list[str]:
             and any(sizes.get(name, 0) >= min_weights for name in node.input)]
 
 
-class _DropRecords(logging.Filter):
-    def __init__(self, prefix: str):
-        super().__init__()
-        self.prefix = prefix
+class _QuantiserRecords(logging.Filter):
+    """Drops the records below ERROR that ONNX Runtime's quantiser logs on the root logger:
+    a line per tensor at INFO, and advice to run its shape pre-processing, which the exported
+    graphs do not need (their shapes are static)."""
 
     def filter(self, record: logging.LogRecord) -> bool:
-        return not str(record.msg).startswith(self.prefix)
+        path = Path(record.pathname).parts
+        return record.levelno >= logging.ERROR or not (
+            "onnxruntime" in path and "quantization" in path)
 
 
 @contextlib.contextmanager
-def _quiet_root(prefix: str):
-    """Drop the root logger's records starting with ``prefix`` (the quantiser's advice to
-    run its shape pre-processing, which the exported graphs do not need: their shapes are
-    static)."""
+def _quiet_quantiser():
     root = logging.getLogger()
-    drop = _DropRecords(prefix)
+    drop = _QuantiserRecords()
     root.addFilter(drop)
     try:
         yield
@@ -108,7 +107,7 @@ def quantized(model, min_weights: int):
     # The quantiser turns a Gemm into MatMul + Add first and quantises the MatMul, named after
     # the Gemm.
     targets = [f"{name}_MatMul" for name in names] + names
-    with tempfile.TemporaryDirectory() as folder, _quiet_root("Please consider"):
+    with tempfile.TemporaryDirectory() as folder, _quiet_quantiser():
         out = Path(folder) / "int8.onnx"
         quantize_dynamic(model, out, op_types_to_quantize=["MatMul"], per_channel=True,
                          weight_type=QuantType.QUInt8, nodes_to_quantize=targets)

@@ -110,13 +110,15 @@ def test_int8_layer_computes_its_integer_arithmetic_exactly():
         assert np.abs(got - exact).max() > 1e-4 * np.abs(exact).max()
 
 
-def test_onnx_graph_puts_only_the_big_layers_in_int8():
+def test_onnx_graph_puts_only_the_big_layers_in_int8(caplog):
     module = torch.nn.Sequential(torch.nn.Linear(50, 40), torch.nn.ReLU(),
                                  torch.nn.Linear(40, 2000))
     model = runtime.export(module, torch.zeros(1, 50))
     assert len(runtime.big_layers(model, 80_000)) == 1
-    graph = runtime.onnx_graph(module, torch.zeros(1, 50), int8_min_weights=80_000)
+    with caplog.at_level(logging.DEBUG):
+        graph = runtime.onnx_graph(module, torch.zeros(1, 50), int8_min_weights=80_000)
     assert graph.int8_layers == 1
+    assert not caplog.records  # the quantiser's line per tensor is not the service's log
     x = torch.randn(4, 50)[:1]
     with torch.inference_mode():
         want = module(x)
