@@ -1,23 +1,29 @@
 """ONNX Runtime for the inference graphs: a network exported at load, run on one thread.
 
 On one belief a network is a few dozen small operators, and a call costs mostly their fixed
-overhead; ONNX Runtime's per-operator overhead is a fraction of TorchScript's. Measured on the
-six shipped networks, graph alone (features in, output out), single-threaded, median ms on an
-AMD EPYC with AVX-512 VNNI: maps 0.28 / 0.32 / 0.31 against 0.65 / 0.72 / 0.59 for the frozen
-TorchScript graphs, coefficients 0.25 / 0.11 / 0.16 against 0.57 / 0.28 / 0.34
-(``models/README.md``, Time).
+overhead; ONNX Runtime's per-operator overhead is a fraction of TorchScript's. Graph alone
+(features in, output out) on the six shipped networks, single-threaded, median ms, the two
+runtimes alternated in blocks in one process, on an AMD EPYC with AVX-512 VNNI: maps (bearing
+Fisher, bearing MI, FOV) 0.16 / 0.20-0.23 / 0.22-0.28 against 0.34 / 0.42-0.48 / 0.41-0.53
+for the frozen TorchScript graphs, coefficients 0.15 / 0.07-0.10 / 0.16-0.22 against
+0.29-0.30 / 0.14-0.19 / 0.20-0.29; the whole call, as ``Inference`` makes it, 0.57-0.80 of
+TorchScript's (``models/README.md``, Time).
 
 The ``.pt`` checkpoint stays the only source of the weights: the graph is exported in memory
-when a network is loaded (about 0.1 s), with the TorchScript-based exporter (``dynamo=False``;
-the networks have no data-dependent control flow, so the trace is the whole computation).
+when a network is loaded (0.1-0.3 s; 1.4 s for the quantised FOV coefficient network), with
+the TorchScript-based exporter (``dynamo=False``; the networks have no data-dependent control
+flow, so the trace is the whole computation).
 
 Fully connected layers with at least ``int8_min_weights`` weights (only the FOV coefficient
 network's output layer, 2.6 M) get int8 weights: ONNX Runtime's dynamic quantisation, one
 scale and zero point per output column, the input rounded over 8 bits at each call. Weights
-are unsigned (``QUInt8``): the u8 x u8 kernel sums in 32 bits on every x86 CPU, where the
-u8 x s8 one sums pairs of products in saturating 16 bits on CPUs without VNNI, and the
-asymmetric range rounds the weights finer (RMS error of the FOV coefficient graph's output
-0.0135 against 0.0190 with signed weights, on one belief). Every other layer stays float32.
+are unsigned (``QUInt8``): ONNX Runtime's u8 x s8 kernel sums pairs of products in
+saturating 16 bits on x86 CPUs without VNNI, its u8 x u8 kernel does not
+(``tests/models/test_runtime.py`` checks the integer sums exactly on the CPU it runs on), and
+the asymmetric range rounds the weights finer: RMS error of the FOV coefficient graph's output
+0.0135 against 0.0190 with signed weights, on one belief. Signed weights ran that layer about
+a fifth faster on the VNNI CPU (90-110 against 116-144 us, profiled). Every other layer stays
+float32.
 """
 
 from __future__ import annotations
