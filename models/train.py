@@ -728,6 +728,33 @@ ARCH_NOTES = {
 
 
 SIZES_TRIED = """\
+Sixteenth round: no network retrained; the inference graphs on ONNX Runtime
+(``models.runtime``), on an AMD EPYC with AVX-512 VNNI and native bfloat16 (the last three
+stops' CPU was AVX2-only). Medians of single-belief calls on one thread, ONNX Runtime and
+TorchScript alternated in blocks of 150 calls in one process (two runs).
+
+- Whole calls (``Inference`` as the service makes them), maps bearing Fisher / bearing MI /
+  FOV: 0.26 / 0.35-0.37 / 0.48-0.58 ms against 0.44-0.45 / 0.52-0.60 / 0.70-0.79;
+  coefficients 0.33-0.34 / 0.17-0.22 / 0.31-0.40 against 0.44-0.45 / 0.26-0.33 / 0.39-0.53
+  (0.57-0.80 of TorchScript's). Graphs alone 0.07-0.28 ms against 0.14-0.53. Bench (three
+  runs): maps 0.26-0.33 / 0.25-0.28 / 0.41-0.61 ms, coefficients 0.25-0.42 / 0.17 /
+  0.32-0.46, against 0.46 / 0.45 / 0.66 and 0.41-0.62 / 0.26 / 0.40-0.41 with TorchScript at
+  the start of this stop.
+- The FOV coefficient network's 256 x 10 115 output layer in int8, ONNX Runtime's dynamic
+  quantisation per output column: unsigned weights (kept) 116-144 us for the layer
+  (profiled), RMS error of the graph's output 0.0135 on the example belief; signed 90-110 us,
+  0.0190 (TorchScript's fbgemm int8 layer 0.0183), and its u8 x s8 kernel saturates on CPUs
+  without VNNI; the layer in float32: the graph 0.23 ms against about 0.20. Greedy
+  evaluation seeds 0 / 1 / 2: 0.00908 / 0.00860 / 0.01062 against TorchScript's 0.00937 /
+  0.00895 / 0.01106 (its signed int8 weights). The first hidden layer in int8 too: 11 against
+  17-18 us (profiled); not taken, for 7 us.
+- Bearing Fisher coefficients: every layer float32 on ONNX Runtime (TorchScript ran the
+  812 k-weight first layer with float16 weights): 0.000383 on seed 0, as before.
+- Where the FOV coefficient call's 0.32 ms goes (in place, 1 800 calls): the graph 0.20 (the
+  int8 output layer 0.12, the encoder's three convolutions 0.03, the first hidden layer
+  0.02), the move back to the full SE(2) array (one gather of 41 650 doubles) 0.07, the
+  canonical element, the move and the features 0.04.
+
 Fifteenth round (the FOV coefficient network; the other five are the ninth, twelfth,
 thirteenth and fourteenth rounds'), and the coefficient networks' inference path, on the same
 AVX2-only CPU. Microseconds, medians of single-belief calls on one thread.
