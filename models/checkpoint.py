@@ -371,8 +371,8 @@ class Inference:
             raise ValueError(f"symmetry 'd4' needs FOV headings divisible by 4, {self.source} "
                              f"has {self.headings} (use symmetry 'none')")
         # The inference path computes the input features in numpy (``BeliefFeatures.numpy``)
-        # and runs one frozen graph: features -> output, for the single pass or for the batch
-        # of eight D4 views (``raw`` keeps the eager network for batches of any size).
+        # and runs one graph (``_graph``): features -> output, for the single pass or for the
+        # batch of eight D4 views (``raw`` keeps the eager network for batches of any size).
         one = torch.full((1, self.n, self.n), 1.0 / self.n**2)
         self.canonical = bool(ckpt.get("canonical", False))  # absent before canonical networks
         self.fp16_linear = fp16_linear
@@ -412,7 +412,7 @@ class Inference:
                 graph = onnx_graph(module, example, INT8_MIN_WEIGHTS if int8 else None)
                 self.runtime = "onnx"
                 return graph
-            except Exception as err:  # noqa: BLE001 - any failure to export or load falls back
+            except Exception as err:  # whatever fails to export or load falls back
                 if self.runtime == "onnx":
                     raise
                 log.warning("%s: ONNX Runtime cannot run this network (%s: %s); running it "

@@ -134,6 +134,8 @@ class NetworkMapper:
         if self.coefficient_source == "network":
             self._coef = Inference.load(checkpoint_path(m, k, "coef", folder), grid, sensor, k,
                                         order, self.symmetry)
+        log.info("%s / %s networks run on %s", m, k, ", ".join(
+            f"{net.kind} {net.runtime}" for net in (self._map, self._coef) if net is not None))
 
     def map(self, belief: np.ndarray) -> np.ndarray:
         try:
