@@ -233,14 +233,22 @@ def _store(folder: Path, data: dict[str, np.ndarray], spec_text: str) -> None:
 
 def load_or_generate(spec: DataSpec, workers: int = 2, progress: bool = True,
                      cache: bool = True) -> dict[str, np.ndarray]:
-    """The data set of ``spec`` from the cache (memory-mapped), generating it if absent."""
+    """The data set of ``spec`` from the cache (memory-mapped), generating it if absent.
+
+    A set generated here comes back memory-mapped from the cache it was just stored in, like
+    a cached one, not as the arrays in memory: an FOV training set's maps alone take 5 GB,
+    and a fresh FOV coefficient run that kept them beside its prepared KL targets went past
+    the 24 GB of the development machine (killed for memory) where the same run on the
+    cached data peaks at 16 GB."""
     folder = data_dir() / spec.key()
     if cache and (hit := _cached(folder)) is not None:
         return hit
     data = generate(spec, workers=workers, progress=progress)
-    if cache:
-        _store(folder, data, json.dumps(asdict(spec), indent=1, default=str))
-    return data
+    if not cache:
+        return data
+    _store(folder, data, json.dumps(asdict(spec), indent=1, default=str))
+    del data
+    return _cached(folder)
 
 
 # Mixtures: beliefs concentrated on one cell *early*, the rest of their mass still spread as
@@ -305,6 +313,8 @@ def load_or_make_mixtures(spec: DataSpec, data: dict, rows: np.ndarray, count: i
     out = {k: np.stack([r[k] for r in out_rows]) for k in out_rows[0]}
     out["search"] = (-1 - np.arange(count)).astype(np.int32)
     out["controller"] = np.asarray(data["controller"])[pick][source].astype(np.int8)
-    if cache:
-        _store(folder, out, blob)
-    return out
+    if not cache:
+        return out
+    _store(folder, out, blob)
+    del out
+    return _cached(folder)  # memory-mapped, as ``load_or_generate`` returns a fresh set

@@ -38,12 +38,21 @@ def test_other_seed_or_purpose_gives_other_searches():
 
 
 def test_cache_round_trip(data_dir):
+    """A freshly generated set comes back memory-mapped from its cache (not held in memory
+    beside it), the same arrays as generated, and a second load reads the same cache."""
     spec = DataSpec.make(GRID, BearingSensor(), seed=1, counts={"random": 2}, steps=2)
     fresh = load_or_generate(spec, workers=1, progress=False)
     assert (data_dir / spec.key() / "spec.json").is_file()
+    assert all(isinstance(v, np.memmap) for v in fresh.values())
+    in_memory = generate(spec, workers=1, progress=False)
     cached = load_or_generate(spec, workers=1, progress=False)
+    assert set(fresh) == set(in_memory) == set(cached)
     for k in fresh:
+        np.testing.assert_array_equal(fresh[k], in_memory[k])
         np.testing.assert_array_equal(fresh[k], cached[k])
+    assert not any(isinstance(v, np.memmap)
+                   for v in load_or_generate(spec, workers=1, progress=False,
+                                             cache=False).values())
 
 
 @pytest.mark.parametrize("sensor", [BearingSensor(), FovSensor()], ids=["bearing", "fov"])
