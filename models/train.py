@@ -222,8 +222,10 @@ warms up for two epochs, not four, and visits late beliefs once per epoch like t
         # MSE warm-up epochs, not 12 (on that CPU, float32: 0.0110 -> 0.0100; 4 read worse,
         # 28 too). Fifteenth round: the late greedy beliefs twice per epoch (``late_repeat``;
         # their error dominates): greedy 0.00994 -> 0.00937, on two more evaluation sets
-        # 0.00970 -> 0.00895 and 0.01100 -> 0.01106, in 3 KL epochs instead of 8. ``SIZES_TRIED``
-        # has the runs.
+        # 0.00970 -> 0.00895 and 0.01100 -> 0.01106, in 3 KL epochs instead of 8. Sixteenth
+        # round: the same recipe where bfloat16 is native holds 10 KL epochs (0.00908 ->
+        # 0.00816, seeds 1 / 2 0.00860 -> 0.00792, 0.01062 -> 0.00913). ``SIZES_TRIED`` has
+        # the runs.
         return TrainSettings(epochs=80, coef_loss="kl", warmup_loss="mse", warmup_epochs=20,
                              warmup_lr=5e-4, lr=2e-4, schedule="cosine", canonical=True,
                              kl_l1_weight=0.01, precision="auto", loss_precision="auto",
@@ -728,8 +730,10 @@ ARCH_NOTES = {
 
 
 SIZES_TRIED = """\
-Sixteenth round: no network retrained; the inference graphs on ONNX Runtime
-(``models.runtime``), on an AMD EPYC with AVX-512 VNNI and native bfloat16 (the last three
+Sixteenth round (the FOV coefficient network; the other five are the eighth (FOV map),
+ninth (bearing maps), twelfth (bearing Fisher coefficients) and fourteenth (bearing MI
+coefficients) rounds'), and the inference graphs on ONNX Runtime (``models.runtime``), on an
+AMD EPYC with AVX-512 VNNI and native bfloat16 (the last three
 stops' CPU was AVX2-only). Medians of single-belief calls on one thread, ONNX Runtime and
 TorchScript alternated in blocks of 150 calls in one process (two runs).
 
@@ -744,12 +748,21 @@ TorchScript alternated in blocks of 150 calls in one process (two runs).
   quantisation per output column: unsigned weights (kept) 116-144 us for the layer
   (profiled), RMS error of the graph's output 0.0135 on the example belief; signed 90-110 us,
   0.0190 (TorchScript's fbgemm int8 layer 0.0183), and its u8 x s8 kernel saturates on CPUs
-  without VNNI; the layer in float32: the graph 0.23 ms against about 0.20. Greedy
-  evaluation seeds 0 / 1 / 2: 0.00908 / 0.00860 / 0.01062 against TorchScript's 0.00937 /
-  0.00895 / 0.01106 (its signed int8 weights). The first hidden layer in int8 too: 11 against
-  17-18 us (profiled); not taken, for 7 us.
+  without VNNI; the layer in float32: the graph 0.23 ms against about 0.20. On the
+  fifteenth round's weights, greedy evaluation seeds 0 / 1 / 2: 0.00908 / 0.00860 / 0.01062
+  against TorchScript's 0.00937 / 0.00895 / 0.01106 (its signed int8 weights). The first
+  hidden layer in int8 too: 11 against 17-18 us (profiled); not taken, for 7 us.
 - Bearing Fisher coefficients: every layer float32 on ONNX Runtime (TorchScript ran the
   812 k-weight first layer with float16 weights): 0.000383 on seed 0, as before.
+- The FOV coefficient network retrained with the shipped recipe, unchanged: on this CPU
+  ``precision: auto`` trains it in bfloat16 (native here), so the 840 s hold 10 KL epochs
+  instead of the AVX2 CPU's 3 (MSE epochs 18-20 s against 29, KL epochs 33-42 s); 824 s,
+  validation D(phi~ || phi~_nn) 0.00412 against 0.00455; greedy evaluation seeds 0 / 1 / 2
+  0.00816 / 0.00792 / 0.00913 against 0.00908 / 0.00860 / 0.01062 (the fifteenth round's
+  weights on ONNX Runtime). Shipped. Its first try was killed for memory at 24 GB: it had
+  generated its data in the same process and kept it in memory beside the prepared KL
+  targets (``models.data.load_or_generate`` now returns the cached, memory-mapped copy; the
+  run peaks at 16 GB).
 - Where the FOV coefficient call's 0.32 ms goes (in place, 1 800 calls): the graph 0.20 (the
   int8 output layer 0.12, the encoder's three convolutions 0.03, the first hidden layer
   0.02), the move back to the full SE(2) array (one gather of 41 650 doubles) 0.07, the
