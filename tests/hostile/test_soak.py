@@ -38,7 +38,9 @@ def test_soak_with_loss_and_latency(tmp_path):
         link=LinkFaultConfig(loss_pct=3.0, latency_ms=40.0, jitter_ms=20.0, garbage_rate_hz=0.5),
         radio=RadioFaultConfig(outlier_prob=0.02, nan_prob=0.02, garbage_rate_hz=0.5),
     )
-    bridge = make_bridge(radio_port, speedup=SPEEDUP, faults=faults)
+    # The clock starts once the service is built: starting its planning worker takes seconds
+    # of wall time, which at this speed-up would be a minute of simulated flight.
+    bridge = make_bridge(radio_port, speedup=SPEEDUP, faults=faults, start=False)
     service = None
     samples = []
     sent_while = {"engaged": 0, "not_engaged": 0, "after_change": 0}
@@ -46,6 +48,7 @@ def test_soak_with_loss_and_latency(tmp_path):
         from onboard.service import Service
 
         service = Service(service_config(bridge, radio_port, tmp_path, mission="soak"))
+        bridge.start()
         p = service.pipeline
         send = service._send
 
