@@ -11,6 +11,8 @@ from __future__ import annotations
 import json
 import logging
 import multiprocessing
+import multiprocessing.connection
+import os
 import queue
 import threading
 import time
@@ -60,7 +62,24 @@ def build_planner(config: Config, mapper):
 _WORKER: dict = {}
 
 
+def _exit_with_parent() -> None:
+    """End this worker process when the service that spawned it dies: a service killed
+    outright (``kill -9``, the out-of-memory killer) never shuts its pool down, and its worker
+    would otherwise wait on the pool's queue for good, networks loaded, one more at every
+    restart."""
+    parent = multiprocessing.parent_process()
+    if parent is None:
+        return
+
+    def watch() -> None:
+        multiprocessing.connection.wait([parent.sentinel])
+        os._exit(0)
+
+    threading.Thread(target=watch, name="parent-watch", daemon=True).start()
+
+
 def _init_planning_worker(config: Config) -> None:
+    _exit_with_parent()
     logging.basicConfig(
         level=config.logging.level,
         format="%(asctime)s %(levelname)s %(name)s[planner]: %(message)s",

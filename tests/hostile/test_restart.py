@@ -11,6 +11,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import yaml
 
@@ -33,6 +34,27 @@ def _stop(proc, sig=signal.SIGTERM, timeout_s=15.0):
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait(timeout=5)
+
+
+def _children(pid: int) -> list[int]:
+    """Process ids whose parent is ``pid`` (from ``/proc``)."""
+    out = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[1]) == pid:
+            out.append(int(stat.parent.name))
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
 
 
 def test_kill_9_mid_search_then_resume_and_converge(tmp_path):
@@ -65,9 +87,13 @@ def test_kill_9_mid_search_then_resume_and_converge(tmp_path):
         first = subprocess.Popen(run, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         assert wait_until(lambda: (c := _latest(ck_path)) is not None and c.ever_engaged
                           and len(c.meas_t_ms) >= 30, 60.0, 0.1), "no engaged checkpoint"
+        workers = _children(first.pid)  # its planning worker
+        assert workers, "the service has no planning worker"
         os.kill(first.pid, signal.SIGKILL)  # no chance to write anything more
         first.wait(timeout=10)
         assert first.returncode == -signal.SIGKILL
+        # The orphaned worker ends by itself (it watches its parent), not one more per restart.
+        assert wait_until(lambda: not any(_alive(w) for w in workers), 10.0, 0.1), workers
         last = checkpoint.load(ck_path)  # the last checkpoint before the crash
         shutil.copy(ck_path, tmp_path / "last.npz")
         assert not (ck_path.parent / "summary.json").exists()  # it really died mid-flight
