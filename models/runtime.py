@@ -38,8 +38,6 @@ from pathlib import Path
 import numpy as np
 import torch
 
-log = logging.getLogger(__name__)
-
 RUNTIMES = ("auto", "onnx", "torchscript")
 OPSET = 17
 
@@ -129,7 +127,7 @@ class OnnxGraph:
     a torch tensor in, a torch tensor out, so that it stands in for a frozen TorchScript
     graph. ``int8_layers`` counts the layers with int8 weights."""
 
-    def __init__(self, model, int8_layers: int = 0):
+    def __init__(self, model):
         _, ort = _modules()
         options = ort.SessionOptions()
         options.intra_op_num_threads = 1
@@ -142,7 +140,7 @@ class OnnxGraph:
         # ``run`` with named outputs and a RunOptions made once costs a few microseconds less
         # than ``run(None, ...)``.
         self._run_options = ort.RunOptions()
-        self.int8_layers = int8_layers
+        self.int8_layers = sum(node.op_type == "MatMulInteger" for node in model.graph.node)
 
     def run(self, x: np.ndarray) -> np.ndarray:
         return self._session.run(self._outputs, {"x": x}, self._run_options)[0]
@@ -157,8 +155,6 @@ def onnx_graph(module: torch.nn.Module, example: torch.Tensor,
     in int8 (None: none), in an ``OnnxGraph``. Raises ``RuntimeUnavailable`` without ONNX
     Runtime."""
     model = export(module, example)
-    int8 = 0
     if int8_min_weights is not None:
-        int8 = len(big_layers(model, int8_min_weights))
         model = quantized(model, int8_min_weights)
-    return OnnxGraph(model, int8)
+    return OnnxGraph(model)

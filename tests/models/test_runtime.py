@@ -97,7 +97,8 @@ def test_int8_layer_computes_its_integer_arithmetic_exactly():
     example = torch.zeros(1, rows)
     model = runtime.quantized(runtime.export(module, example), layer.weight.numel())
     parts = _int8_parts(model)
-    graph = runtime.OnnxGraph(model, 1)
+    graph = runtime.OnnxGraph(model)
+    assert graph.int8_layers == 1
     w_hat = (parts["w"].astype(np.float64) - parts["w_zp"]) * parts["w_scale"]
     assert np.abs(w_hat - layer.weight.detach().numpy().T).max() <= 0.5001 * parts["w_scale"].max()
     for _ in range(3):
