@@ -51,7 +51,11 @@ radio:
   future_s: 1.0                # readings this far ahead of the newest pose: rejected
   pending_max: 64              # readings waiting for the pose after them
 
-rates: {target_hz: 10.0, feedback_hz: 1.0, statustext_period_s: 10.0}
+rates:
+  target_hz: 10.0
+  feedback_hz: 1.0
+  statustext_period_s: 10.0
+  target_max_age_s: 0.3        # a target not sent within this (vehicle time) is dropped
 
 safety:
   geofence_margin_m: 5.0       # targets are clamped into the field minus this margin
@@ -60,6 +64,7 @@ safety:
   max_altitude_m: 60.0
   stale_position_s: 1.0       # no position for this long: stop commanding, latch
   heartbeat_timeout_s: 3.0
+  health_timeout_s: 3.0        # estimator and GPS_RAW_INT reports older than this: no engaging
 
 autonomy:                      # all off: the operator arms, takes off and selects GUIDED
   set_mode: false

@@ -13,6 +13,8 @@ import importlib
 import logging
 import sys
 
+from onboard.commands.args import join_negative_values
+
 COMMANDS = {
     "map": "onboard.commands.map_cmd",
     "bench": "onboard.commands.bench",
@@ -42,7 +44,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
+    argv = sys.argv[1:] if argv is None else list(argv)
+    args = parser.parse_args(join_negative_values(parser, argv))
     logging.basicConfig(
         level=logging.DEBUG if args.verbose else logging.INFO,
         format="%(asctime)s %(levelname)s %(name)s: %(message)s",

@@ -145,9 +145,12 @@ class RatesConfig:
     target_hz: float = 10.0
     feedback_hz: float = 1.0
     statustext_period_s: float = 10.0
+    # A position target not on the wire within this long (a stalled or reconnecting link) is
+    # dropped, never sent late.
+    target_max_age_s: float = 0.3
 
     def __post_init__(self):
-        _positive(self, "target_hz", "feedback_hz", "statustext_period_s")
+        _positive(self, "target_hz", "feedback_hz", "statustext_period_s", "target_max_age_s")
         if self.target_hz < 10.0:
             raise ValueError(f"target_hz must be >= 10 (PX4 needs > 2 Hz), got {self.target_hz!r}")
 
@@ -162,9 +165,13 @@ class SafetyConfig:
     max_altitude_m: float = 60.0
     stale_position_s: float = 1.0
     heartbeat_timeout_s: float = 3.0
+    # Estimator (EKF_STATUS_REPORT / ESTIMATOR_STATUS) and GPS_RAW_INT reports older than
+    # this count as missing, and missing health blocks engagement.
+    health_timeout_s: float = 3.0
 
     def __post_init__(self):
-        _positive(self, "stale_position_s", "heartbeat_timeout_s", "min_altitude_m")
+        _positive(self, "stale_position_s", "heartbeat_timeout_s", "health_timeout_s",
+                  "min_altitude_m")  # fmt: skip
         if self.geofence_margin_m < 0:
             raise ValueError(f"geofence_margin_m must be >= 0, got {self.geofence_margin_m!r}")
         if not self.min_altitude_m <= self.altitude_m <= self.max_altitude_m:

@@ -5,10 +5,10 @@ States:
 - ``waiting``: no fresh heartbeat or position from the autopilot yet.
 - ``ready``: the vehicle is known; the service is not commanding.
 - ``engaged``: armed, airborne, in the guided mode (ArduPilot GUIDED, PX4 OFFBOARD), fresh
-  position, healthy estimator: targets stream.
-- ``disengaged``: something broke engagement (mode change, disarm, stale position, bad
-  estimator, lost heartbeat). Latched: the service engages again only after the operator
-  selects the guided mode anew (the vehicle is seen out of guided, then in it).
+  position, fresh and healthy estimator and GPS reports: targets stream.
+- ``disengaged``: something broke engagement (mode change, disarm, stale position, bad or
+  missing estimator report, lost heartbeat). Latched: the service engages again only after the
+  operator selects the guided mode anew (the vehicle is seen out of guided, then in it).
 
 The machine is a pure function of the observed conditions, so that replaying a log goes
 through the same transitions.
@@ -36,7 +36,9 @@ class Conditions:
     airborne: bool
     guided: bool
     position_fresh: bool
-    estimator_ok: bool
+    # Why navigation cannot be trusted ("no EKF_STATUS_REPORT", "bad estimator", ...); empty
+    # when the estimator and GPS reports are fresh and good.
+    health: tuple[str, ...] = ()
 
     def blockers(self) -> list[str]:
         out = []
@@ -48,8 +50,7 @@ class Conditions:
             out.append("not in guided mode")
         if not self.position_fresh:
             out.append("stale position")
-        if not self.estimator_ok:
-            out.append("bad estimator")
+        out.extend(self.health)
         return out
 
 

@@ -23,6 +23,7 @@ from onboard.config import Config
 from onboard.engagement import Conditions, Engagement, State
 from onboard.mavlink import codec
 from onboard.mavlink.codec import mavlink
+from onboard.mavlink.streams import StreamRequester, encode_request
 from onboard.planning.base import Planner, Waypoint
 from onboard.radio.wire import BearingReading, FovReading, Reading, WireError, decode_json
 from onboard.sensors import FovSensor, Pose
@@ -33,6 +34,10 @@ log = logging.getLogger("onboard.service")
 # How far ahead of "now" along the plan the streamed target sits (s): a carrot for the
 # autopilot's position controller, one waypoint spacing.
 TARGET_LEAD_S = 1.0
+# Local seconds a requested message may be absent before the operator is told, and how often
+# the list is repeated while it stays incomplete.
+MISSING_GRACE_S = 3.0
+MISSING_REPEAT_S = 30.0
 
 
 @dataclass(frozen=True)
@@ -107,7 +112,15 @@ class Pipeline:
         self._next_feedback_ms = 0
         self._next_statustext_ms = 0
         self._next_autonomy_ms = 0
-        self._streams_requested = False
+        self.streams: StreamRequester | None = None  # made once the autopilot is known
+        self._missing: tuple[str, ...] = ()
+        self._missing_said_s = -math.inf
+        self._heartbeat_known = False
+        self._blockers_said: tuple[str, ...] = ()
+        # Bumped at every engagement transition: a queued target made under an earlier state
+        # is dropped by the link instead of being sent late.
+        self.epoch = 0
+        self._local_s = 0.0  # the local time of the current tick
 
     # -- inputs ----------------------------------------------------------------------------
 
@@ -125,7 +138,13 @@ class Pipeline:
             return
         if not self.vehicle.is_autopilot(msg):
             return
-        if self.vehicle.handle(msg, local_s) == "GLOBAL_POSITION_INT":
+        understood = self.vehicle.handle(msg, local_s)
+        if self.streams is not None:
+            now_ms = self.vehicle.clock.now_ms(local_s)
+            self.streams.observe(kind, None if now_ms is None else now_ms / 1000.0)
+            if kind == "COMMAND_ACK":
+                self.streams.on_ack(msg.command, msg.result)
+        if understood == "GLOBAL_POSITION_INT":
             self._retry_pending()
 
     def on_datagram(self, data: bytes, local_s: float) -> None:
@@ -218,11 +237,9 @@ class Pipeline:
     def conditions(self, local_s: float) -> Conditions:
         st = self.vehicle.status
         hb = st.heartbeat
+        safety = self.config.safety
         known = hb is not None and self.vehicle.heartbeat_age_ms(local_s) <= (
-            self.config.safety.heartbeat_timeout_s * 1000
-        )
-        estimator_ok = (
-            st.ekf_ok if st.ekf_ok is not None else (st.gps_fix is None or st.gps_fix >= 3)
+            safety.heartbeat_timeout_s * 1000
         )
         return Conditions(
             vehicle_known=known,
@@ -230,28 +247,35 @@ class Pipeline:
             airborne=self.vehicle.airborne,
             guided=bool(hb and hb.guided),
             position_fresh=self.vehicle.position_age_ms(local_s)
-            <= self.config.safety.stale_position_s * 1000,
-            estimator_ok=bool(estimator_ok),
+            <= safety.stale_position_s * 1000,
+            health=self.vehicle.health_problems(local_s, safety.health_timeout_s * 1000),
         )
 
     def tick(self, local_s: float) -> None:
         """Engagement, planning, target streaming, feedback; call often (>= 50 Hz local)."""
+        self._local_s = local_s
+        if self.commanding_enabled:
+            # Before any vehicle clock: on a silent port only asking starts the telemetry.
+            self._ask_for_telemetry(local_s)
         now = self.vehicle.clock.now_ms(local_s)
         if now is None:
             return
-        transition = self.engagement.update(self.conditions(local_s))
+        conditions = self.conditions(local_s)
+        self._watch_heartbeat(conditions.vehicle_known)
+        transition = self.engagement.update(conditions)
         if transition is not None:
+            self.epoch += 1
             text = f"{transition.old.value} -> {transition.new.value}: {transition.reason}"
             log.info("engagement %s", text)
-            self._statustext(f"emitter search {transition.new.value}: {transition.reason}"[:50])
+            self._statustext(f"emitter search {transition.new.value}: {transition.reason}")
             if transition.new == State.ENGAGED:
                 self._ever_engaged = True
                 self.plan = []
                 self.plan_ms = None
                 self._next_target_ms = now
+        self._explain_blockers(conditions)
         if not self.commanding_enabled:
             return
-        self._request_streams_once()
         if self.engagement.commanding:
             self._command(now)
         else:
@@ -331,7 +355,7 @@ class Pipeline:
             self._log_encoder, now, self.vehicle.system_id or self.config.mavlink.system_id,
             mavlink.MAV_COMP_ID_AUTOPILOT1, float(lat), float(lon), alt, yaw_deg,
         )  # fmt: skip
-        self._emit(msg)
+        self._emit_target(msg)
         self.targets_sent += 1
 
     def _autonomy(self, now: int) -> None:
@@ -403,7 +427,7 @@ class Pipeline:
             self._log_encoder, now, self.vehicle.system_id or self.config.mavlink.system_id,
             mavlink.MAV_COMP_ID_AUTOPILOT1, float(lat), float(lon), alt, pose.yaw_deg,
         )  # fmt: skip
-        self._emit(msg)
+        self._emit_target(msg)
 
     def _set_mode(self, target: int, px4: bool) -> None:
         """Ask for the guided mode: PX4 takes main and sub mode as params 2 and 3."""
@@ -417,36 +441,78 @@ class Pipeline:
     def _command_long(self, target: int, comp: int, command: int, *params) -> None:
         self._emit(codec.encode_command(self._log_encoder, target, comp, command, *params))
 
-    def _request_streams_once(self) -> None:
-        if self._streams_requested or self.vehicle.system_id is None:
-            return
-        self._streams_requested = True
+    def _wanted_telemetry(self, autopilot: int) -> dict[str, float]:
+        """Messages the service asks for, Hz: pose, mode, landed state, health, home."""
         m = self.config.mavlink
-        rates = {
+        estimator = (
+            "ESTIMATOR_STATUS" if autopilot == mavlink.MAV_AUTOPILOT_PX4 else "EKF_STATUS_REPORT"
+        )
+        return {
             # A pilot's mode change shows only in HEARTBEAT: ask for it at 4 Hz so the
             # service stops commanding within a quarter second of it.
-            mavlink.MAVLINK_MSG_ID_HEARTBEAT: 4.0,
-            mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: m.position_hz,
-            mavlink.MAVLINK_MSG_ID_ATTITUDE: m.attitude_hz,
-            mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 1.0,
-            mavlink.MAVLINK_MSG_ID_SYS_STATUS: 1.0,
+            "HEARTBEAT": 4.0,
+            "GLOBAL_POSITION_INT": m.position_hz,
+            "ATTITUDE": m.attitude_hz,
+            "EXTENDED_SYS_STATE": 1.0,
+            "SYS_STATUS": 1.0,
+            "GPS_RAW_INT": 2.0,
+            estimator: 2.0,
+            "HOME_POSITION": 0.5,
         }
-        for msg_id, hz in rates.items():
-            self._emit(
-                codec.encode_message_interval(
-                    self._log_encoder,
-                    self.vehicle.system_id,
-                    mavlink.MAV_COMP_ID_AUTOPILOT1,
-                    msg_id,
-                    hz,
-                )
+
+    def _ask_for_telemetry(self, local_s: float) -> None:
+        """Ask for every needed message from the vehicle's first heartbeat on, again while one
+        does not arrive at its rate, and tell the operator which ones are missing."""
+        hb = self.vehicle.status.heartbeat
+        target = self.vehicle.system_id
+        if hb is None or target is None:
+            return
+        if self.streams is None:
+            self.streams = StreamRequester(
+                self._wanted_telemetry(hb.autopilot),
+                use_data_streams=hb.autopilot != mavlink.MAV_AUTOPILOT_PX4,
             )
-        self._command_long(
-            self.vehicle.system_id,
-            mavlink.MAV_COMP_ID_AUTOPILOT1,
-            mavlink.MAV_CMD_REQUEST_MESSAGE,
-            mavlink.MAVLINK_MSG_ID_HOME_POSITION,
-        )
+        clock = self.vehicle.clock
+        now_ms = clock.now_ms(local_s)
+        vehicle_s = None if now_ms is None else now_ms / 1000.0
+        for r in self.streams.due(local_s, vehicle_s, clock.rate):
+            self._emit(encode_request(self._log_encoder, target, r))
+        missing = tuple(self.streams.missing(local_s, vehicle_s, MISSING_GRACE_S))
+        if missing != self._missing or (
+            missing and local_s - self._missing_said_s >= MISSING_REPEAT_S
+        ):
+            if missing:
+                log.warning("telemetry requested but not arriving: %s", ", ".join(missing))
+                for text in _packed("no telemetry:", missing):
+                    self._statustext(text, mavlink.MAV_SEVERITY_WARNING)
+            elif self._missing:
+                log.info("telemetry: every requested message arrives")
+            self._missing, self._missing_said_s = missing, local_s
+
+    def _watch_heartbeat(self, known: bool) -> None:
+        """Say when the autopilot's heartbeat stops or returns, whatever the engagement state."""
+        if known == self._heartbeat_known:
+            return
+        self._heartbeat_known = known
+        timeout_s = self.config.safety.heartbeat_timeout_s
+        if not known:
+            log.warning("autopilot heartbeat lost (none for %.1f s)", timeout_s)
+            self._statustext("emitter search: autopilot heartbeat lost",
+                             mavlink.MAV_SEVERITY_WARNING)  # fmt: skip
+        else:
+            log.info("autopilot heartbeat received (system %s)", self.vehicle.system_id)
+
+    def _explain_blockers(self, c: Conditions) -> None:
+        """While the pilot has selected the guided mode but the service does not engage, say
+        why, once per change of reasons."""
+        blockers = () if self.engagement.commanding or not c.guided else tuple(c.blockers())
+        if blockers == self._blockers_said:
+            return
+        self._blockers_said = blockers
+        if blockers:
+            log.warning("guided mode selected, not engaging: %s", ", ".join(blockers))
+            for text in _packed("not engaging:", blockers):
+                self._statustext(text, mavlink.MAV_SEVERITY_WARNING)
 
     def _feedback(self, now: int) -> None:
         if now >= self._next_feedback_ms:
@@ -471,13 +537,27 @@ class Pipeline:
                 e.entropy_nats, len(self.measurements), dict(self.rejects) or "none",
             )  # fmt: skip
 
-    def _statustext(self, text: str) -> None:
+    def _statustext(self, text: str, severity: int = mavlink.MAV_SEVERITY_INFO) -> None:
         if self.commanding_enabled:
-            self._emit(codec.encode_statustext(self._log_encoder, text))
+            self._emit(codec.encode_statustext(self._log_encoder, text[:50], severity))
 
     def _emit(self, msg) -> None:
         if self._send is not None:
             self._send(msg)
+
+    def _emit_target(self, msg) -> None:
+        """A position target: valid for ``rates.target_max_age_s`` of vehicle time and only
+        while the engagement state that made it lasts; the link drops it otherwise."""
+        if self._send is None:
+            return
+        max_age_s = self.config.rates.target_max_age_s / max(self.vehicle.clock.rate, 1e-3)
+        epoch = self.epoch
+        self._send(
+            msg,
+            expires_s=self._local_s + max_age_s,
+            still_valid=lambda: self.epoch == epoch,
+            tag="target",
+        )
 
     # -- summaries -------------------------------------------------------------------------
 
@@ -487,3 +567,15 @@ class Pipeline:
     def trajectory_ne(self) -> np.ndarray:
         """Measurement poses (north, east) in metres, shape (M, 2)."""
         return np.array([[m.pose.north_m, m.pose.east_m] for m in self.measurements]).reshape(-1, 2)
+
+
+def _packed(prefix: str, items: tuple[str, ...], width: int = 50) -> list[str]:
+    """``prefix item item ...`` split into STATUSTEXT-sized lines (at most ``width`` chars)."""
+    lines, line = [], prefix
+    for item in items:
+        if len(line) + 1 + len(item) > width and line != prefix:
+            lines.append(line)
+            line = prefix
+        line = f"{line} {item}"
+    lines.append(line[:width])
+    return lines

@@ -200,8 +200,8 @@ class Service:
         except queue.Full:
             self.dropped_events += 1
 
-    def _send(self, msg) -> None:
-        self.link.send(msg)
+    def _send(self, msg, **kw) -> None:
+        self.link.send(msg, **kw)
 
     def stop(self) -> None:
         self._stop.set()
@@ -267,7 +267,9 @@ class Service:
             "radius90_m": e.radius90_m,
             "entropy_nats": e.entropy_nats,
             "measurements": len(p.measurements),
-            "targets_sent": p.targets_sent,
+            # Made, less those the link dropped as stale or made under an ended state.
+            "targets_sent": p.targets_sent - self.link.expired["target"],
+            "targets_expired": self.link.expired["target"],
             "hold_setpoints": p.hold_setpoints,
             "engagement": p.engagement.state.value,
             "rejects": dict(p.rejects),

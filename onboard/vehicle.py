@@ -80,8 +80,10 @@ class VehicleStatus:
     heartbeat_ms: int | None = None  # vehicle time when last heard
     landed_state: int | None = None
     relative_alt_m: float | None = None
-    ekf_ok: bool | None = None
+    estimator_ok: bool | None = None  # EKF_STATUS_REPORT (ArduPilot) or ESTIMATOR_STATUS (PX4)
+    estimator_ms: int | None = None  # vehicle time when last heard
     gps_fix: int | None = None
+    gps_ms: int | None = None
     home: tuple[float, float, float] | None = None
 
 
@@ -174,12 +176,13 @@ class VehicleTracker:
             self.yaws.add(a.time_boot_ms, (a.yaw_deg,))
         elif kind == "EXTENDED_SYS_STATE":
             self.status.landed_state = msg.landed_state
-        elif kind == "EKF_STATUS_REPORT":
-            self.status.ekf_ok = (msg.flags & codec.EKF_REQUIRED) == codec.EKF_REQUIRED and not (
-                msg.flags & mavlink.EKF_UNINITIALIZED
-            )
+        elif kind in ("EKF_STATUS_REPORT", "ESTIMATOR_STATUS"):
+            # Neither carries a boot time: each is as new as the newest vehicle time.
+            self.status.estimator_ok = codec.estimator_healthy(kind, msg.flags)
+            self.status.estimator_ms = self.clock.latest_ms
         elif kind == "GPS_RAW_INT":
             self.status.gps_fix = msg.fix_type
+            self.status.gps_ms = self.clock.latest_ms
         elif kind in ("HOME_POSITION", "GPS_GLOBAL_ORIGIN"):
             self.status.home = codec.decode_home(msg)
         else:
@@ -243,6 +246,31 @@ class VehicleTracker:
 
     def heartbeat_age_ms(self, local_s: float) -> float:
         return self._age_ms(self.status.heartbeat_ms, local_s)
+
+    def estimator_message(self) -> str:
+        """The estimator report this autopilot sends."""
+        hb = self.status.heartbeat
+        px4 = hb is not None and hb.autopilot == mavlink.MAV_AUTOPILOT_PX4
+        return "ESTIMATOR_STATUS" if px4 else "EKF_STATUS_REPORT"
+
+    def health_problems(self, local_s: float, timeout_ms: float) -> tuple[str, ...]:
+        """Why the vehicle's navigation cannot be trusted now; empty when it can.
+
+        A report that never came, or stopped, counts as a problem: an autopilot that is not
+        asked for its estimator status (ArduPilot's default stream rates are zero) must not pass
+        for a healthy one.
+        """
+        st = self.status
+        out = []
+        if self._age_ms(st.estimator_ms, local_s) > timeout_ms:
+            out.append(f"no {self.estimator_message()}")
+        elif not st.estimator_ok:
+            out.append("bad estimator")
+        if self._age_ms(st.gps_ms, local_s) > timeout_ms:
+            out.append("no GPS_RAW_INT")
+        elif st.gps_fix is None or st.gps_fix < mavlink.GPS_FIX_TYPE_3D_FIX:
+            out.append("no 3D GPS fix")
+        return tuple(out)
 
     @property
     def airborne(self) -> bool:

@@ -77,6 +77,9 @@ class AutopilotConfig:
     ahrs_ready_s: float = 2.0
     gps_fix_s: float = 5.0
     satellites: int = 10
+    # Messages this autopilot never sends (firmware without them, or a test withholding
+    # health data): SET_MESSAGE_INTERVAL and REQUEST_MESSAGE for them fail.
+    withheld: tuple[str, ...] = ()
 
     def __post_init__(self):
         if self.flavour not in FLAVOURS:
@@ -92,9 +95,10 @@ class AutopilotConfig:
             )
 
 
-# Telemetry published by default, seconds between messages (ArduPilot's GCS default of 4 Hz
-# streams, ATTITUDE at 10 Hz, 1 Hz housekeeping).
-DEFAULT_INTERVALS_S = {
+# Telemetry when streaming, seconds between messages (4 Hz streams, ATTITUDE at 10 Hz, 1 Hz
+# housekeeping): what PX4 sends on every link from boot, and what an ArduPilot link sends when
+# the bridge is told to stream freely. ArduPilot's own default is HEARTBEAT alone.
+STREAM_INTERVALS_S = {
     "HEARTBEAT": 1.0,
     "SYS_STATUS": 0.5,
     "SYSTEM_TIME": 1.0,
@@ -107,15 +111,18 @@ DEFAULT_INTERVALS_S = {
     "HOME_POSITION": 5.0,
     "GPS_GLOBAL_ORIGIN": 5.0,
     "EKF_STATUS_REPORT": 0.5,
+    "ESTIMATOR_STATUS": 2.0,
     "BATTERY_STATUS": 1.0,
 }
-# ArduPilot REQUEST_DATA_STREAM groups.
+SILENT_INTERVALS_S = {"HEARTBEAT": 1.0}
+# ArduPilot REQUEST_DATA_STREAM groups (libraries/GCS_MAVLink, STREAM_*_msgs);
+# EXTENDED_SYS_STATE and HOME_POSITION are in none.
 DATA_STREAMS = {
-    mavlink.MAV_DATA_STREAM_EXTENDED_STATUS: ("SYS_STATUS", "GPS_RAW_INT", "SYSTEM_TIME"),
+    mavlink.MAV_DATA_STREAM_EXTENDED_STATUS: ("SYS_STATUS", "GPS_RAW_INT"),
     mavlink.MAV_DATA_STREAM_POSITION: ("GLOBAL_POSITION_INT", "LOCAL_POSITION_NED"),
     mavlink.MAV_DATA_STREAM_EXTRA1: ("ATTITUDE",),
     mavlink.MAV_DATA_STREAM_EXTRA2: ("VFR_HUD",),
-    mavlink.MAV_DATA_STREAM_EXTRA3: ("EKF_STATUS_REPORT", "BATTERY_STATUS"),
+    mavlink.MAV_DATA_STREAM_EXTRA3: ("SYSTEM_TIME", "EKF_STATUS_REPORT", "BATTERY_STATUS"),
 }
 ON_REQUEST_ONLY = ("AUTOPILOT_VERSION",)
 
@@ -519,9 +526,17 @@ class Autopilot:
         return mavlink.MAV_STATE_STANDBY
 
     def supported(self, name: str) -> bool:
-        if name == "EKF_STATUS_REPORT":
-            return self.flavour.sends_ekf_status_report
-        return name in DEFAULT_INTERVALS_S or name in ON_REQUEST_ONLY
+        if name in self.config.withheld:
+            return False
+        if name in ("EKF_STATUS_REPORT", "ESTIMATOR_STATUS"):
+            return name == self.flavour.estimator_message
+        return name in STREAM_INTERVALS_S or name in ON_REQUEST_ONLY
+
+    def link_intervals(self, free_streams: bool = False) -> dict[str, float]:
+        """What a new link is sent before its peer asks (s between messages)."""
+        table = STREAM_INTERVALS_S if free_streams or self.flavour.streams_by_default else (
+            SILENT_INTERVALS_S)
+        return {k: v for k, v in table.items() if self.supported(k)}
 
     def build(self, name: str):
         """The telemetry message ``name`` now, or None when there is nothing to report.
@@ -610,8 +625,8 @@ class Autopilot:
             return mav.gps_global_origin_encode(int(round(home.lat_deg * 1e7)),
                                                 int(round(home.lon_deg * 1e7)),
                                                 int(round(home.alt_m * 1000)), t_us)
-        if name == "EKF_STATUS_REPORT":
-            if not self.flavour.sends_ekf_status_report:
+        if name in ("EKF_STATUS_REPORT", "ESTIMATOR_STATUS"):
+            if not self.supported(name):
                 return None
             if self.position_ok:
                 flags, var = _EKF_GOOD, 0.05
@@ -619,7 +634,13 @@ class Autopilot:
                 flags, var = _EKF_NO_GPS, 1.5
             else:
                 flags, var = mavlink.EKF_UNINITIALIZED, 2.0
-            return mav.ekf_status_report_encode(flags, var, var, var, 0.02, 0.0)
+            if name == "EKF_STATUS_REPORT":
+                return mav.ekf_status_report_encode(flags, var, var, var, 0.02, 0.0)
+            # ESTIMATOR_STATUS_FLAGS share EKF_STATUS_FLAGS' low bits; PX4 has no
+            # "uninitialised" bit, it reports no flags.
+            flags &= ~mavlink.EKF_UNINITIALIZED
+            return mav.estimator_status_encode(t_us, flags, var, var, var, var, 0.0, 0.0, 0.5,
+                                               0.8)
         if name == "BATTERY_STATUS":
             mv = int(11100 + 1500 * self._battery_pct / 100)
             return mav.battery_status_encode(0, mavlink.MAV_BATTERY_FUNCTION_ALL,

@@ -20,7 +20,7 @@ import numpy as np
 from onboard.geometry import GeoOrigin
 from onboard.mavlink import signing
 from onboard.sensors import BearingSensor, FovSensor
-from sim_bridge.autopilot import DEFAULT_INTERVALS_S, Autopilot, AutopilotConfig
+from sim_bridge.autopilot import Autopilot, AutopilotConfig
 from sim_bridge.clock import ClockConfig, SimClock
 from sim_bridge.commands import CommandHandler
 from sim_bridge.faults import FaultConfig, LinkImpairment, RadioImpairment
@@ -94,6 +94,9 @@ class BridgeConfig:
     seed: int = 0
     echo_statustext: bool = False
     signing_key: bytes | None = None  # MAVLink 2 signing (32 bytes): sign all, verify all
+    # Stream all telemetry on every link from boot, ArduPilot flavour included (whose links
+    # are otherwise silent but for HEARTBEAT until asked, as ArduPilot's are by default).
+    free_streams: bool = False
 
 
 class Bridge:
@@ -114,9 +117,10 @@ class Bridge:
         self.autopilot = Autopilot(ap_cfg, config.vehicle, self.encoder.mav, self._broadcast)
         for mc in config.faults.pilot.mode_changes:
             self.autopilot.flavour.mode(mc.mode)  # unknown names fail now, not mid-flight
-        self.telemetry = TelemetryScheduler(
-            {k: v for k, v in DEFAULT_INTERVALS_S.items() if self.autopilot.supported(k)})
-        self.commands = CommandHandler(self.autopilot, self.telemetry, self.encoder.mav)
+        # Stream rates per link (a port, as ArduPilot's serial ports and PX4's instances).
+        self.telemetry = [TelemetryScheduler(self.autopilot.link_intervals(config.free_streams))
+                          for _ in self.hub.links]
+        self.commands = CommandHandler(self.autopilot, self.encoder.mav)
         home = ap_cfg.home
         f = config.search_field
         field_origin = GeoOrigin(
@@ -206,14 +210,21 @@ class Bridge:
             if src in self._self_ids:
                 continue  # our own packets echoed back by a router
             try:
-                self.commands.handle(msg, lambda m, ch=ch: self._reply(m, ch))
+                self.commands.handle(msg, lambda m, ch=ch: self._reply(m, ch),
+                                     self.telemetry[ch[0]])
             except Exception as e:  # noqa: BLE001 - one bad message must not kill the vehicle
                 self.autopilot.status_text(f"handler error {type(e).__name__}")
             self.hub.forward(msg, ch, t, self._self_ids)
         self._faults_step(t)
         self.autopilot.step(t, self.clock.config.step_s)
-        for name in self.telemetry.due(t):
-            self._broadcast(self.autopilot.build(name))
+        built: dict[str, bytes | None] = {}
+        for link, scheduler in enumerate(self.telemetry):
+            for name in scheduler.due(t):
+                if name not in built:
+                    msg = self.autopilot.build(name)
+                    built[name] = None if msg is None else self.encoder.pack(msg)
+                if built[name] is not None:
+                    self.hub.send_to_link(link, built[name], t)
         self._radio_step(t)
 
     def _reply(self, msg, ch) -> None:

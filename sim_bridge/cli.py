@@ -11,6 +11,7 @@ import secrets
 import sys
 from dataclasses import replace
 
+from onboard.commands.args import join_negative_values
 from onboard.geometry import GeoOrigin
 from onboard.mavlink.signing import load_key
 from onboard.sensors import BearingSensor, FovSensor
@@ -189,6 +190,10 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--step-ms", type=float, default=10.0, help="physics step, simulated ms")
     v.add_argument("--duration", type=float, help="stop after this many simulated seconds")
     v.add_argument("--verbose", action="store_true", help="echo STATUSTEXT on stderr")
+    v.add_argument("--free-streams", action="store_true",
+                   help="stream all telemetry on every link from boot; without it an ArduPilot "
+                        "link sends only HEARTBEAT (and STATUSTEXT) until its peer asks, as "
+                        "ArduPilot does with its default stream rates (PX4 streams anyway)")
     v.add_argument("--signing-key", metavar="FILE",
                    help="MAVLink 2 signing with this 32-byte key: sign everything sent, drop "
                    "unsigned or badly signed input")
@@ -235,6 +240,7 @@ def config_from_args(a) -> BridgeConfig:
         seed=a.seed,
         echo_statustext=a.verbose,
         signing_key=None if a.signing_key is None else load_key(a.signing_key),
+        free_streams=a.free_streams,
     )
 
 
@@ -245,7 +251,7 @@ def main(argv: list[str] | None = None) -> int:
 
         return radio_main(argv[1:])
     parser = build_parser()
-    a = parser.parse_args(argv)
+    a = parser.parse_args(join_negative_values(parser, argv))
     if a.seed is None:
         a.seed = secrets.randbelow(2**31)
     try:

@@ -5,7 +5,9 @@ the link it came from. Refusals use the result codes each firmware uses: ArduPil
 MAV_RESULT_FAILED for a failed pre-arm or mode change, PX4 MAV_RESULT_DENIED /
 MAV_RESULT_TEMPORARILY_REJECTED; both answer MAV_RESULT_UNSUPPORTED for unknown commands.
 SET_MODE (a message, not a command) is acknowledged as ArduPilot does, with
-``command = MAVLINK_MSG_ID_SET_MODE``.
+``command = MAVLINK_MSG_ID_SET_MODE``. Stream rates (SET_MESSAGE_INTERVAL,
+REQUEST_DATA_STREAM) belong to the link the request came on, as they do in ArduPilot and PX4:
+``handle`` is given that link's scheduler.
 """
 
 from __future__ import annotations
@@ -28,9 +30,9 @@ def _name_of(msg_id: int) -> str | None:
 class CommandHandler:
     """Dispatches received messages to the autopilot and the telemetry scheduler."""
 
-    def __init__(self, autopilot: Autopilot, scheduler: TelemetryScheduler, mav: mavlink.MAVLink):
+    def __init__(self, autopilot: Autopilot, mav: mavlink.MAVLink):
         self.ap = autopilot
-        self.telemetry = scheduler
+        self.telemetry: TelemetryScheduler | None = None  # the current message's link's
         self._mav = mav
         self.acks_sent = 0
 
@@ -51,8 +53,10 @@ class CommandHandler:
 
     # -- entry point ----------------------------------------------------------------------------
 
-    def handle(self, msg, reply: Reply) -> None:
-        """React to one received message; ``reply`` sends to the link it came from."""
+    def handle(self, msg, reply: Reply, telemetry: TelemetryScheduler) -> None:
+        """React to one received message; ``reply`` sends to the link it came from, whose
+        stream rates are ``telemetry``."""
+        self.telemetry = telemetry
         kind = msg.get_type()
         if kind in ("COMMAND_LONG", "COMMAND_INT"):
             if not self._for_us(msg):

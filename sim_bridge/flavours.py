@@ -60,7 +60,10 @@ class Flavour:
     velocity_command_timeout_s: float
     gps_failsafe_mode: str
     gps_failsafe_delay_s: float
-    sends_ekf_status_report: bool
+    estimator_message: str  # EKF_STATUS_REPORT (ArduPilot) or ESTIMATOR_STATUS (PX4)
+    # PX4 streams its telemetry on every link from boot; ArduPilot's stream rates (MAVn_*)
+    # default to zero: a link hears HEARTBEAT and STATUSTEXT until its peer asks for more.
+    streams_by_default: bool
 
     def by_name(self, name: str) -> ModeInfo | None:
         key = name.strip().upper()
@@ -133,7 +136,8 @@ ARDUCOPTER = Flavour(
     velocity_command_timeout_s=3.0,
     gps_failsafe_mode="LAND",
     gps_failsafe_delay_s=1.0,
-    sends_ekf_status_report=True,
+    estimator_message="EKF_STATUS_REPORT",
+    streams_by_default=False,
 )
 
 _PX4_MANUAL, _PX4_ALTCTL, _PX4_POSCTL, _PX4_AUTO, _PX4_ACRO, _PX4_OFFBOARD, _PX4_STAB = range(1, 8)
@@ -175,7 +179,8 @@ PX4 = Flavour(
     velocity_command_timeout_s=float("inf"),
     gps_failsafe_mode="AUTO.LAND",
     gps_failsafe_delay_s=1.0,
-    sends_ekf_status_report=False,
+    estimator_message="ESTIMATOR_STATUS",
+    streams_by_default=True,
 )
 
 FLAVOURS = {"ardupilot": ARDUCOPTER, "px4": PX4}

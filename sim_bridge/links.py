@@ -373,6 +373,11 @@ class LinkHub:
         self.sent += 1
         self.links[ch[0]].write(ch[1], data)
 
+    def send_to_link(self, link: int, data: bytes, now_s: float) -> None:
+        """Send to every channel (peer) of one link."""
+        for peer in self.links[link].peers():
+            self._enqueue((link, peer), data, now_s)
+
     def send(self, data: bytes, now_s: float, to: Channel | None = None,
              exclude: Channel | None = None) -> None:
         """Send to one channel, or to all channels (but ``exclude``) when ``to`` is None."""

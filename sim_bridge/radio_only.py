@@ -1,12 +1,13 @@
 """``sim-bridge radio --mavlink CONN``: the radio payload alone, attached to any MAVLink vehicle
 (a real SITL behind a router, or this package's own bridge with ``--radio none``).
 
-The pose comes from the vehicle's telemetry: GLOBAL_POSITION_INT (position, and
-``time_boot_ms`` for the reading timestamps) and ATTITUDE (yaw). The field origin is
-``--origin LAT,LON`` or, failing that, the vehicle's HOME_POSITION (requested with
-MAV_CMD_REQUEST_MESSAGE). Readings are paced by the wall clock (a real vehicle runs in real
-time); their ``time_boot_ms`` is the last GLOBAL_POSITION_INT's plus the wall time since it.
-This pose is the *estimated* one, not the truth the full bridge uses.
+The pose comes from the vehicle's telemetry, asked for as the service asks for its own (an
+ArduPilot port streams nothing until asked): GLOBAL_POSITION_INT (position and
+``time_boot_ms``), ATTITUDE (yaw) and, without ``--field-origin``, HOME_POSITION for the field
+origin. Readings are paced in vehicle time: the first position at or after each reading's due
+time is measured from, and the reading carries that position's ``time_boot_ms``, so a simulator's
+speed-up gives as many readings per simulated second as real time does. This pose is the
+*estimated* one, not the truth the full bridge uses.
 """
 
 from __future__ import annotations
@@ -22,52 +23,95 @@ import numpy as np
 
 import sim_bridge.mav  # noqa: F401 - sets MAVLINK20 before pymavlink.mavutil loads
 from onboard.geometry import GeoOrigin
+from onboard.mavlink.link import open_connection
+from onboard.mavlink.streams import StreamRequester, encode_request
 from onboard.radio.wire import PAYLOAD_COMPONENT_ID
+from onboard.vehicle import VehicleClock
 from sim_bridge.faults import RadioImpairment
 from sim_bridge.mav import mavlink
 from sim_bridge.radio import Emitter, MavlinkRadioOutput, RadioPayload, UdpRadioOutput
 
+# Yaw from ATTITUDE is used with a position when it is at most this much older or newer, ms.
+YAW_MATCH_MS = 500
+
 
 @dataclass(frozen=True)
 class TelemetryPose:
-    """Last known vehicle pose from telemetry: degrees, metres AMSL, autopilot ms."""
+    """One vehicle pose from telemetry: degrees, autopilot ms."""
 
     lat_deg: float
     lon_deg: float
     yaw_deg: float
     time_boot_ms: int
-    wall_s: float
 
 
 class TelemetryTracker:
-    """Follows one vehicle's GLOBAL_POSITION_INT / ATTITUDE / HOME_POSITION."""
+    """Follows one vehicle's GLOBAL_POSITION_INT / ATTITUDE / HOME_POSITION and its clock."""
 
     def __init__(self, system_id: int | None):
         self.system_id = system_id
-        self.pose: TelemetryPose | None = None
+        self.pose: TelemetryPose | None = None  # the newest
         self.home: tuple[float, float] | None = None
-        self._yaw_deg: float | None = None
+        self.clock = VehicleClock()
+        self._yaw: tuple[int, float] | None = None  # (time_boot_ms, deg)
 
-    def update(self, msg, wall_s: float) -> None:
+    def update(self, msg, local_s: float) -> str | None:
+        """Take one message; returns its type when it came from the tracked vehicle."""
         kind = msg.get_type()
         src = msg.get_srcSystem()
         if kind == "HEARTBEAT" and self.system_id is None and msg.get_srcComponent() == 1 and (
             msg.type not in (mavlink.MAV_TYPE_GCS, mavlink.MAV_TYPE_ONBOARD_CONTROLLER)
         ):
             self.system_id = src
-        if src != self.system_id:
-            return
+        if src != self.system_id or msg.get_srcComponent() != 1:
+            return None
+        t = getattr(msg, "time_boot_ms", None)
+        if isinstance(t, int):
+            self.clock.observe(local_s, t)
         if kind == "ATTITUDE":
-            self._yaw_deg = float(np.mod(math.degrees(msg.yaw), 360.0))
+            self._yaw = (msg.time_boot_ms, float(np.mod(math.degrees(msg.yaw), 360.0)))
         elif kind == "GLOBAL_POSITION_INT":
-            yaw = self._yaw_deg
-            if yaw is None and msg.hdg != 65535:
+            yaw = None
+            if self._yaw is not None and abs(self._yaw[0] - msg.time_boot_ms) <= YAW_MATCH_MS:
+                yaw = self._yaw[1]
+            elif msg.hdg != 65535:
                 yaw = msg.hdg / 100.0
             if yaw is not None:
-                self.pose = TelemetryPose(msg.lat * 1e-7, msg.lon * 1e-7, yaw, msg.time_boot_ms,
-                                          wall_s)
+                self.pose = TelemetryPose(msg.lat * 1e-7, msg.lon * 1e-7, yaw, msg.time_boot_ms)
         elif kind == "HOME_POSITION":
             self.home = (msg.latitude * 1e-7, msg.longitude * 1e-7)
+        return kind
+
+
+class Telemetry:
+    """The connection, the tracker and the stream requests, pumped by ``poll``."""
+
+    def __init__(self, conn, tracker: TelemetryTracker, wanted: dict[str, float]):
+        self.conn = conn
+        self.tracker = tracker
+        self.wanted = wanted
+        self.streams: StreamRequester | None = None
+
+    def poll(self, timeout_s: float) -> str | None:
+        """Receive at most one message (waiting up to ``timeout_s``), then ask for what is
+        missing; returns the type of a message from the vehicle."""
+        msg = self.conn.recv_match(blocking=True, timeout=timeout_s)
+        now = time.monotonic()
+        kind = None if msg is None else self.tracker.update(msg, now)
+        t = self.tracker
+        if t.system_id is None:
+            return kind
+        if self.streams is None:
+            self.streams = StreamRequester(self.wanted)
+        now_ms = t.clock.now_ms(now)
+        vehicle_s = None if now_ms is None else now_ms / 1000.0
+        if kind is not None:
+            self.streams.observe(kind, vehicle_s)
+            if kind == "COMMAND_ACK":
+                self.streams.on_ack(msg.command, msg.result)
+        for r in self.streams.due(now, vehicle_s, t.clock.rate):
+            self.conn.mav.send(encode_request(self.conn.mav, t.system_id, r))
+        return kind
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -80,24 +124,31 @@ def build_parser() -> argparse.ArgumentParser:
                     f"component {PAYLOAD_COMPONENT_ID} on the same connection (mavlink).",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--mavlink", required=True, metavar="CONN",
-                   help="pymavlink connection string, e.g. udpin:0.0.0.0:14551, tcp:HOST:PORT")
-    p.add_argument("--origin", type=lambda s: tuple(float(v) for v in s.split(",")),
-                   metavar="LAT,LON", help="field origin (SW corner); default: HOME_POSITION")
+                   help="pymavlink connection string, e.g. udpin:127.0.0.1:14551, tcp:HOST:PORT")
     p.add_argument("--sysid", type=int, help="vehicle system id (default: first autopilot seen)")
     p.add_argument("--duration", type=float, help="stop after this many wall seconds")
-    p.add_argument("--stale-s", type=float, default=2.0,
-                   help="no readings when the last position is older than this, wall s")
     add_radio_options(p)
+    # The field origin's older name.
+    p.add_argument("--origin", dest="field_origin", type=p._option_string_actions[
+        "--field-origin"].type, metavar="LAT,LON", help="same as --field-origin")
     return p
 
 
-def main(argv: list[str] | None = None) -> int:
-    from pymavlink import mavutil
+def _wait_for_origin(telemetry: Telemetry, deadline: float) -> tuple[float, float] | None:
+    while time.monotonic() < deadline:
+        telemetry.poll(0.2)
+        if telemetry.tracker.home is not None:
+            return telemetry.tracker.home
+    return None
 
+
+def main(argv: list[str] | None = None) -> int:
+    from onboard.commands.args import join_negative_values
     from sim_bridge.cli import _faults, _sensor, _strength
 
     parser = build_parser()
-    a = parser.parse_args(argv)
+    a = parser.parse_args(join_negative_values(parser, list(sys.argv[1:] if argv is None
+                                                            else argv)))  # fmt: skip
     if a.seed is None:
         a.seed = secrets.randbelow(2**31)
     sensor = _sensor(a)
@@ -106,25 +157,19 @@ def main(argv: list[str] | None = None) -> int:
     faults = _faults(a)
     rng_emitter, rng_radio, rng_faults = (np.random.default_rng(s) for s in
                                           np.random.SeedSequence(a.seed).spawn(3))
-    conn = mavutil.mavlink_connection(a.mavlink, source_system=a.sysid or 1,
-                                      source_component=PAYLOAD_COMPONENT_ID)
+    try:
+        conn = open_connection(a.mavlink, a.sysid or 1, PAYLOAD_COMPONENT_ID)
+    except (ValueError, OSError) as e:
+        parser.error(str(e))
     tracker = TelemetryTracker(a.sysid)
+    wanted = {"GLOBAL_POSITION_INT": 10.0, "ATTITUDE": 10.0}
+    if a.field_origin is None:
+        wanted["HOME_POSITION"] = 0.5
+    telemetry = Telemetry(conn, tracker, wanted)
     deadline = time.monotonic() + (a.duration if a.duration is not None else math.inf)
-    origin = None if a.origin is None else (a.origin[0], a.origin[1])
-    next_request = 0.0
-    while origin is None and time.monotonic() < deadline:
-        msg = conn.recv_match(blocking=True, timeout=0.2)
-        now = time.monotonic()
-        if msg is not None:
-            tracker.update(msg, now)
-        if tracker.home is not None:
-            origin = tracker.home
-        elif tracker.system_id is not None and now >= next_request:
-            next_request = now + 1.0
-            conn.mav.command_long_send(tracker.system_id, 1, mavlink.MAV_CMD_REQUEST_MESSAGE, 0,
-                                       mavlink.MAVLINK_MSG_ID_HOME_POSITION, 0, 0, 0, 0, 0, 0)
+    origin = a.field_origin or _wait_for_origin(telemetry, deadline)
     if origin is None:
-        print("no HOME_POSITION received and no --origin given", file=sys.stderr)
+        print("no HOME_POSITION received and no --field-origin given", file=sys.stderr)
         return 1
     field_origin = GeoOrigin(origin[0], origin[1])
     emitter = Emitter.place(field_origin, field_origin, field_ne_m=a.emitter_ned,
@@ -138,33 +183,37 @@ def main(argv: list[str] | None = None) -> int:
     else:
         out = MavlinkRadioOutput(tracker.system_id or 1, conn.write)
         conn.mav.srcSystem = tracker.system_id or 1
-    period = 1.0 / a.radio_rate_hz
+    period_ms = 1000.0 / a.radio_rate_hz
+    next_reading_ms: float | None = None
     t0 = time.monotonic()
-    next_reading = t0 + period
     next_hb = t0
+    sent = 0
     while time.monotonic() < deadline:
-        msg = conn.recv_match(blocking=True, timeout=min(0.05, max(0.0, next_reading -
-                                                                   time.monotonic())))
+        kind = telemetry.poll(0.05)
         now = time.monotonic()
-        if msg is not None:
-            tracker.update(msg, now)
         if isinstance(out, MavlinkRadioOutput) and now >= next_hb:
             next_hb = now + 1.0
             out.heartbeat()
-        if isinstance(out, UdpRadioOutput):
-            for _ in range(payload.impairment.garbage.count_due(now - t0)):
-                out.send_raw(payload.garbage(0))
-        if now < next_reading:
-            continue
-        next_reading += period
+        vehicle_ms = tracker.clock.now_ms(now)
+        if isinstance(out, UdpRadioOutput) and vehicle_ms is not None:
+            for _ in range(payload.impairment.garbage.count_due(vehicle_ms / 1000.0)):
+                out.send_raw(payload.garbage(vehicle_ms))
         pose = tracker.pose
-        if pose is None or now - pose.wall_s > a.stale_s:
+        if kind != "GLOBAL_POSITION_INT" or pose is None:
             continue
+        if next_reading_ms is None or pose.time_boot_ms < next_reading_ms - 10 * period_ms:
+            next_reading_ms = pose.time_boot_ms + period_ms  # the first pose, or a reboot
+            continue
+        if pose.time_boot_ms < next_reading_ms:
+            continue
+        next_reading_ms = max(next_reading_ms + period_ms, pose.time_boot_ms)
         n, e, _ = field_origin.geodetic_to_ned(pose.lat_deg, pose.lon_deg)
-        t_ms = (pose.time_boot_ms + int(round((now - pose.wall_s) * 1000))) % 2**32
         # Emitter and pose are both in the field frame here (home := field origin).
-        reading = payload.measure(t_ms, now - t0, float(n), float(e), pose.yaw_deg)
+        reading = payload.measure(pose.time_boot_ms, pose.time_boot_ms / 1000.0, float(n),
+                                  float(e), pose.yaw_deg)
         if reading is not None:
             out.send(reading)
+            sent += 1
     out.close()
+    print(f"sim-bridge radio: {sent} readings sent", flush=True)
     return 0

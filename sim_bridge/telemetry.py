@@ -1,7 +1,8 @@
 """Telemetry pacing: which message is due when, in simulated time.
 
-Intervals start from ``DEFAULT_INTERVALS_S`` and change through MAV_CMD_SET_MESSAGE_INTERVAL
-(microseconds; 0 restores the default, -1 stops the message) or REQUEST_DATA_STREAM.
+One scheduler per link. Intervals start from the link's defaults (``Autopilot.link_intervals``)
+and change through MAV_CMD_SET_MESSAGE_INTERVAL (microseconds; 0 restores the default, -1 stops
+the message) or REQUEST_DATA_STREAM.
 """
 
 from __future__ import annotations

@@ -40,6 +40,17 @@ PX4_OFFBOARD_MAIN = 6
 
 # EKF_STATUS_REPORT flags a position controller needs.
 EKF_REQUIRED = mavlink.EKF_ATTITUDE | mavlink.EKF_VELOCITY_HORIZ | mavlink.EKF_POS_HORIZ_ABS
+# The same for PX4's ESTIMATOR_STATUS (ESTIMATOR_STATUS_FLAGS).
+ESTIMATOR_REQUIRED = (
+    mavlink.ESTIMATOR_ATTITUDE | mavlink.ESTIMATOR_VELOCITY_HORIZ | mavlink.ESTIMATOR_POS_HORIZ_ABS
+)
+
+
+def estimator_healthy(kind: str, flags: int) -> bool:
+    """EKF_STATUS_REPORT or ESTIMATOR_STATUS flags: a horizontal position to steer by."""
+    if kind == "ESTIMATOR_STATUS":
+        return (flags & ESTIMATOR_REQUIRED) == ESTIMATOR_REQUIRED
+    return (flags & EKF_REQUIRED) == EKF_REQUIRED and not flags & mavlink.EKF_UNINITIALIZED
 
 
 def px4_custom_mode(main: int, sub: int = 0) -> int:

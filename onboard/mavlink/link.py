@@ -3,6 +3,11 @@
 pymavlink has no locks, so nothing else touches the connection: other threads hand messages to
 ``send`` (a queue), and received messages go out through the ``on_message`` callback.
 Exceptions in the callback are logged and counted, never allowed to kill the link.
+
+A queued message may carry a deadline and a validity check: a TCP link that reconnects holds
+its thread for seconds, and a position target sent after that would steer by a state that has
+ended. Such a message is dropped (counted per tag) instead, and only what was actually written
+reaches the tlog.
 """
 
 from __future__ import annotations
@@ -12,6 +17,7 @@ import os
 import queue
 import threading
 import time
+from collections import Counter
 from collections.abc import Callable
 from pathlib import Path
 
@@ -69,6 +75,8 @@ class MavlinkLink(threading.Thread):
         self.callback_errors = 0
         self.send_errors = 0
         self.dropped = 0
+        self.written: Counter[str] = Counter()  # tag -> messages written
+        self.expired: Counter[str] = Counter()  # tag -> dropped for age or an ended state
         self.tlog = None  # a TlogWriter: every sent packet is logged after it went out
 
     @property
@@ -76,10 +84,20 @@ class MavlinkLink(threading.Thread):
         """The encoder (``mav.*_encode``); encoding is safe from any thread, sending is not."""
         return self.conn.mav
 
-    def send(self, msg) -> bool:
-        """Queue a message for the owner thread; False (and counted) when the queue is full."""
+    def send(
+        self,
+        msg,
+        expires_s: float | None = None,
+        still_valid: Callable[[], bool] | None = None,
+        tag: str = "other",
+    ) -> bool:
+        """Queue a message for the owner thread; False (and counted) when the queue is full.
+
+        ``expires_s``: local time (``time.time()``) after which it is not sent;
+        ``still_valid``: asked just before writing, False drops it.
+        """
         try:
-            self._outbox.put_nowait(msg)
+            self._outbox.put_nowait((msg, expires_s, still_valid, tag))
             return True
         except queue.Full:
             self.dropped += 1
@@ -106,14 +124,22 @@ class MavlinkLink(threading.Thread):
             try:
                 if self._heartbeat_period and time.monotonic() >= next_heartbeat:
                     self._heartbeat()
-                    next_heartbeat += self._heartbeat_period
+                    # After a stall, one heartbeat, not a burst to catch up.
+                    next_heartbeat = max(next_heartbeat + self._heartbeat_period,
+                                         time.monotonic())  # fmt: skip
                 while True:
                     try:
-                        msg = self._outbox.get_nowait()
+                        msg, expires_s, still_valid, tag = self._outbox.get_nowait()
                     except queue.Empty:
                         break
+                    if (expires_s is not None and time.time() > expires_s) or (
+                        still_valid is not None and not still_valid()
+                    ):
+                        self.expired[tag] += 1
+                        continue
                     try:
                         self._write(msg)
+                        self.written[tag] += 1
                     except Exception as e:  # a closed socket; autoreconnect will retry
                         self.send_errors += 1
                         log.debug("send failed on %s: %s", self.spec, e)

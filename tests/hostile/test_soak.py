@@ -52,13 +52,13 @@ def test_soak_with_loss_and_latency(tmp_path):
         p = service.pipeline
         send = service._send
 
-        def watched_send(msg):
+        def watched_send(msg, **kw):
             if msg.get_type().startswith("SET_POSITION_TARGET"):
                 engaged = p.engagement.state.value == "engaged"
                 sent_while["engaged" if engaged else "not_engaged"] += 1
                 if bridge.now_s > change_s + 0.5:
                     sent_while["after_change"] += 1
-            send(msg)
+            send(msg, **kw)
 
         service._send = watched_send
         p._send = watched_send

@@ -15,7 +15,7 @@ from onboard.mavlink.codec import mavlink  # noqa: E402
 from onboard.vehicle import PoseRejected, VehicleTracker  # noqa: E402
 
 OK = dict(vehicle_known=True, armed=True, airborne=True, guided=True, position_fresh=True,
-          estimator_ok=True)  # fmt: skip
+          health=())  # fmt: skip
 
 
 def cond(**kw):
@@ -44,13 +44,13 @@ def test_engagement_happy_path_and_latch():
 @pytest.mark.parametrize(
     "broken,reason",
     [("armed", "disarmed"), ("airborne", "not airborne"), ("position_fresh", "stale position"),
-     ("estimator_ok", "bad estimator"), ("vehicle_known", "heartbeat")],
+     ("health", "no EKF_STATUS_REPORT"), ("vehicle_known", "heartbeat")],
 )  # fmt: skip
 def test_every_blocker_disengages(broken, reason):
     e = Engagement()
     e.update(cond(guided=False))
     e.update(cond())
-    t = e.update(cond(**{broken: False}))
+    t = e.update(cond(**{broken: ("no EKF_STATUS_REPORT",) if broken == "health" else False}))
     assert t.new == State.DISENGAGED and reason in t.reason
 
 
