@@ -119,3 +119,19 @@ def test_bench_reference_reported():
     out = json.loads(r.stdout)
     assert out["grid_n"] == 6
     assert out["stages"]["map.bearing.fisher.exact"]["reference_ms"] > 0
+
+
+def test_negative_coordinates_parse_after_their_option():
+    from onboard.cli import build_parser
+    from onboard.commands.args import join_negative_values
+    from sim_bridge.cli import build_parser as bridge_parser
+
+    p = bridge_parser()
+    argv = ["--home", "-35.36,149.16,584", "--field-origin", "-35.37,-0.5", "--verbose",
+            "--home-yaw-deg", "-90"]
+    a = p.parse_args(join_negative_values(p, argv))
+    assert a.home == (-35.36, 149.16, 584.0) and a.field_origin == (-35.37, -0.5)
+    assert a.home_yaw_deg == -90.0 and a.verbose
+    o = build_parser()
+    a = o.parse_args(join_negative_values(o, ["replay", "x.tlog", "--emitter-ned", "-10,20"]))
+    assert a.emitter_ned == (-10.0, 20.0) and a.logs == ["x.tlog"]

@@ -13,7 +13,9 @@ os.environ["MAVLINK20"] = "1"
 
 from pymavlink import mavutil  # noqa: E402
 
-from sim_bridge.autopilot import AutopilotConfig  # noqa: E402
+from sim_bridge.mav import mavlink  # noqa: E402
+
+from sim_bridge.autopilot import STREAM_INTERVALS_S, AutopilotConfig  # noqa: E402
 from sim_bridge.bridge import Bridge, BridgeConfig, RadioConfig  # noqa: E402
 from sim_bridge.clock import ClockConfig  # noqa: E402
 
@@ -66,6 +68,24 @@ class Client:
         p = list(params) + [0.0] * (7 - len(params))
         self.mav.command_long_send(target[0], target[1], cmd, 0, *p)
         return self.wait("COMMAND_ACK", lambda m: m.command == cmd, timeout_s)
+
+    def ask_for_streams(self, intervals_s: dict[str, float] = STREAM_INTERVALS_S,
+                        tries: int = 8) -> None:
+        """Ask for each message as a ground station does (an ArduPilot link is silent until
+        asked): all at once, again while acknowledgements are missing (a lossy link)."""
+        cmd = mavlink.MAV_CMD_SET_MESSAGE_INTERVAL
+        for _ in range(tries):
+            for name, interval_s in intervals_s.items():
+                msg_id = getattr(mavlink, f"MAVLINK_MSG_ID_{name}")
+                self.mav.command_long_send(1, 1, cmd, 0, msg_id, int(interval_s * 1e6),
+                                           0, 0, 0, 0, 0)  # fmt: skip
+            acks = 0
+            while acks < len(intervals_s) and self.wait(
+                "COMMAND_ACK", lambda m: m.command == cmd, timeout_s=1.0
+            ):
+                acks += 1
+            if acks == len(intervals_s):
+                return
 
     def close(self):
         self.conn.close()
@@ -124,10 +144,13 @@ def tcp_url(bridge: Bridge) -> str:
 def client_of():
     clients = []
 
-    def connect(bridge: Bridge, **kw) -> Client:
+    def connect(bridge: Bridge, streams: bool = True, **kw) -> Client:
+        """A client on the bridge's TCP port; ``streams``: it asks for the telemetry."""
         c = Client(tcp_url(bridge), **kw)
-        assert c.wait("HEARTBEAT", timeout_s=5.0) is not None, "no heartbeat from the bridge"
         clients.append(c)
+        assert c.wait("HEARTBEAT", timeout_s=5.0) is not None, "no heartbeat from the bridge"
+        if streams:
+            c.ask_for_streams()
         return c
 
     yield connect

@@ -48,27 +48,35 @@ def test_bad_fault_file_is_rejected_with_key_path(tmp_path):
     assert r.returncode != 0 and "faults.gps.los" in r.stderr
 
 
-def test_radio_only_attaches_to_a_vehicle(make_bridge, radio_sink):
+def test_radio_only_asks_for_telemetry_and_paces_in_vehicle_time(make_bridge, radio_sink):
+    """On a silent (ArduPilot-like) port at 20x: it asks for the pose itself, makes one reading
+    per simulated second (not per wall second), and uses the field origin it is given."""
     bridge = make_bridge(radio=RadioConfig(sensor=None))
     addr = [a for k, a in bridge.hub.addresses() if k == "tcp_listen"][0]
     host, port = radio_sink.getsockname()
+    origin = "-35.3641,149.1642"  # a leading minus, without "=": parsed all the same
     proc = subprocess.Popen([*CLI, "radio", "--mavlink", f"tcp:{addr[0]}:{addr[1]}",
-                             "--radio", "bearing", "--radio-rate-hz", "5", "--duration", "8",
-                             "--radio-udp", f"{host}:{port}", "--seed", "1"],
+                             "--radio", "bearing", "--radio-rate-hz", "1", "--duration", "30",
+                             "--field-origin", origin, "--radio-udp", f"{host}:{port}",
+                             "--seed", "1"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         readings = []
-        for _ in range(100):
-            if len(readings) >= 3:
+        for _ in range(600):  # 0.1 s each at most
+            if len(readings) >= 40:
                 break
             try:
                 readings.append(decode_json(radio_sink.recv(2048)))
             except TimeoutError:
                 continue
-        assert len(readings) >= 3, proc.stderr.read() if proc.poll() is not None else ""
-        assert all(0 <= r.bearing_deg < 360 for r in readings)
-        # Stamped in the vehicle's clock.
-        assert abs(readings[-1].time_boot_ms / 1000 - bridge.now_s) < 5.0
+        sim_s = bridge.now_s
     finally:
         proc.terminate()
-        proc.wait(5)
+        out, err = proc.communicate(timeout=5)
+    assert len(readings) >= 40, err
+    assert "origin=-35.3641000,149.1642000" in out
+    assert all(0 <= r.bearing_deg < 360 for r in readings)
+    t_ms = [r.time_boot_ms for r in readings]
+    gaps = [b - a for a, b in zip(t_ms, t_ms[1:], strict=False)]
+    assert all(950 <= g <= 1300 for g in gaps), gaps  # 1 Hz of vehicle time
+    assert abs(t_ms[-1] / 1000 - sim_s) < 5.0  # stamped in the vehicle's clock

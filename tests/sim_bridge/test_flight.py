@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 
 import pytest
-from conftest import wait_sim
+from conftest import Client, wait_sim
 
 from onboard.geometry import GeoOrigin
 from sim_bridge.autopilot import AutopilotConfig
@@ -201,12 +201,38 @@ def test_message_intervals_honoured(make_bridge, client_of):
     assert c.command(mavlink.MAV_CMD_REQUEST_MESSAGE, 424242).result == mavlink.MAV_RESULT_FAILED
 
 
-def test_default_rates_and_origin(make_bridge, client_of):
-    bridge = make_bridge()
-    c = client_of(bridge)
+def test_an_ardupilot_link_is_silent_until_asked(make_bridge, client_of):
+    """ArduPilot's stream rates default to zero: HEARTBEAT (and STATUSTEXT) only."""
+    bridge = make_bridge(listen=("tcp:127.0.0.1:0", "tcp:127.0.0.1:0"))
+    c = client_of(bridge, streams=False)
+    wait_sim(bridge, 1.5)
+    msgs = c.collect(["HEARTBEAT", "GLOBAL_POSITION_INT", "ATTITUDE", "SYS_STATUS",
+                      "EKF_STATUS_REPORT"], 10.0, bridge)  # fmt: skip
+    assert {m.get_type() for m in msgs} == {"HEARTBEAT"}
+    assert 8 <= len(msgs) <= 12
+    # Rates belong to the link that asked: the other port stays silent.
+    other = bridge.hub.addresses()[1][1]
+    c2 = Client(f"tcp:{other[0]}:{other[1]}")
+    try:
+        assert c2.wait("HEARTBEAT") is not None
+        c.ask_for_streams({"ATTITUDE": 0.1})
+        assert c.wait("ATTITUDE") is not None
+        assert not [m for m in c2.collect("ATTITUDE", 3.0, bridge)]
+    finally:
+        c2.close()
+    # REQUEST_DATA_STREAM, as MAVProxy and old ground stations ask.
+    c.mav.request_data_stream_send(1, 1, mavlink.MAV_DATA_STREAM_POSITION, 4, 1)
+    assert c.wait("GLOBAL_POSITION_INT") is not None
+
+
+@pytest.mark.parametrize("flavour,free", [("px4", False), ("ardupilot", True)],
+                         ids=["px4-streams-by-default", "ardupilot-free-streams"])
+def test_default_rates_and_origin(make_bridge, client_of, flavour, free):
+    bridge = make_bridge(flavour=flavour, free_streams=free)
+    c = client_of(bridge, streams=False)
     wait_sim(bridge, 1.5)
     kinds = ["HEARTBEAT", "GLOBAL_POSITION_INT", "ATTITUDE", "SYS_STATUS", "EXTENDED_SYS_STATE",
-             "GPS_GLOBAL_ORIGIN", "LOCAL_POSITION_NED"]
+             "GPS_GLOBAL_ORIGIN", "LOCAL_POSITION_NED", "EKF_STATUS_REPORT", "ESTIMATOR_STATUS"]
     msgs = c.collect(kinds, 10.0, bridge)
     count = {k: sum(m.get_type() == k for m in msgs) for k in kinds}
     assert 8 <= count["HEARTBEAT"] <= 12
@@ -214,11 +240,27 @@ def test_default_rates_and_origin(make_bridge, client_of):
     assert 80 <= count["ATTITUDE"] <= 120
     assert 15 <= count["SYS_STATUS"] <= 25
     assert 8 <= count["EXTENDED_SYS_STATE"] <= 12
+    if flavour == "px4":
+        assert 4 <= count["ESTIMATOR_STATUS"] <= 6 and count["EKF_STATUS_REPORT"] == 0
+    else:
+        assert 15 <= count["EKF_STATUS_REPORT"] <= 25 and count["ESTIMATOR_STATUS"] == 0
     assert count["GPS_GLOBAL_ORIGIN"] >= 1
     origin = next(m for m in msgs if m.get_type() == "GPS_GLOBAL_ORIGIN")
     g = GeoOrigin(origin.latitude * 1e-7, origin.longitude * 1e-7, origin.altitude * 1e-3)
     assert g == GeoOrigin(round(bridge.config.autopilot.home.lat_deg * 1e7) * 1e-7,
                           round(bridge.config.autopilot.home.lon_deg * 1e7) * 1e-7, 584.0)
+
+
+def test_withheld_messages_are_refused(make_bridge, client_of):
+    bridge = make_bridge(autopilot=AutopilotConfig(ahrs_ready_s=0.5, gps_fix_s=1.0,
+                                                   withheld=("EKF_STATUS_REPORT",)))
+    c = client_of(bridge, streams=False)
+    ekf = mavlink.MAVLINK_MSG_ID_EKF_STATUS_REPORT
+    ack = c.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, ekf, 100_000)
+    assert ack.result == mavlink.MAV_RESULT_FAILED
+    assert c.command(mavlink.MAV_CMD_REQUEST_MESSAGE, ekf).result == mavlink.MAV_RESULT_FAILED
+    c.mav.request_data_stream_send(1, 1, mavlink.MAV_DATA_STREAM_EXTRA3, 4, 1)
+    assert not c.collect("EKF_STATUS_REPORT", 3.0, bridge)
 
 
 def test_several_clients_and_routing(make_bridge, client_of):

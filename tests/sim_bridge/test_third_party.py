@@ -27,6 +27,9 @@ def test_mavsdk_reads_position_attitude_mode_armed(make_bridge):
         system = sdk.first_autopilot(10.0)
         assert system is not None, "MAVSDK found no autopilot"
         tel = Telemetry(system)
+        # On ArduPilot, as on this bridge's ArduPilot flavour, nothing streams until asked.
+        tel.set_rate_position(4.0)
+        tel.set_rate_attitude_euler(10.0)
         pos = mode = None
         for _ in range(100):
             pos, mode = tel.position(), tel.flight_mode()
@@ -80,7 +83,12 @@ def test_mavproxy_routes_between_bridge_and_client(make_bridge):
             if ack is not None:
                 break
         assert ack is not None and ack.result == mavlink.MAV_RESULT_ACCEPTED
-        assert c.wait("GLOBAL_POSITION_INT", timeout_s=5.0) is not None
+        # The ArduPilot link is silent until asked: MAVProxy asks (REQUEST_DATA_STREAM, all
+        # streams at its 4 Hz) once it knows the vehicle, and then every 15 s.
+        gpi = c.wait("GLOBAL_POSITION_INT", timeout_s=20.0)
+        assert gpi is not None
+        rate = bridge.telemetry[0].interval_s("GLOBAL_POSITION_INT")
+        assert rate == pytest.approx(0.25)
     finally:
         if c is not None:
             c.close()
