@@ -171,3 +171,33 @@ def test_px4_offboard_is_kept_alive_by_the_stream(tmp_path):
     stream = [t for t in targets if t >= engaged_at]
     gaps = [b - a for a, b in zip(stream, stream[1:], strict=False)]
     assert len(stream) > 200 and max(gaps) < 500  # PX4 needs > 2 Hz; we send 10 Hz
+
+
+def test_withheld_health_blocks_engagement_and_says_why(tmp_path):
+    """An autopilot that never sends EKF_STATUS_REPORT: airborne in GUIDED, never engaged."""
+    template = make_bridge(None, start=False)
+    ap = replace(template.config.autopilot, withheld=("EKF_STATUS_REPORT",))
+    template.close()
+    bridge, service = _start(tmp_path, speedup=10.0, bridge_overrides={"autopilot": ap})
+    run = Running(service)
+    try:
+        assert wait_until(lambda: bridge.autopilot.vehicle.altitude_m > 25.0, 60)
+        t0 = bridge.now_s
+        assert wait_until(lambda: bridge.now_s >= t0 + 20.0, 30)
+        assert bridge.autopilot.in_guided and bridge.autopilot.armed
+    finally:
+        summary = run.stop()
+        bridge.stop()
+    assert summary["engagement"] == "ready" and summary["targets_sent"] == 0
+    conn = mavutil.mavlink_connection(summary["tlog"])
+    texts, asked = [], set()
+    while (m := conn.recv_match()) is not None:
+        if m.get_srcComponent() != 191:
+            continue
+        if m.get_type() == "STATUSTEXT":
+            texts.append(m.text)
+        elif m.get_type() == "COMMAND_LONG" and m.command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
+            asked.add(int(m.param1))
+    assert mavlink.MAVLINK_MSG_ID_EKF_STATUS_REPORT in asked
+    assert any(t.startswith("not engaging: no EKF_STATUS_REPORT") for t in texts), texts
+    assert any(t.startswith("no telemetry:") and "EKF_STATUS_REPORT" in t for t in texts), texts

@@ -1,0 +1,134 @@
+"""The pipeline's authority and telemetry logic, fed synthetic autopilot messages (no sockets):
+what it asks for on a silent port, why it does not engage, when its targets stop being valid,
+and that a lost heartbeat is reported in every state."""
+
+import logging
+import os
+
+import pytest
+
+os.environ["MAVLINK20"] = "1"
+
+from onboard.config import Config  # noqa: E402
+from onboard.mavlink.codec import mavlink  # noqa: E402
+from onboard.pipeline import MISSING_GRACE_S, Pipeline  # noqa: E402
+
+GUIDED, LOITER = 4, 5
+ARMED = mavlink.MAV_MODE_FLAG_SAFETY_ARMED | mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+EKF_OK = mavlink.EKF_ATTITUDE | mavlink.EKF_VELOCITY_HORIZ | mavlink.EKF_POS_HORIZ_ABS
+
+
+class Vehicle:
+    """An ArduPilot-like autopilot as messages: ``step`` emits one 100 ms slice of telemetry."""
+
+    def __init__(self, pipeline: Pipeline, health: bool = True):
+        self.p = pipeline
+        self.enc = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+        self.t_ms = 10_000
+        self.mode = GUIDED
+        self.health = health
+        self.sent: list[tuple[object, dict]] = []
+
+    def feed(self, name: str, *fields) -> None:
+        m = getattr(self.enc, f"{name.lower()}_encode")(*fields)
+        msg = mavlink.MAVLink(None).parse_char(bytearray(m.pack(self.enc)))
+        self.p.on_mavlink(msg, self.t_ms / 1000.0)
+
+    def heartbeat(self) -> None:
+        self.feed("HEARTBEAT", mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA,
+                  ARMED, self.mode, mavlink.MAV_STATE_ACTIVE)  # fmt: skip
+
+    def step(self, telemetry: bool = True) -> None:
+        self.t_ms += 100
+        if telemetry:
+            lat, lon = int(-35.3624 * 1e7), int(149.1663 * 1e7)
+            self.feed("GLOBAL_POSITION_INT", self.t_ms, lat, lon, 614000, 30000, 0, 0, 0, 0)
+            self.feed("ATTITUDE", self.t_ms, 0, 0, 0, 0, 0, 0)
+            self.feed("EXTENDED_SYS_STATE", 0, mavlink.MAV_LANDED_STATE_IN_AIR)
+            if self.t_ms % 1000 == 0:
+                self.heartbeat()
+                if self.health:
+                    self.feed("EKF_STATUS_REPORT", EKF_OK, 0, 0, 0, 0, 0)
+                    self.feed("GPS_RAW_INT", 0, 3, lat, lon, 0, 0, 0, 0, 0, 10)
+        self.p.tick(self.t_ms / 1000.0)
+
+
+def make(health: bool = True) -> tuple[Pipeline, Vehicle]:
+    sent = []
+    p = Pipeline(Config(), planner=None, send=lambda msg, **kw: sent.append((msg, kw)))
+    v = Vehicle(p, health)
+    v.sent = sent
+    return p, v
+
+
+def requested_ids(sent) -> set[int]:
+    return {int(m.param1) for m, _ in sent if m.get_type() == "COMMAND_LONG"
+            and m.command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL}  # fmt: skip
+
+
+def texts(sent) -> list[str]:
+    return [m.text for m, _ in sent if m.get_type() == "STATUSTEXT"]
+
+
+def test_a_heartbeat_alone_starts_the_requests():
+    p, v = make()
+    v.heartbeat()
+    p.tick(v.t_ms / 1000.0)  # no vehicle clock yet: the port is silent but for HEARTBEAT
+    ids = requested_ids(v.sent)
+    for name in ("HEARTBEAT", "GLOBAL_POSITION_INT", "ATTITUDE", "EXTENDED_SYS_STATE",
+                 "SYS_STATUS", "GPS_RAW_INT", "EKF_STATUS_REPORT", "HOME_POSITION"):
+        assert getattr(mavlink, f"MAVLINK_MSG_ID_{name}") in ids, name
+    assert p.engagement.state.value == "waiting"
+
+
+def test_missing_health_blocks_engagement_and_says_why(caplog):
+    p, v = make(health=False)
+    v.heartbeat()
+    with caplog.at_level(logging.WARNING, logger="onboard.service"):
+        for _ in range(int(10 * (MISSING_GRACE_S + 2))):
+            v.step()
+    assert p.engagement.state.value == "ready"
+    assert not [m for m, _ in v.sent if m.get_type() == "SET_POSITION_TARGET_GLOBAL_INT"]
+    said = " | ".join(texts(v.sent))
+    assert "not engaging: no EKF_STATUS_REPORT no GPS_RAW_INT" in said
+    assert "no telemetry:" in said and "EKF_STATUS_REPORT" in said and "GPS_RAW_INT" in said
+    assert "not engaging: no EKF_STATUS_REPORT, no GPS_RAW_INT" in caplog.text
+    # The health reports arrive: it engages, and streams targets.
+    v.health = True
+    for _ in range(20):
+        v.step()
+    assert p.engagement.state.value == "engaged"
+    assert [m for m, _ in v.sent if m.get_type() == "SET_POSITION_TARGET_GLOBAL_INT"]
+
+
+def test_targets_are_valid_only_briefly_and_while_their_state_lasts():
+    p, v = make()
+    v.heartbeat()
+    for _ in range(30):
+        v.step()
+    assert p.engagement.state.value == "engaged"
+    targets = [(m, kw) for m, kw in v.sent if m.get_type() == "SET_POSITION_TARGET_GLOBAL_INT"]
+    _, kw = targets[-1]
+    assert kw["tag"] == "target" and kw["still_valid"]()
+    assert kw["expires_s"] == pytest.approx(v.t_ms / 1000.0 + 0.3, abs=1e-6)
+    v.mode = LOITER  # the pilot takes over
+    v.heartbeat()
+    v.step()
+    assert p.engagement.state.value == "disengaged"
+    assert not kw["still_valid"]()  # queued but not yet written: the link drops it
+
+
+def test_heartbeat_loss_is_reported_while_disengaged(caplog):
+    p, v = make()
+    v.heartbeat()
+    for _ in range(30):
+        v.step()
+    v.mode = LOITER
+    v.heartbeat()
+    v.step()
+    assert p.engagement.state.value == "disengaged"
+    with caplog.at_level(logging.WARNING, logger="onboard.service"):
+        for _ in range(50):  # 5 s of silence
+            v.step(telemetry=False)
+    assert "autopilot heartbeat lost" in caplog.text
+    assert "emitter search: autopilot heartbeat lost" in texts(v.sent)
