@@ -13,11 +13,10 @@ os.environ["MAVLINK20"] = "1"
 
 from pymavlink import mavutil  # noqa: E402
 
-from sim_bridge.mav import mavlink  # noqa: E402
-
 from sim_bridge.autopilot import STREAM_INTERVALS_S, AutopilotConfig  # noqa: E402
 from sim_bridge.bridge import Bridge, BridgeConfig, RadioConfig  # noqa: E402
 from sim_bridge.clock import ClockConfig  # noqa: E402
+from sim_bridge.mav import mavlink  # noqa: E402
 
 SPEEDUP = 20.0
 
