@@ -54,6 +54,7 @@ def run(args) -> int:
 
     from onboard.config import Config
     from onboard.geometry import Grid
+    from onboard.mavlink.codec import mavlink
 
     say = (lambda *a: print(*a, file=sys.stderr, flush=True)) if args.json else print
     if args.quiet:
@@ -124,6 +125,12 @@ def run(args) -> int:
             t = getattr(msg, "time_boot_ms", None)
             if msg.get_srcComponent() == 1 and isinstance(t, int):
                 now_ms = max(now_ms, t)
+            if kind == "HEARTBEAT" and msg.get_srcComponent() == 1 and now_ms == 0:
+                # Like any ground station on an ArduPilot link: nothing streams until asked.
+                gcs.mav.command_long_send(
+                    msg.get_srcSystem(), 1, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
+                    mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 250_000, 0, 0, 0, 0, 0,
+                )  # fmt: skip
             if kind == "STATUSTEXT" and msg.get_srcComponent() == 191:
                 text = msg.text if isinstance(msg.text, str) else msg.text.decode(errors="replace")
                 if "engaged:" in text and "disengaged" not in text and engaged_ms is None:
