@@ -169,6 +169,7 @@ class Service:
             aside = checkpoint.set_aside(self.log_dir / checkpoint.NAME, "fresh")
             log.info("fresh start: previous checkpoint renamed to %s", aside.name)
         self.resumed = checkpoint.resume(self.pipeline, config, self.log_dir)
+        self._targets_before = self.pipeline.targets_sent  # by the runs this one resumes
         self.checkpointer = checkpoint.Checkpointer(
             config, self.log_dir, config.logging.checkpoint_period_s
         )
@@ -267,8 +268,9 @@ class Service:
             "radius90_m": e.radius90_m,
             "entropy_nats": e.entropy_nats,
             "measurements": len(p.measurements),
-            # Made, less those the link dropped as stale or made under an ended state.
-            "targets_sent": p.targets_sent - self.link.expired["target"],
+            # Written to the link (earlier runs of the mission included); the rest were
+            # dropped as stale or made under an ended state, or were still queued at the end.
+            "targets_sent": self._targets_before + self.link.written["target"],
             "targets_expired": self.link.expired["target"],
             "hold_setpoints": p.hold_setpoints,
             "engagement": p.engagement.state.value,

@@ -11,6 +11,9 @@ Wiring, all on 127.0.0.1 and with the autopilot's stream parameters at their def
 - SERIAL2 (tcp 5763): ``sim-bridge radio``, the simulated payload, which asks for the pose and
   sends readings to the service over UDP.
 
+``--end loiter`` (default) ends the search as a pilot would; ``--end kill`` kills the autopilot
+instead (SIGKILL), to see what the service sends and says once its vehicle is gone.
+
 The flight's figures are read back from the service's tlog and summary and written as JSON.
 """
 
@@ -163,6 +166,16 @@ def analyse(tlog: Path, summary: dict) -> dict:
     return out
 
 
+def target_times(tlog: Path) -> list[float]:
+    """Local times (s since the epoch) at which the service's targets were written."""
+    conn = mavutil.mavlink_connection(str(tlog))
+    out = []
+    while (m := conn.recv_match(type="SET_POSITION_TARGET_GLOBAL_INT")) is not None:
+        if m.get_srcComponent() == 191:
+            out.append(m._timestamp)
+    return out
+
+
 def stop(proc: subprocess.Popen, sig=signal.SIGTERM, wait_s: float = 20.0) -> None:
     if proc.poll() is None:
         proc.send_signal(sig)
@@ -181,6 +194,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--modality", choices=("bearing", "fov"), default="bearing")
     ap.add_argument("--speedup", type=float, default=1.0)
     ap.add_argument("--search-s", type=float, default=120.0, help="vehicle seconds engaged")
+    ap.add_argument("--end", choices=("loiter", "kill"), default="loiter")
     ap.add_argument("--out", required=True, help="result JSON")
     a = ap.parse_args(argv)
     if not only_loopback():
@@ -250,13 +264,25 @@ def main(argv: list[str] | None = None) -> int:
         engaged = next(t for t, text in pilot.texts if "search engaged" in text)
         pilot.until(lambda: pilot.vehicle_ms >= engaged + a.search_s * 1000,
                     a.search_s / a.speedup + 60)
-        pilot.set_mode(LOITER)
-        pilot.until(lambda: pilot.mode == LOITER, 10)
-        t_loiter = pilot.vehicle_ms
-        pilot.until(lambda: pilot.vehicle_ms >= t_loiter + 5000, 5 / a.speedup + 10)
+        if a.end == "loiter":
+            pilot.set_mode(LOITER)
+            pilot.until(lambda: pilot.mode == LOITER, 10)
+            t_loiter = pilot.vehicle_ms
+            pilot.until(lambda: pilot.vehicle_ms >= t_loiter + 5000, 5 / a.speedup + 10)
+        else:
+            killed_s = time.time()
+            os.killpg(sitl.pid, signal.SIGKILL)
+            time.sleep(20.0)
         stop(service)
         summary = json.loads((work / "logs" / "sitl" / "summary.json").read_text())
         result.update(analyse(Path(summary["tlog"]), summary))
+        result["targets_expired"] = summary["targets_expired"]
+        if a.end == "kill":
+            late = [t for t in target_times(Path(summary["tlog"])) if t > killed_s]
+            result["targets_after_kill"] = len(late)
+            result["last_target_after_kill_s"] = max(late) - killed_s if late else None
+            log_text = (work / "service.out").read_text()
+            result["said_heartbeat_lost"] = "autopilot heartbeat lost" in log_text
         result["gcs_texts"] = [x for _, x in pilot.texts if x.startswith("[191]")][:40]
         result["ok"] = True
     except Exception as e:  # noqa: BLE001 - reported in the result

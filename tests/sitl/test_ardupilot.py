@@ -50,18 +50,7 @@ pytestmark = [
 @pytest.mark.timeout(900)
 @pytest.mark.parametrize("modality", ["bearing", "fov"])
 def test_flies_a_real_arducopter_with_default_stream_rates(tmp_path, modality):
-    defaults = _defaults()
-    assert defaults is not None and defaults.is_file(), "set ARDUPILOT_DEFAULTS to copter.parm"
-    speedup = float(os.environ.get("ARDUPILOT_SITL_SPEEDUP", "1"))
-    out = tmp_path / "result.json"
-    inner = (f"ip link set lo up && exec {sys.executable} -m tests.sitl.flight --sitl {SITL} "
-             f"--defaults {defaults} --workdir {tmp_path / 'w'} --modality {modality} "
-             f"--speedup {speedup:g} --search-s 120 --out {out}")  # fmt: skip
-    r = subprocess.run([*_unshare(), "bash", "-c", inner], cwd=ROOT, capture_output=True,
-                       text=True, timeout=840)  # fmt: skip
-    assert out.is_file(), r.stdout[-3000:] + r.stderr[-3000:]
-    res = json.loads(out.read_text())
-    assert res["ok"], res.get("error")
+    res = _fly(tmp_path, modality, search_s=120.0, end="loiter")
     # It asked for everything it needs on a port that streams nothing by default.
     for name in ("GLOBAL_POSITION_INT", "ATTITUDE", "EKF_STATUS_REPORT", "GPS_RAW_INT",
                  "HOME_POSITION", "HEARTBEAT", "EXTENDED_SYS_STATE"):
@@ -70,3 +59,28 @@ def test_flies_a_real_arducopter_with_default_stream_rates(tmp_path, modality):
     assert res["target_hz"] > 9.0 and res["largest_gap_s"] < 0.5
     assert res["targets_after_loiter"] == 0 and res["engagement_at_end"] == "disengaged"
     assert res["error_m"] < (10.0 if modality == "bearing" else 20.0), res
+
+
+@pytest.mark.timeout(900)
+def test_the_autopilot_dying_stops_the_targets_and_is_said(tmp_path):
+    res = _fly(tmp_path, "bearing", search_s=30.0, end="kill")
+    # Nothing leaves once the state that made it has ended (the queue is dropped, not sent
+    # late when the link comes back); at most the last tick's target races the kill.
+    assert res["targets_after_kill"] <= 1, res
+    assert res["said_heartbeat_lost"]
+
+
+def _fly(tmp_path, modality: str, search_s: float, end: str) -> dict:
+    defaults = _defaults()
+    assert defaults is not None and defaults.is_file(), "set ARDUPILOT_DEFAULTS to copter.parm"
+    speedup = float(os.environ.get("ARDUPILOT_SITL_SPEEDUP", "1"))
+    out = tmp_path / "result.json"
+    inner = (f"ip link set lo up && exec {sys.executable} -m tests.sitl.flight --sitl {SITL} "
+             f"--defaults {defaults} --workdir {tmp_path / 'w'} --modality {modality} "
+             f"--speedup {speedup:g} --search-s {search_s:g} --end {end} --out {out}")  # fmt: skip
+    r = subprocess.run([*_unshare(), "bash", "-c", inner], cwd=ROOT, capture_output=True,
+                       text=True, timeout=840)  # fmt: skip
+    assert out.is_file(), r.stdout[-3000:] + r.stderr[-3000:]
+    res = json.loads(out.read_text())
+    assert res["ok"], res.get("error")
+    return res
