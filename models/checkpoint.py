@@ -41,6 +41,14 @@ from models.nets import (
 )
 from models.runtime import RUNTIMES, onnx_graph
 from onboard.geometry import Grid
+from onboard.inference.network import (  # noqa: F401  (EXP32_MIN, grid_params: used from here)
+    EXP32_MIN,
+    NetworkMismatch,
+    NonFiniteOutput,
+    distribution,
+    grid_params,
+    mismatches,
+)
 from onboard.sensors import Sensor
 
 log = logging.getLogger(__name__)
@@ -200,34 +208,9 @@ class _HeadingsFirst(torch.nn.Module):
         return torch.log_softmax(self.net.logits(x).flatten(1), dim=1)
 
 
-# Above this, float32's exp is good to about an ulp (1e-7 relative); the network's log-map is
-# float32 itself, so good only to |log q| times 6e-8: a float64 exp of it buys nothing. Below,
-# float32 underflows (its smallest normal is exp(-87.3)); the peaky Fisher maps get there.
-EXP32_MIN = -87.0
 
-
-def distribution(log_q: np.ndarray) -> np.ndarray:
-    """Float32 log-probabilities (any shape) -> the float64 distribution they stand for, summing
-    to one: exp in float32 (torch's vectorised exp; numpy's float64 one took 0.19 ms on a
-    28 224-state FOV map, this 0.04 ms) where no entry is below ``EXP32_MIN``, else in float64."""
-    if float(log_q.min()) > EXP32_MIN:
-        q = torch.exp(torch.from_numpy(log_q)).numpy().astype(np.float64)
-    else:
-        q = np.exp(log_q.astype(np.float64))
-    total = q.sum()
-    if not (np.isfinite(total) and total > 0):
-        raise NonFiniteOutput(f"log-probabilities without a finite positive total ({total})")
-    q /= total
-    return q
-
-
-class CheckpointMismatch(ValueError):
+class CheckpointMismatch(NetworkMismatch):
     """A checkpoint was trained for another grid, sensor, metric or Fourier order."""
-
-
-class NonFiniteOutput(ValueError):
-    """A network's output on one belief is not finite (NaN or infinite), so neither is the map
-    or the coefficient vector made from it. Checked on a sum, so it costs a scalar."""
 
 
 def _check_finite(y: np.ndarray, source: str) -> None:
@@ -239,32 +222,10 @@ def checkpoint_path(modality: str, metric: str, kind: str, folder: Path | None =
     return Path(folder or MODELS_DIR) / f"{modality}_{metric}_{kind}.pt"
 
 
-def grid_params(grid: Grid) -> dict:
-    return {"size_m": float(grid.size_m), "n": int(grid.n), "headings": int(grid.headings)}
-
-
-def _diff(name: str, stored: dict, wanted: dict) -> list[str]:
-    out = []
-    for k in sorted(set(stored) | set(wanted)):
-        a, b = stored.get(k), wanted.get(k)
-        if a != b:
-            out.append(f"{name}.{k}: checkpoint has {a!r}, configuration has {b!r}")
-    return out
-
-
 def check_compatible(ckpt: dict, grid: Grid, sensor: Sensor, metric: str | None = None,
                      fourier_order: int | None = None, source: str = "checkpoint") -> None:
     """Raise ``CheckpointMismatch`` naming every grid / sensor field that differs."""
-    problems = _diff("grid", ckpt["grid"], grid_params(grid))
-    problems += _diff("sensor", ckpt["sensor"], sensor.params())
-    if metric is not None and ckpt["metric"] != metric:
-        problems.append(f"metric: checkpoint has {ckpt['metric']!r}, wanted {metric!r}")
-    if (fourier_order is not None and ckpt["kind"] == "coef"
-            and ckpt["fourier_order"] != fourier_order):
-        problems.append(
-            f"fourier order: checkpoint has {ckpt['fourier_order']!r}, "
-            f"configuration has {fourier_order!r}"
-        )
+    problems = mismatches(ckpt, grid, sensor, metric, fourier_order)
     if problems:
         detail = "; ".join(problems)
         raise CheckpointMismatch(f"{source} does not match the configuration: {detail}")

@@ -61,7 +61,7 @@ def evaluate_case(data: dict, grid, sensor, metric: str, *, models_dir=None, r2_
     """KL figures and times for one case over every recorded belief."""
     basis = basis_for(grid, sensor, r2_order, se2_order)
     exact = ExactMapper(grid, sensor, metric, basis)
-    nets = {symmetry: NetworkMapper(grid, sensor, metric, basis, folder=models_dir, threads=1,
+    nets = {symmetry: NetworkMapper(grid, sensor, metric, basis, folder=models_dir,
                                     coefficients="network",  # the coefficient network itself
                                     symmetry=symmetry)
             for symmetry in ("none", "d4")}

@@ -31,6 +31,8 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from onboard.inference.features import belief_features
+
 
 @dataclass(frozen=True)
 class BeliefFeatures:
@@ -75,45 +77,12 @@ class BeliefFeatures:
         return torch.stack(channels, dim=1)
 
     def numpy(self, belief: np.ndarray) -> np.ndarray:
-        """One float32 belief ``(n, n)`` -> ``(1, channels, n, n)`` float32 features: ``__call__``
-        in numpy, for single-belief inference. The same steps, each written into the output;
-        equal to ``__call__`` up to float32 rounding (the sums' order, the log's
-        implementation; ``tests/models/test_nets.py``). On one belief it is a dozen steps on
-        784 numbers, each cheaper as a numpy call than as a TorchScript op: the four bearing
-        channels took 0.110 ms in the frozen graph and about 0.05 ms so (AVX2 CPU)."""
-        b = np.asarray(belief, dtype=np.float32)
-        n2 = np.float32(b.size)
-        residual = self.residual or self.residual_linear
-        # A residual without its linear channel is made in a scratch plane after the output's.
-        scratch = int(self.residual and not self.residual_linear)
-        full = np.empty((1, self.channels + scratch) + b.shape, dtype=np.float32)
-        out = full[:, : self.channels]
-        x = out[0, 0]
-        # Divide, then scale: ``n2 / sum`` (or ``n2 / mass`` below) overflows float32 for a
-        # sum under about 2e-36, which a residual reaches (a fresh evaluation belief did).
-        np.divide(b, b.sum(dtype=np.float32), out=x)
-        x *= n2
-        if not residual:
-            self._log_np(x, out[0, 1])
-            return out
-        rest = full[0, -1]
-        # Every cell at the maximum goes, as above; ``rest`` is ``x`` without them, rescaled
-        # to sum to n^2 (all zero where nothing is left).
-        np.multiply(x, x < x.max(), out=rest)
-        mass = rest.sum(dtype=np.float32)
-        if mass > 0:
-            rest /= mass
-            rest *= n2
-        if self.residual:  # both logs in one pass: planes (0, last) -> (1, 2)
-            self._log_np(full[0, :: full.shape[1] - 1], full[0, 1:3])
-        else:
-            self._log_np(x, out[0, 1])
-        return out
-
-    def _log_np(self, x: np.ndarray, dst: np.ndarray) -> None:
-        np.maximum(x, np.float32(math.exp(-self.log_clip)), out=dst)
-        np.log(dst, out=dst)
-        dst *= np.float32(1.0 / self.log_scale)
+        """One float32 belief ``(n, n)`` -> ``(1, channels, n, n)`` float32 features:
+        ``__call__`` in numpy (``onboard.inference.features``, what the companion runs), equal
+        to it up to float32 rounding (the sums' order, the log's implementation;
+        ``tests/models/test_nets.py``)."""
+        return belief_features(belief, self.log_clip, self.log_scale, self.residual,
+                               self.residual_linear)
 
 
 @dataclass(frozen=True)

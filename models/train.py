@@ -690,7 +690,14 @@ def train_case(grid: Grid, sensor: Sensor, metric: str, kind: str, *, seed: int 
                     sensor=sensor, features=features, fourier_order=order, meta=meta,
                     canonical=settings.canonical, **extras)
     write_card(path.with_suffix(".md"), path, kind, modality, metric, asdict(cfg), meta)
-    log.info("%s wrote %s (%d parameters, %.0f s)", label, path, n_params, train_s)
+    # What the companion runs: the shipped folder for the shipped checkpoints, else beside them.
+    from models.export import export_network
+    from onboard.inference import NETWORKS_DIR
+
+    package_dir = NETWORKS_DIR if folder == MODELS_DIR else folder
+    package = export_network(path, package_dir / (path.stem + ".npz"))
+    log.info("%s wrote %s and %s (%d parameters, %.0f s)", label, path, package, n_params,
+             train_s)
     return {"path": str(path), **meta}
 
 

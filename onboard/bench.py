@@ -17,7 +17,7 @@ from collections.abc import Callable
 PROVIDERS = [
     "onboard.commands.bench:core_stages",
     "onboard.commands.bench:reference_stages",
-    "models.bench_stages:network_stages",
+    "onboard.inference.bench_stages:network_stages",
     "onboard.planning.bench_stages:planning_stages",
     "onboard.commands.bench:cycle_stages",
 ]

@@ -1,9 +1,10 @@
 """``onboard`` command line: one module per subcommand.
 
-Each module in ``COMMANDS`` defines ``HELP`` (one line), ``add_arguments(parser)`` and
-``run(args) -> int``; modules keep heavy imports inside ``run`` so that ``--help`` is fast.
-Commands that train or evaluate networks live in ``models`` and are imported only when run:
-the service's own code never imports training code.
+Each module defines ``HELP`` (one line), ``add_arguments(parser)`` and ``run(args) -> int``;
+modules keep heavy imports inside ``run`` so that ``--help`` is fast. The service's own commands
+are listed here; other packages add theirs through the ``onboard.commands`` entry-point group
+(the training package's ``train``, ``evaluate`` and ``export-networks``), so the service never
+imports them. A command whose package is not installed is left out, with a note in ``--help``.
 """
 
 from __future__ import annotations
@@ -12,19 +13,22 @@ import argparse
 import importlib
 import logging
 import sys
+from importlib.metadata import entry_points
 
 from onboard.commands.args import join_negative_values
 
 COMMANDS = {
     "map": "onboard.commands.map_cmd",
     "bench": "onboard.commands.bench",
-    "train": "models.commands.train",
-    "evaluate": "models.commands.evaluate",
     "evaluate-search": "onboard.commands.evaluate_search",
     "run": "onboard.commands.run",
     "demo": "onboard.commands.demo",
     "replay": "onboard.commands.replay",
 }
+
+
+def _plugins() -> dict[str, str]:
+    return {ep.name: ep.value for ep in entry_points(group="onboard.commands")}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -34,11 +38,18 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
-    for name, module_name in COMMANDS.items():
-        module = importlib.import_module(module_name)
+    missing = []
+    for name, module_name in {**COMMANDS, **_plugins()}.items():
+        try:
+            module = importlib.import_module(module_name)
+        except ImportError as e:  # e.g. training commands without the [train] extra
+            missing.append(f"{name} ({e.name or e})")
+            continue
         p = sub.add_parser(name, help=module.HELP, description=module.HELP)
         module.add_arguments(p)
         p.set_defaults(_run=module.run)
+    if missing:
+        parser.epilog = "not installed: " + ", ".join(missing)
     return parser
 
 
@@ -55,6 +66,13 @@ def main(argv: list[str] | None = None) -> int:
         return int(args._run(args) or 0)
     except KeyboardInterrupt:
         return 130
+    except ModuleNotFoundError as e:
+        if e.name not in ("torch", "onnx"):
+            raise
+        print(f"onboard {args.command}: needs {e.name}, which the companion install leaves out: "
+              "install the training extra (pip install -c constraints.txt -e '.[train]')",
+              file=sys.stderr)  # fmt: skip
+        return 2
 
 
 if __name__ == "__main__":

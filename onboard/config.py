@@ -84,16 +84,13 @@ class MapsConfig:
 
     provider: Literal["network", "exact"] = "network"
     metric: Literal["mutual", "fisher"] = "mutual"
-    # Network maps: average each network over the field's eight symmetries (d4, see
-    # models.augment; 8 in one batch, 3-5 times the inference time) or run it once (none).
-    # A network trained on canonically oriented beliefs (the FOV ones, bearing Fisher
-    # coefficients) runs once either way. d4 flies better: `onboard evaluate-search
-    # --searches 50 --seed 0`, ergodic planner, median time to a 10 m radius with network
-    # maps, none -> d4 (exact maps): FOV 36.5 -> 33.5 s (33.0), p90 error 4.59 -> 4.16 m
-    # (4.45), third-round networks; bearing 18.0 -> 17.0 s (18.0), and with the fourth-round
-    # bearing coefficient networks 18.0 s, p90 4.45 m (4.29), the fifth-round ones 17.0 s, p90
-    # 4.53 m. The canonical FOV map network: 35.5 s, p90 4.46 m (README, Planning).
+    # Network maps: average each network over the field's eight symmetries (d4: the eight
+    # views in one batch, 3-5 times the inference time) or run it once (none). A network
+    # trained on canonically oriented beliefs (the FOV ones, bearing Fisher coefficients) runs
+    # once either way. d4 flies better (README, Planning).
     symmetry: Literal["d4", "none"] = "d4"
+    # Folder of the network packages (<modality>_<metric>_<kind>.npz); empty: the shipped ones.
+    networks_dir: str = ""
 
 
 @dataclass(frozen=True)

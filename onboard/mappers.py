@@ -78,40 +78,35 @@ NETWORK_COEFFICIENTS = {"bearing": "network", "fov": "network"}
 
 
 class NetworkMapper:
-    """Network maps and coefficients from the shipped checkpoints (``models/*.pt``).
+    """Network maps and coefficients from network packages (``onboard.inference``; the shipped
+    ones in ``onboard/networks/`` unless ``folder`` names another).
 
     ``coefficients="network"`` runs the coefficient network; ``"projected"`` projects the map
     network's output on the basis (``basis.coefficients(map)``); default per modality from
     ``NETWORK_COEFFICIENTS``. ``symmetry="d4"`` averages each network over the field's eight
     rotations and reflections, ``"none"`` runs it once (the service takes it from
-    ``maps.symmetry``, where the measurements behind the default are).
+    ``maps.symmetry``).
 
-    Loading refuses a checkpoint whose grid, sensor parameters, metric or Fourier order differ
-    from the ones given (``models.checkpoint.CheckpointMismatch``, a ``ValueError``); a missing
-    checkpoint raises ``FileNotFoundError``. Inference runs single-threaded without gradients.
+    Loading refuses a package whose grid, sensor parameters, metric or Fourier order differ
+    from the ones given (``NetworkMismatch``, a ``ValueError``, naming every field); a missing
+    package raises ``FileNotFoundError``. Each graph runs on one thread (ONNX Runtime).
 
-    A network output that is not finite on some belief (``models.checkpoint.NonFiniteOutput``)
-    is never passed on: that belief's map or coefficients are computed exactly instead, counted
-    in ``fallbacks`` and logged.
+    A network output that is not finite on some belief (``NonFiniteOutput``) is never passed
+    on: that belief's map or coefficients are computed exactly instead, counted in
+    ``fallbacks`` and logged.
     """
 
     name = "network"
 
     def __init__(self, grid: Grid, sensor: Sensor, metric: str, basis=None,
-                 folder=None, threads: int | None = 1, coefficients: str | None = None,
-                 symmetry: str = "d4"):
-        # models.checkpoint holds only network definitions and inference, never training code.
-        import torch
-
-        from models.checkpoint import Inference, checkpoint_path
+                 folder=None, coefficients: str | None = None, symmetry: str = "d4"):
+        from onboard.inference import GraphNetwork, NonFiniteOutput, network_path
 
         if metric == "fisher" and sensor.modality != "bearing":
             raise ValueError(
                 f"metric {metric!r} is not defined for the {sensor.modality} sensor "
                 "(Fisher information needs the bearing sensor)"
             )
-        if threads is not None:
-            torch.set_num_threads(threads)
         self.grid = grid
         self.sensor = sensor
         self.metric = metric
@@ -119,23 +114,21 @@ class NetworkMapper:
         order = self.basis.order
         m, k = sensor.modality, metric
         self.symmetry = symmetry
-        self._map = Inference.load(checkpoint_path(m, k, "map", folder), grid, sensor, k, order,
-                                   self.symmetry)
+        self._map = GraphNetwork(network_path(m, k, "map", folder), grid, sensor, k, order,
+                                 symmetry)
         self.coefficient_source = coefficients or NETWORK_COEFFICIENTS[m]
         if self.coefficient_source not in ("network", "projected"):
             raise ValueError("coefficients must be 'network' or 'projected', got "
                              f"{self.coefficient_source!r}")
-        from models.checkpoint import NonFiniteOutput
-
         self._non_finite = NonFiniteOutput
         self.fallbacks = 0  # beliefs computed exactly because a network's output was not
         self._exact: ExactMapper | None = None  # finite (made at the first)
         self._coef = None  # the coefficient network, loaded only when it is used
         if self.coefficient_source == "network":
-            self._coef = Inference.load(checkpoint_path(m, k, "coef", folder), grid, sensor, k,
-                                        order, self.symmetry)
-        log.info("%s / %s networks run on %s", m, k, ", ".join(
-            f"{net.kind} {net.runtime}" for net in (self._map, self._coef) if net is not None))
+            self._coef = GraphNetwork(network_path(m, k, "coef", folder), grid, sensor, k,
+                                      order, symmetry)
+        log.info("%s / %s networks: %s", m, k, ", ".join(
+            net.source for net in (self._map, self._coef) if net is not None))
 
     def map(self, belief: np.ndarray) -> np.ndarray:
         try:
@@ -161,11 +154,13 @@ class NetworkMapper:
 
 
 def make_mapper(method: str, grid: Grid, sensor: Sensor, metric: str, basis=None,
-                symmetry: str = "d4") -> MapProvider:
-    """``"exact"`` -> ``ExactMapper``; ``"network"`` -> ``NetworkMapper`` on the shipped weights
-    (``symmetry`` as there; exact maps are symmetric already)."""
+                symmetry: str = "d4", folder=None) -> MapProvider:
+    """``"exact"`` -> ``ExactMapper``; ``"network"`` -> ``NetworkMapper`` on the packages in
+    ``folder`` (default: the shipped ones; ``symmetry`` as there; exact maps are symmetric
+    already)."""
     if method == "exact":
         return ExactMapper(grid, sensor, metric, basis)
     if method == "network":
-        return NetworkMapper(grid, sensor, metric, basis, symmetry=symmetry)
+        return NetworkMapper(grid, sensor, metric, basis, folder=folder or None,
+                             symmetry=symmetry)
     raise ValueError(f"map method must be 'exact' or 'network', got {method!r}")

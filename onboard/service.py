@@ -43,7 +43,8 @@ def build_mapper(config: Config):
     if config.maps.provider == "network":
         try:
             return mappers.make_mapper("network", grid, sensor, config.maps.metric, basis,
-                                       symmetry=config.maps.symmetry)
+                                       symmetry=config.maps.symmetry,
+                                       folder=config.maps.networks_dir)
         except (ValueError, FileNotFoundError, OSError, RuntimeError) as e:
             log.warning("network maps unusable (%s); using exact maps", e)
     return mappers.ExactMapper(grid, sensor, config.maps.metric, basis)
@@ -84,13 +85,12 @@ def _init_planning_worker(config: Config) -> None:
         level=config.logging.level,
         format="%(asctime)s %(levelname)s %(name)s[planner]: %(message)s",
     )
-    # One thread each for torch and for every BLAS (scipy ships its own OpenBLAS): with two,
-    # L-BFGS-B in the ergodic planner ran 25 times slower on a 2-core machine.
+    # One thread for every BLAS (scipy ships its own OpenBLAS): with two, L-BFGS-B in the
+    # ergodic planner ran 25 times slower on a 2-core machine. The networks' ONNX Runtime
+    # sessions run on one thread of their own.
     import scipy.optimize  # noqa: F401  (load scipy's BLAS before limiting it)
-    import torch
     from threadpoolctl import threadpool_limits
 
-    torch.set_num_threads(1)
     threadpool_limits(1)
     mapper = build_mapper(config)
     _WORKER["planner"] = build_planner(config, mapper)

@@ -16,7 +16,8 @@ def add_arguments(parser) -> None:
                         help="write report.md and PNG figures to DIR")
     parser.add_argument("--config", default=None, help="YAML configuration (grid, sensor)")
     parser.add_argument("--models", default=None, metavar="DIR",
-                        help="checkpoint folder (default: the shipped models/)")
+                        help="folder of network packages (.npz, as `onboard train --out` writes "
+                        "them; default: the shipped onboard/networks/)")
     parser.add_argument("--workers", type=int, default=2, help="processes for the searches")
     parser.add_argument("--no-progress", action="store_true")
 

@@ -134,8 +134,8 @@ def reference_stages(config):
 
 
 def run(args) -> int:
+    import os
 
-    import torch
     from threadpoolctl import threadpool_limits
 
     from onboard.bench import load_stages, machine_description, time_stage
@@ -143,7 +143,9 @@ def run(args) -> int:
     config = _config(args)
     stages = load_stages(config)
     prefixes = [s.strip() for s in args.stages.split(",")] if args.stages else None
-    default_threads = torch.get_num_threads()
+    # Single-threaded: every BLAS limited to one thread (the networks' ONNX Runtime sessions
+    # run on one thread anyway); default: as many as the machine has cores.
+    default_threads = os.cpu_count() or 1
     out = {"stages": {}, "threads": default_threads, "machine": machine_description()}
     out["grid_n"] = config.grid.n
     references = {}
@@ -159,13 +161,10 @@ def run(args) -> int:
             continue
         setup, fn = spec
         try:
-            torch.set_num_threads(1)
             with threadpool_limits(1):
                 single = time_stage(setup, fn, budget_s=args.budget_s)
-            torch.set_num_threads(default_threads)
             multi = time_stage(setup, fn, budget_s=args.budget_s)
         except (ValueError, OSError) as e:  # e.g. no trained network for this grid
-            torch.set_num_threads(default_threads)
             out.setdefault("skipped", {})[name] = str(e).splitlines()[0]
             if not args.json:
                 print(f"{name:34s} skipped: {str(e).splitlines()[0]}", flush=True)

@@ -69,7 +69,8 @@ def run(args) -> int:
         belief = validate_belief(raw, grid.n)
         basis = mappers.basis_for(grid, sensor, config.fourier.r2_order, config.fourier.se2_order)
         mapper = mappers.make_mapper(args.method, grid, sensor, args.metric, basis,
-                                     symmetry=args.symmetry or config.maps.symmetry)
+                                     symmetry=args.symmetry or config.maps.symmetry,
+                                     folder=config.maps.networks_dir)
         phi = mapper.map(belief)
     except (ConfigError, ValueError, FileNotFoundError) as e:
         return _fail(str(e).splitlines()[0])

@@ -34,7 +34,7 @@ def test_round_trip_rebuilds_the_same_network(dry_models, config, modality, metr
 
 def test_refuses_other_grid(dry_models, config):
     path = checkpoint_path("bearing", "fisher", "map", dry_models)
-    msg = r"grid\.n: checkpoint has 28, configuration has 32"
+    msg = r"grid\.n: network has 28, configuration has 32"
     with pytest.raises(CheckpointMismatch, match=msg):
         Inference.load(path, Grid(size_m=200.0, n=32), config.sensor_for("bearing"))
 
@@ -49,7 +49,7 @@ def test_refuses_other_sensor(dry_models, config):
 
 
 def test_missing_checkpoint_names_the_file(tmp_path, config):
-    with pytest.raises(FileNotFoundError, match="bearing_fisher_map.pt"):
+    with pytest.raises(FileNotFoundError, match="bearing_fisher_map.npz"):
         NetworkMapper(config.grid_geometry, config.sensor_for("bearing"), "fisher",
                       folder=tmp_path)
 

@@ -81,9 +81,9 @@ def test_evaluate_other_controllers(dry_models, data_dir, capsys, controller):
 
 @pytest.mark.parametrize(("modality", "metric"), [("bearing", "mutual"), ("fov", "mutual")])
 def test_map_command_with_network(dry_models, monkeypatch, tmp_path, modality, metric):
-    import models.checkpoint
+    import onboard.inference.network
 
-    monkeypatch.setattr(models.checkpoint, "MODELS_DIR", dry_models)
+    monkeypatch.setattr(onboard.inference.network, "NETWORKS_DIR", dry_models)
     out, coef = tmp_path / "map.npy", tmp_path / "coef.npy"
     rc = main(["map", "--modality", modality, "--metric", metric, "--method", "network",
                "--out", str(out), "--coefficients-out", str(coef)])
@@ -96,11 +96,11 @@ def test_map_command_with_network(dry_models, monkeypatch, tmp_path, modality, m
 
 
 def test_map_command_symmetry_option(dry_models, monkeypatch, tmp_path, config):
-    import models.checkpoint
+    import onboard.inference.network
     from models.checkpoint import Inference, checkpoint_path
     from onboard.examples import example_belief
 
-    monkeypatch.setattr(models.checkpoint, "MODELS_DIR", dry_models)
+    monkeypatch.setattr(onboard.inference.network, "NETWORKS_DIR", dry_models)
     path = checkpoint_path("bearing", "mutual", "map", dry_models)
     belief = example_belief(config.grid_geometry)
     for symmetry in ("d4", "none"):
@@ -109,15 +109,16 @@ def test_map_command_symmetry_option(dry_models, monkeypatch, tmp_path, config):
                    "--symmetry", symmetry, "--out", str(out)])
         assert rc == 0
         want = Inference.load(path, config.grid_geometry, config.sensor_for("bearing"),
-                              "mutual", symmetry=symmetry).map(belief)
-        np.testing.assert_array_equal(np.load(out), want)
+                              "mutual", symmetry=symmetry, runtime="onnx").map(belief)
+        # The shipped package runs the checkpoint's graph: equal to float32 rounding.
+        np.testing.assert_allclose(np.load(out), want, rtol=2e-5, atol=1e-12)
     assert not np.array_equal(np.load(tmp_path / "d4.npy"), np.load(tmp_path / "none.npy"))
 
 
 def test_map_command_network_missing_checkpoint(monkeypatch, tmp_path, capsys):
-    import models.checkpoint
+    import onboard.inference.network
 
-    monkeypatch.setattr(models.checkpoint, "MODELS_DIR", tmp_path)
+    monkeypatch.setattr(onboard.inference.network, "NETWORKS_DIR", tmp_path)
     rc = main(["map", "--modality", "bearing", "--metric", "fisher", "--method", "network",
                "--out", str(tmp_path / "m.npy")])
     assert rc == 2
@@ -125,7 +126,7 @@ def test_map_command_network_missing_checkpoint(monkeypatch, tmp_path, capsys):
 
 
 def test_network_bench_stage_names():
-    from models.bench_stages import network_stages
+    from onboard.inference.bench_stages import network_stages
     from onboard.config import Config
 
     names = set(network_stages(Config()))

@@ -93,8 +93,11 @@ def test_network_mapper_coefficient_sources(dry_models, config, modality, metric
                                basis.coefficients(proj.map(belief)), rtol=0, atol=1e-15)
     net = NetworkMapper(grid, sensor, metric, basis, folder=dry_models, coefficients="network")
     coef_net = Inference.load(checkpoint_path(modality, metric, "coef", dry_models), grid,
-                              sensor, metric, basis.order, symmetry=net.symmetry)
-    np.testing.assert_array_equal(net.coefficients(belief), coef_net.coefficients(belief))
+                              sensor, metric, basis.order, symmetry=net.symmetry,
+                              runtime="onnx")
+    want = coef_net.coefficients(belief)
+    np.testing.assert_allclose(net.coefficients(belief), want, rtol=1e-5,
+                               atol=1e-6 * np.abs(want).max())
     default = NetworkMapper(grid, sensor, metric, basis, folder=dry_models)
     assert default.coefficient_source == NETWORK_COEFFICIENTS[modality]
     with pytest.raises(ValueError, match="'network' or 'projected'"):
@@ -107,8 +110,6 @@ def test_network_mapper_computes_exactly_where_a_network_output_is_not_finite(
     """A network whose output is NaN (or infinite) on a belief never reaches the planner: that
     belief's map and coefficients come from ``ExactMapper``, counted and logged; the next
     finite output is the network's again."""
-    import torch
-
     grid, sensor = config.grid_geometry, config.sensor_for(modality)
     basis = basis_for(grid, sensor)
     belief = random_belief(rng, grid.n, "peaked")
@@ -118,10 +119,10 @@ def test_network_mapper_computes_exactly_where_a_network_output_is_not_finite(
                             symmetry="none")
         want_map, want_coef = net.map(belief), net.coefficients(belief)
         graphs = [net._map] + ([net._coef] if source == "network" else [])
-        real = [g._single for g in graphs]
+        real = [g._run for g in graphs]
         for bad in (float("nan"), float("inf")):
             for g, r in zip(graphs, real, strict=True):
-                g._single = lambda x, r=r, bad=bad: torch.full_like(r(x), bad)
+                g._run = lambda x, r=r, bad=bad: np.full_like(r(x), bad)
             with caplog.at_level("WARNING", logger="onboard.mappers"):
                 np.testing.assert_array_equal(net.map(belief), exact.map(belief))
                 np.testing.assert_array_equal(net.coefficients(belief),
@@ -129,7 +130,7 @@ def test_network_mapper_computes_exactly_where_a_network_output_is_not_finite(
             assert "not finite" in caplog.text
         assert net.fallbacks == 4
         for g, r in zip(graphs, real, strict=True):
-            g._single = r
+            g._run = r
         np.testing.assert_array_equal(net.map(belief), want_map)
         np.testing.assert_array_equal(net.coefficients(belief), want_coef)
         assert net.fallbacks == 4

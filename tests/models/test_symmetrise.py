@@ -113,17 +113,19 @@ def test_network_mapper_passes_symmetry_to_both_networks(dry_models, config):
     assert mapper.symmetry == "d4"
     assert mapper._map.symmetry == "d4" and mapper._coef.symmetry == "d4"
     belief = random_belief(np.random.default_rng(), grid.n, "peaked")
-    ref = _load(dry_models, config, "bearing", "mutual", "map", "d4")
-    np.testing.assert_array_equal(mapper.map(belief), ref.map(belief))
+    ref = Inference.load(checkpoint_path("bearing", "mutual", "map", dry_models),
+                         config.grid_geometry, sensor, "mutual", symmetry="d4", runtime="onnx")
+    want = ref.map(belief)  # the same graph over the eight views: equal to float32 rounding
+    np.testing.assert_allclose(mapper.map(belief), want, rtol=2e-5, atol=1e-12)
 
 
 @pytest.mark.parametrize("symmetry", ["d4", "none"])
 def test_service_mapper_follows_the_maps_symmetry_key(dry_models, monkeypatch, symmetry):
-    import models.checkpoint
+    import onboard.inference.network
     from onboard.config import Config, build
     from onboard.service import build_mapper
 
-    monkeypatch.setattr(models.checkpoint, "MODELS_DIR", dry_models)
+    monkeypatch.setattr(onboard.inference.network, "NETWORKS_DIR", dry_models)
     config = build(Config, {"sensor": {"modality": "bearing"}, "maps": {"symmetry": symmetry}})
     mapper = build_mapper(config)
     assert isinstance(mapper, NetworkMapper) and mapper.symmetry == symmetry

@@ -1,6 +1,6 @@
-"""``onboard bench`` stages for the shipped networks (single-threaded inference, no gradients).
+"""``onboard bench`` stages for the shipped networks (single-threaded, ONNX Runtime).
 
-A case whose checkpoints are missing or were trained for another grid or sensor (e.g.
+A case whose packages are missing or were made for another grid or sensor (e.g.
 ``onboard bench --n 40``) has no network stages rather than failing the whole bench.
 """
 
@@ -9,19 +9,20 @@ from __future__ import annotations
 CASES = (("bearing", "fisher"), ("bearing", "mutual"), ("fov", "mutual"))
 
 
-def _available(grid, sensor, metric) -> bool:
-    from models.checkpoint import (
-        CheckpointMismatch,
-        check_compatible,
-        checkpoint_path,
-        read_checkpoint,
-    )
+def _available(config, grid, sensor, metric) -> bool:
+    import json
+
+    import numpy as np
+
+    from onboard.inference.network import mismatches, network_path
 
     try:
         for kind in ("map", "coef"):
-            check_compatible(read_checkpoint(checkpoint_path(sensor.modality, metric, kind)),
-                             grid, sensor, metric)
-    except (FileNotFoundError, CheckpointMismatch):
+            path = network_path(sensor.modality, metric, kind, config.maps.networks_dir or None)
+            with np.load(path) as z:
+                if mismatches(json.loads(str(z["meta"])), grid, sensor, metric):
+                    return False
+    except (FileNotFoundError, KeyError, ValueError):
         return False
     return True
 
@@ -39,14 +40,15 @@ def network_stages(config):
         def setup():
             sensor = config.sensor_for(modality)
             basis = basis_for(grid, sensor, config.fourier.r2_order, config.fourier.se2_order)
-            mapper = NetworkMapper(grid, sensor, metric, basis, threads=1, coefficients="network",
+            mapper = NetworkMapper(grid, sensor, metric, basis, coefficients="network",
+                                   folder=config.maps.networks_dir or None,
                                    symmetry=symmetry)
             return mapper, example_belief(grid)
 
         return setup
 
     for modality, metric in CASES:
-        if not _available(grid, config.sensor_for(modality), metric):
+        if not _available(config, grid, config.sensor_for(modality), metric):
             continue
         for symmetry, suffix in (("none", ""), ("d4", ".d4")):
             setup = setup_for(modality, metric, symmetry)
