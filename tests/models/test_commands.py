@@ -126,8 +126,8 @@ def test_map_command_network_missing_checkpoint(monkeypatch, tmp_path, capsys):
 
 
 def test_network_bench_stage_names():
-    from onboard.inference.bench_stages import network_stages
     from onboard.config import Config
+    from onboard.inference.bench_stages import network_stages
 
     names = set(network_stages(Config()))
     assert names == {f"{k}.{m}.{x}.network{d4}" for k in ("map", "coef") for d4 in ("", ".d4")
