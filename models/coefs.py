@@ -49,7 +49,7 @@ def to_vectors(coefs: np.ndarray, modality: str, q_step: int = 1) -> np.ndarray:
 
 def reconstruction_kl(basis, coef_true: np.ndarray, coef_approx: np.ndarray) -> float:
     """``D(phi~ || phi~_nn)`` between reconstructions, both clipped at 1e-6 of their maximum
-    and renormalised (SPEC.md 5): the paper's coefficient error."""
+    and renormalised (docs/conventions.md §5): the paper's coefficient error."""
     truth = clip_renormalise(basis.reconstruct(coef_true))
     return kl_divergence(truth, clip_renormalise(basis.reconstruct(coef_approx)))
 

@@ -1,8 +1,8 @@
 """Simple non-informative controllers for data diversity and the robustness evaluation.
 
 Both implement the planner protocol (``plan(belief, pose) -> list[Waypoint]``) with the
-SPEC.md action set (steps of ``step_m`` in 8 directions, FOV heading changes of -20/0/+20 deg),
-and hold per-search state, so make one instance per search.
+action set of docs/conventions.md §6 (steps of ``step_m`` in 8 directions, FOV heading
+changes of -20/0/+20 deg), and hold per-search state, so make one instance per search.
 """
 
 from __future__ import annotations

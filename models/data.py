@@ -1,4 +1,4 @@
-"""Offline search data: beliefs with their exact maps and coefficients (SPEC.md section 6).
+"""Offline search data: beliefs with their exact maps and coefficients (docs/conventions.md §6).
 
 A *search* is one ``simulate_search`` run: a target uniform in the field, a random start, a
 controller in the loop (greedy one-step MI, the paper's, and optionally a random walk or a

@@ -34,7 +34,7 @@ from onboard.mappers import ExactMapper, NetworkMapper, basis_for
 
 CASES = (("bearing", "fisher"), ("bearing", "mutual"), ("fov", "mutual"))
 
-# SPEC.md section 7.
+# docs/conventions.md §7.
 PAPER_KL = {
     ("bearing", "fisher"): (0.069, 0.00045, 2.78),
     ("bearing", "mutual"): (0.036, 0.0074, 0.049),

@@ -3,7 +3,7 @@
 - ``l1`` and ``mse``: of the normalised coefficients (the paper's is L1; for SE(2) the squared
   error is, by Parseval, the L2 error of the reconstruction).
 - ``kl``: the evaluation's metric made a loss, ``D(phi~ || phi~_nn)`` between the clipped,
-  renormalised reconstructions of the true and predicted coefficients (SPEC.md 5), plus
+  renormalised reconstructions of the true and predicted coefficients (docs/conventions.md §5), plus
   ``l1_weight`` times the L1 loss, which keeps a gradient where the clip flattens the KL's.
 
 Reconstruction is linear in the coefficients. For the cosine basis it is one matrix (states x

@@ -1,4 +1,4 @@
-"""Histogram (grid) Bayes filter over emitter positions, in log space (SPEC.md section 3).
+"""Histogram (grid) Bayes filter over emitter positions, in log space (docs/conventions.md §3).
 
 ``b(t) <- b(t) P(z | x, t)``, normalised. The belief is kept as log-probabilities so that no cell
 underflows to zero; each update's likelihood is additionally floored at ``floor`` times its

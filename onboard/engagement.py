@@ -1,4 +1,4 @@
-"""Authority: when the service may command the vehicle (SPEC.md 8).
+"""Authority: when the service may command the vehicle (docs/conventions.md §8).
 
 States:
 

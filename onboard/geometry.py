@@ -1,4 +1,4 @@
-"""Field, grid and heading geometry, and NED <-> latitude/longitude (SPEC.md section 1).
+"""Field, grid and heading geometry, and NED <-> latitude/longitude (docs/conventions.md §1).
 
 Local frame: NED metres with the origin at the field's south-west corner. Cell ``(i, j)`` has
 ``i`` the north index and ``j`` the east index; its centre is at ``((i + 0.5) c, (j + 0.5) c)``.
@@ -21,8 +21,8 @@ _WGS84_E2 = 6.69437999014e-3
 def wrap_deg(angle_deg):
     """Wrap an angle (scalar or array, degrees) to (-180, 180].
 
-    SPEC.md gives ``(a + 180) mod 360 - 180``, which maps +180 to -180; we fold that single
-    point back to +180 so that the interval is the documented half-open one.
+    ``(a + 180) mod 360 - 180`` maps +180 to -180; that single point is folded back to +180 so
+    that the interval is the half-open one of docs/conventions.md §1.
     """
     a = np.mod(np.asarray(angle_deg, dtype=float) + 180.0, 360.0) - 180.0
     a = np.where(a == -180.0, 180.0, a)
@@ -30,7 +30,8 @@ def wrap_deg(angle_deg):
 
 
 def bearing_deg(from_north_m, from_east_m, to_north_m, to_east_m):
-    """Bearing east of north in [0, 360) degrees: ``atan2(d_east, d_north)`` (SPEC.md 1)."""
+    """Bearing east of north in [0, 360) degrees: ``atan2(d_east, d_north)``
+    (docs/conventions.md §1)."""
     b = np.degrees(
         np.arctan2(
             np.asarray(to_east_m, dtype=float) - from_east_m,

@@ -1,4 +1,5 @@
-"""Sensor models (SPEC.md section 2): one object per modality for filtering, maps and simulation.
+"""Sensor models (docs/conventions.md §2): one object per modality for filtering, maps and
+simulation.
 
 Every consumer (filter, exact maps, training data, simulated payload) reads the sensor
 parameters from these objects, never from copies.
@@ -103,7 +104,7 @@ class BearingSensor:
         """``P(bin m | beta)``, bins centred on ``m * 360 / bins``; shape ``beta.shape + (bins,)``.
 
         Gaussian mass of each bin, ``Phi((d + w/2)/sigma) - Phi((d - w/2)/sigma)`` with
-        ``d = wrap(beta - m w)``, each row renormalised to sum to 1 (SPEC.md 2).
+        ``d = wrap(beta - m w)``, each row renormalised to sum to 1 (docs/conventions.md §2).
         """
         beta = np.asarray(beta_deg, dtype=float)[..., None]
         centres = np.arange(self.bins) * self.bin_width_deg

@@ -1,6 +1,6 @@
 """The whole simulated vehicle: clock, autopilot, links, radio payload and faults, in one loop.
 
-One thread owns every socket (pymavlink objects are not thread-safe, SPEC.md 8). Each
+One thread owns every socket (pymavlink objects are not thread-safe, docs/conventions.md §8). Each
 iteration runs the physics steps that are due, then waits for input until the next step is
 due. Everything that happens in simulated time (telemetry, radio readings, fault schedule)
 is decided inside ``_step``, so the physics and the fault/radio random draws are a function

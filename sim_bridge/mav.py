@@ -1,6 +1,7 @@
 """The one place sim_bridge imports pymavlink: MAVLink 2, the ardupilotmega dialect.
 
-``MAVLINK20`` must be set before pymavlink is imported anywhere in the process (SPEC.md 8).
+``MAVLINK20`` must be set before pymavlink is imported anywhere in the process
+(docs/conventions.md §8).
 Encoders here are per component and never share state with a pymavlink connection.
 """
 

@@ -149,8 +149,8 @@ def _mp_entropy(probs):
 @pytest.mark.parametrize("eps", [1e-9, 1e-25])
 def test_concentrated_beliefs_match_high_precision(rng, eps):
     """With ``1 - eps`` of the mass on one cell the maps are of order ``eps``; they must match a
-    50-digit evaluation of the SPEC formulas, where the textbook double-precision evaluation
-    (``H(z) - H(z | t)``, ``a c - b^2``) is round-off."""
+    50-digit evaluation of the formulas of docs/conventions.md §4, where the textbook
+    double-precision evaluation (``H(z) - H(z | t)``, ``a c - b^2``) is round-off."""
     import mpmath
 
     mpmath.mp.dps = 50

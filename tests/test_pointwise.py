@@ -22,7 +22,7 @@ SENSORS = {
 
 
 def _outcome_probs(sensor, pose: Pose, north: float, east: float) -> list[float]:
-    """``P(z | t, x)`` of one target cell centre, from SPEC.md 2 one cell at a time."""
+    """``P(z | t, x)`` of one target cell centre, from docs/conventions.md §2 one cell at a time."""
     colocated = math.hypot(north - pose.north_m, east - pose.east_m) < COLOCATED_M
     if sensor.modality == "bearing":
         if colocated:

@@ -6,7 +6,7 @@ import numpy as np
 
 
 def clip_renormalise(approx: np.ndarray, rel_floor: float = 1e-6) -> np.ndarray:
-    """Clip at ``rel_floor`` times the maximum and renormalise (SPEC.md 5)."""
+    """Clip at ``rel_floor`` times the maximum and renormalise (docs/conventions.md §5)."""
     a = np.real(np.asarray(approx))
     top = a.max()
     if not top > 0:

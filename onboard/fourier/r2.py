@@ -1,4 +1,4 @@
-"""Cosine basis on the field ``[0, L]^2`` for bearing-modality maps (SPEC.md section 5).
+"""Cosine basis on the field ``[0, L]^2`` for bearing-modality maps (docs/conventions.md §5).
 
 ``F_k(x) = cos(k1 pi x_n / L) cos(k2 pi x_e / L) / h_k`` with ``k1, k2 = 0..K`` and
 ``h_k = sqrt(L^2 e(k1) e(k2))``, ``e(0) = 1``, ``e(k > 0) = 1/2``: orthonormal on the field, and

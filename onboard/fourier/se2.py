@@ -1,4 +1,4 @@
-"""Fourier basis on SE(2) (position and heading) for FOV maps (SPEC.md section 5).
+"""Fourier basis on SE(2) (position and heading) for FOV maps (docs/conventions.md §5).
 
 The SE(2) harmonics of Chirikjian and Kyatkin (section 10.3) are matrix elements of the
 group's unitary representations: a heading harmonic times a position factor

@@ -1,4 +1,4 @@
-"""Exact information maps (SPEC.md section 4): mutual information and Fisher information.
+"""Exact information maps (docs/conventions.md §4): mutual information and Fisher information.
 
 All maps are computed at every sensor state from the current belief with offset kernels
 (``OffsetCorrelator``), in ``O(C n^2 log n)`` instead of the ``O(|X| |T| |Z|)`` triple loop.

@@ -1,4 +1,4 @@
-"""Brute-force references written straight from the equations of SPEC.md.
+"""Brute-force references written straight from the equations of docs/conventions.md.
 
 Slow on purpose: the tests check the fast maps against these loops, and ``onboard bench`` times
 them once as ``reference_ms``.

@@ -16,7 +16,8 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink  # noqa: E402
 
 from onboard.radio.wire import Reading, debug_vect_fields, reading_from_debug_vect  # noqa: E402
 
-# Position and yaw only: ignore velocity, acceleration and yaw rate (SPEC.md 8: 0x09F8).
+# Position and yaw only: ignore velocity, acceleration and yaw rate (0x09F8,
+# docs/conventions.md §8).
 POSITION_YAW_TYPEMASK = (
     mavlink.POSITION_TARGET_TYPEMASK_VX_IGNORE
     | mavlink.POSITION_TARGET_TYPEMASK_VY_IGNORE

@@ -1,8 +1,8 @@
 """Greedy one-step mutual-information controller (the paper's data-collection controller).
 
-Actions (SPEC.md 6, Dressel's defaults): a step of ``step_m`` in one of 8 directions and, for
-the FOV sensor, a heading change of -20, 0 or +20 degrees; actions that leave the field are not
-allowed. The controller picks the action whose next state has the largest MI, computed exactly
+Actions (docs/conventions.md §6, Dressel's defaults): a step of ``step_m`` in one of 8
+directions and, for the FOV sensor, a heading change of -20, 0 or +20 degrees; actions that
+leave the field are not allowed. The controller picks the action whose next state has the largest MI, computed exactly
 at that (off-grid) state.
 """
 

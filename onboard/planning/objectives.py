@@ -1,4 +1,4 @@
-"""Ergodic objectives over a planned trajectory, with analytic gradients (SPEC.md section 5).
+"""Ergodic objectives over a planned trajectory, with analytic gradients (docs/conventions.md §5).
 
 The trajectory's coefficients are the mean of the basis over its states, past and planned:
 ``c_k = (S_k + sum_t F_k(x_t)) / N`` where ``S_k`` sums (with forgetting weights) the basis over

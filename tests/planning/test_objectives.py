@@ -1,5 +1,5 @@
 """Ergodic objectives and rollout: vectorised values and gradients against loops and finite
-differences, built straight from the equations (SPEC.md 5)."""
+differences, built straight from the equations (docs/conventions.md §5)."""
 
 import numpy as np
 import pytest
