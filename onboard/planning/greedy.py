@@ -2,8 +2,8 @@
 
 Actions (docs/conventions.md §6, Dressel's defaults): a step of ``step_m`` in one of 8
 directions and, for the FOV sensor, a heading change of -20, 0 or +20 degrees; actions that
-leave the field are not allowed. The controller picks the action whose next state has the largest MI, computed exactly
-at that (off-grid) state.
+leave the field are not allowed. The controller picks the action whose next state has the
+largest MI, computed exactly at that (off-grid) state.
 """
 
 from __future__ import annotations
