@@ -98,7 +98,7 @@ def half_linear(module: torch.nn.Module, int8_min_weights: int | None = INT8_MIN
 
     The coefficient networks' cost is reading their big fully connected layers (the FOV
     output layer alone is 4 MB in float32), so half the bytes is most of the saving: the
-    fifth-round networks ran at 0.77-0.82 of their float32 time (the FOV map 0.95), measured
+    coefficient networks ran at 0.77-0.82 of their float32 time (the FOV map 0.95), measured
     interleaved in one process, at no measurable accuracy cost (rounding the weights to float16
     is a relative 5e-4 each; ``tests/models/test_inference.py`` checks the graph against the
     eager network with its weights so rounded). Layers under ``fp16_min_weights`` stay
@@ -141,8 +141,8 @@ def full_range_int8() -> bool:
 
     ``torch.ao``'s dynamic layers pass ``reduce_range=True`` on every engine, because fbgemm's
     AVX2 kernel sums pairs of products in saturating 16 bits (2 x 255 x 127 overflows). Where
-    VNNI does the sum, the eighth bit halves the input's rounding step: on the twelfth round's
-    FOV coefficient network D(phi~ || phi~_nn) 0.00743 with 7 bits, 0.00733 with 8, 0.00726
+    VNNI does the sum, the eighth bit halves the input's rounding step: on an FOV coefficient
+    network D(phi~ || phi~_nn) 0.00743 with 7 bits, 0.00733 with 8, 0.00726
     with float16 weights (every fourth greedy evaluation belief), at the same time.
     """
     if torch.backends.quantized.engine not in ("x86", "fbgemm"):

@@ -8,7 +8,7 @@ log: a belief concentrated on one cell has an information map that is zero to fi
 (one cell gives no bearing or Fisher information about itself), so its normalised map is set
 by the residual mass, often 1e-12 to 1e-20 of the peak and below the log channel's clip.
 With ``residual_linear`` one more channel shows that residual without the log: to first order
-in its mass such a map is linear in it (the bearing networks read both since the ninth round).
+in its mass such a map is linear in it (the bearing networks read both).
 
 - ``MapNet`` (paper section IV-A): strided convolutions down to ``n/4``, a fully connected
   bottleneck, transposed convolutions back to ``n`` (with U-Net skips from the encoder, which

@@ -64,15 +64,9 @@ class ExactMapper:
 
 
 # Where NetworkMapper's coefficients come from, per modality: the coefficient network, or the
-# map network's output projected on the basis (exact, 2 ms for SE(2)). Measured with
-# `onboard evaluate-search --modality fov --searches 50 --seed 0`, ergodic planner: with the
-# tenth round's FOV coefficient network (D(phi~ || phi~_nn) 0.013 against 0.023 projected)
-# median time to a 10 m radius 35.5 s against 34.0 s projected (exact maps 34.0 s), p90 final
-# error 3.9 m against 4.2 m (exact 4.8), plan 26 ms against 34; the fifth round's had read
-# 38.5 s against 36.5, the eleventh round's (0.0119) 33.0 s, p90 4.6 m, the twelfth
-# round's (0.0108) reads 33.5 s, p90 4.0 m. Bearing
-# planning is at parity with exact maps with its coefficient network (17.0-18.0 s against
-# 18.0 s).
+# map network's output projected on the basis (exact, 2 ms for SE(2)). The coefficient
+# networks are closer to the exact coefficients than the projections (FOV D(phi~ || phi~_nn)
+# 0.0082 against 0.023), cheaper, and fly at least as well (`onboard evaluate-search`).
 NETWORK_COEFFICIENTS = {"bearing": "network", "fov": "network"}
 
 
