@@ -27,7 +27,6 @@ import logging
 import os
 import threading
 import time
-from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -118,7 +117,7 @@ def capture(pipeline, config: Config) -> Checkpoint:
         updates=pipeline.filter.updates,
         engagement_state=pipeline.engagement.state.value,
         latch_cleared=pipeline.engagement.latch_cleared,
-        ever_engaged=pipeline._ever_engaged,
+        ever_engaged=pipeline.ever_engaged,
         meas_t_ms=np.array([m.time_boot_ms for m in ms], dtype=np.int64),
         meas_pose=np.array([[m.pose.north_m, m.pose.east_m, m.pose.yaw_deg] for m in ms],
                            dtype=np.float64).reshape(-1, 3),
@@ -142,12 +141,13 @@ def restore(pipeline, ck: Checkpoint) -> None:
         pipeline.engagement = Engagement(State.DISENGAGED, latch_cleared=ck.latch_cleared)
     else:
         pipeline.engagement = Engagement(State.WAITING)
-    pipeline._ever_engaged = ck.ever_engaged
+    pipeline.ever_engaged = ck.ever_engaged
     pipeline.measurements = [
         Measurement(int(t), Pose(float(p[0]), float(p[1]), float(p[2])), float(z), _est_from_row(e))
         for t, p, z, e in zip(ck.meas_t_ms, ck.meas_pose, ck.meas_z, ck.meas_est, strict=True)
     ]
-    pipeline.rejects = Counter(ck.rejects)
+    pipeline.rejects.clear()  # the Counter every part of the pipeline counts into
+    pipeline.rejects.update(ck.rejects)
     pipeline.targets_sent = ck.targets_sent
     pipeline.hold_setpoints = ck.hold_setpoints
 

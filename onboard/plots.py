@@ -38,12 +38,25 @@ def plot_belief_and_map(belief, phi, grid: Grid, path, title: str = "", headings
     plt.close(fig)
 
 
-def plot_trajectory(belief, grid: Grid, north_m, east_m, path, target_ne=None, title: str = ""):
-    """A trajectory over the belief, with the true emitter if known."""
-    fig, ax = plt.subplots(figsize=(5, 5))
-    _show(ax, belief, grid, title or "trajectory over belief", cmap="magma")
+def plot_trajectory(belief, grid: Grid, north_m, east_m, path, target_ne=None, title: str = "",
+                    estimate_ne=None):
+    """A trajectory over the belief, with the estimate and the true emitter where known.
+
+    The belief is drawn on a log scale (down to 1e-12 of its peak): late in a search nearly all
+    the mass sits on one cell, which a linear scale shows as one bright cell on black.
+    """
+    b = np.asarray(belief, dtype=float)
+    peak = float(b.max()) if b.size and b.max() > 0 else 1.0
+    log_b = np.log10(np.maximum(b / peak, 1e-12))
+    fig, ax = plt.subplots(figsize=(5.6, 5))
+    im = _show(ax, log_b, grid, title or "trajectory over belief", cmap="magma")
+    fig.colorbar(im, ax=ax, fraction=0.046, pad=0.04, label="log10 belief / peak")
     ax.plot(np.asarray(east_m), np.asarray(north_m), "c-", lw=1.2, label="trajectory")
-    ax.plot(east_m[0], north_m[0], "go", label="start")
+    if len(north_m):
+        ax.plot(east_m[0], north_m[0], "go", label="start")
+    if estimate_ne is not None:
+        ax.plot(estimate_ne[1], estimate_ne[0], "x", color="lime", ms=10, mew=2,
+                label="estimate")
     if target_ne is not None:
         ax.plot(target_ne[1], target_ne[0], "w*", ms=12, label="emitter")
     ax.legend(loc="upper right", fontsize=8)

@@ -18,8 +18,6 @@ from __future__ import annotations
 
 import logging
 import math
-import os
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -27,9 +25,8 @@ import numpy as np
 
 from onboard.config import Config
 from onboard.engagement import State
+from onboard.loop import drive, tlog_events
 from onboard.pipeline import Pipeline
-
-os.environ.setdefault("MAVLINK20", "1")
 
 log = logging.getLogger("onboard.replay")
 
@@ -102,65 +99,54 @@ def replay(
 ) -> ReplayResult:
     """Run the pipeline over one or more tlogs, in the order given (a resumed flight's files
     in sequence); ``realtime`` paces the messages by their logged times (gaps capped)."""
-    from pymavlink import mavutil
-
-    pipeline = Pipeline(config, planner=None, commanding=False, accept_any_reading_source=True)
+    pipeline = Pipeline(config)  # nothing to send to: what it would send is dropped
     files = [Path(p) for p in paths]
     result = ReplayResult(pipeline, files)
-    own = (config.mavlink.system_id, 191)
-    prev_t = None
-    wall0 = None
-    for path in files:
-        if not path.is_file():
-            raise FileNotFoundError(f"no such log: {path}")
-        conn = mavutil.mavlink_connection(str(path), dialect="ardupilotmega", robust_parsing=True)
-        try:
-            while True:
-                msg = conn.recv_msg()
-                if msg is None:
-                    break
-                t = float(getattr(msg, "_timestamp", 0.0) or 0.0)
-                if realtime:
-                    if prev_t is None:
-                        wall0 = (time.monotonic(), t)
-                    else:
-                        due = wall0[1] + (time.monotonic() - wall0[0])
-                        ahead = t - due
-                        if ahead > 0:
-                            time.sleep(min(ahead, max_sleep_s))
-                        if ahead > max_sleep_s:
-                            wall0 = (time.monotonic(), t)
-                prev_t = t
-                _step(result, msg, t, own)
-        finally:
-            conn.close()
+    drive(pipeline, tlog_events(files, realtime, max_sleep_s),
+          after=_Recorder(result, (config.mavlink.system_id, 191)))
     return result
 
 
-def _step(result: ReplayResult, msg, t: float, own: tuple[int, int]) -> None:
-    p = result.pipeline
-    result.messages += 1
-    kind = msg.get_type()
-    if kind == "BAD_DATA":
-        result.bad_data += 1
-    n_before = len(p.measurements)
-    pos_before = p.vehicle.positions.last_ms
-    p.on_mavlink(msg, t)
-    p.tick(t)
-    if p.engagement.state == State.ENGAGED and result.engaged_ms is None:
-        result.engaged_ms = p.vehicle.clock.now_ms(t)
-    if kind in TARGET_TYPES and (msg.get_srcSystem(), msg.get_srcComponent()) == own:
-        if p.engagement.state == State.ENGAGED:
-            result.targets_logged += 1
-    last = p.vehicle.positions.last_ms
-    if last is not None and last != pos_before:
-        n, e, _ = p.vehicle.positions.last()
-        result.track_ne.append((n, e))
-        result.last_ms = last if result.last_ms is None else max(result.last_ms, last)
-    for m in p.measurements[n_before:]:
-        est = m.estimate
-        result.samples.append(Sample(m.time_boot_ms / 1000.0, est.mean_north_m, est.mean_east_m,
-                                     est.radius90_m, est.entropy_nats))  # fmt: skip
+class _Recorder:
+    """What a replay reports beyond the pipeline's state: after each message and its tick, the
+    engagement time, the targets the service logged while engaged, the track, the estimates."""
+
+    def __init__(self, result: ReplayResult, own: tuple[int, int]):
+        self.result = result
+        self.own = own
+        self._msg = None
+        self._n_before = 0
+        self._pos_before = None
+
+    def __call__(self, kind: str, payload, t: float) -> None:
+        r, p = self.result, self.result.pipeline
+        if kind == "mav":
+            self._msg = payload
+            r.messages += 1
+            if payload.get_type() == "BAD_DATA":
+                r.bad_data += 1
+            return
+        msg, self._msg = self._msg, None
+        if msg is None:
+            return
+        if p.engagement.state == State.ENGAGED and r.engaged_ms is None:
+            r.engaged_ms = p.vehicle.clock.now_ms(t)
+        if msg.get_type() in TARGET_TYPES and (
+            (msg.get_srcSystem(), msg.get_srcComponent()) == self.own
+            and p.engagement.state == State.ENGAGED
+        ):
+            r.targets_logged += 1
+        last = p.vehicle.positions.last_ms
+        if last is not None and last != self._pos_before:
+            self._pos_before = last
+            n, e, _ = p.vehicle.positions.last()
+            r.track_ne.append((n, e))
+            r.last_ms = last if r.last_ms is None else max(r.last_ms, last)
+        for m in p.measurements[self._n_before :]:
+            est = m.estimate
+            r.samples.append(Sample(m.time_boot_ms / 1000.0, est.mean_north_m, est.mean_east_m,
+                                    est.radius90_m, est.entropy_nats))  # fmt: skip
+        self._n_before = len(p.measurements)
 
 
 def write_report(

@@ -2,8 +2,8 @@
 
 - a ``MavlinkLink`` thread owns the autopilot connection (receive, send, heartbeat);
 - a ``UdpRadioSource`` thread receives local radio datagrams;
-- the main loop takes their events from one queue, feeds the ``Pipeline`` in arrival order, and
-  ticks it; it alone touches the belief.
+- the main loop (``onboard.loop.drive``, the same loop a replay runs) takes their events from
+  one queue, feeds the ``Pipeline`` in arrival order, and ticks it; it alone touches the belief.
 """
 
 from __future__ import annotations
@@ -14,6 +14,7 @@ import multiprocessing
 import multiprocessing.connection
 import os
 import queue
+import signal
 import threading
 import time
 from concurrent.futures import ProcessPoolExecutor
@@ -25,6 +26,7 @@ import yaml
 
 from onboard import checkpoint
 from onboard.config import Config
+from onboard.loop import drive
 from onboard.mavlink import signing
 from onboard.mavlink.link import MavlinkLink
 from onboard.mavlink.tlog import TlogWriter
@@ -81,6 +83,9 @@ def _exit_with_parent() -> None:
 
 def _init_planning_worker(config: Config) -> None:
     _exit_with_parent()
+    # Ctrl-C reaches the whole process group; the service shuts this worker down itself, so it
+    # must not die on the signal with a traceback of its own.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     logging.basicConfig(
         level=config.logging.level,
         format="%(asctime)s %(levelname)s %(name)s[planner]: %(message)s",
@@ -131,7 +136,7 @@ class Service:
         # The configuration flown, beside the tlog: ``onboard replay`` reads it by default.
         plain = json.loads(json.dumps(asdict(config)))  # tuples as lists, for safe_dump
         (self.log_dir / "config.yaml").write_text(yaml.safe_dump(plain, sort_keys=False))
-        self._events: queue.Queue = queue.Queue(maxsize=20000)
+        self._events_queue: queue.Queue = queue.Queue(maxsize=20000)
         self._stop = threading.Event()
         self.dropped_events = 0
         self.max_tick_gap_ms = 0.0  # longest local time between two ticks of the loop
@@ -148,21 +153,28 @@ class Service:
             "mission %s: %s sensor, %s maps (%s), planner %s", config.mission_id,
             config.sensor.modality, maps_name, config.maps.metric, planner_name,
         )  # fmt: skip
+        try:
+            self.link = MavlinkLink(
+                config.mavlink.connection,
+                on_message=lambda msg, t: self._put(("mav", msg, t)),
+                source_system=config.mavlink.system_id,
+                heartbeat_hz=config.mavlink.heartbeat_hz,
+                setup=self._signing_setup(),
+            )
+        except (OSError, ValueError) as e:
+            self._planning.shutdown(wait=False, cancel_futures=True)
+            raise ValueError(
+                f"cannot open mavlink.connection {config.mavlink.connection!r}: {e} "
+                "(is the autopilot, or the router in front of it, running there?)"
+            ) from None
         self.tlog = None
         if config.logging.tlog:
             stamp = time.strftime("%Y%m%d-%H%M%S")
             self.tlog = TlogWriter(self.log_dir / f"flight-{stamp}.tlog")
             log.info("telemetry log: %s", self.tlog.path)
-        self.link = MavlinkLink(
-            config.mavlink.connection,
-            on_message=lambda msg, t: self._put(("mav", msg, t)),
-            source_system=config.mavlink.system_id,
-            heartbeat_hz=config.mavlink.heartbeat_hz,
-            setup=self._signing_setup(),
-        )
         self.link.tlog = self.tlog
         self.pipeline = Pipeline(
-            config, None, send=self._send, tlog=self.tlog,
+            config, send=self._send, tlog=self.tlog,
             plan_submit=lambda b, p: self._planning.submit(_plan_in_worker, b, p),
         )  # fmt: skip
         if not resume and (self.log_dir / checkpoint.NAME).exists():
@@ -197,7 +209,7 @@ class Service:
 
     def _put(self, event) -> None:
         try:
-            self._events.put_nowait(event)
+            self._events_queue.put_nowait(event)
         except queue.Full:
             self.dropped_events += 1
 
@@ -207,31 +219,35 @@ class Service:
     def stop(self) -> None:
         self._stop.set()
 
+    def _events(self, deadline: float | None):
+        """The live source for ``onboard.loop.drive``: what the link and radio threads queued,
+        in arrival order, and a tick whenever the queue is empty (at least every 2 ms)."""
+        last_tick = None
+        while not self._stop.is_set() and (deadline is None or time.monotonic() < deadline):
+            try:
+                yield self._events_queue.get(timeout=0.002)
+                while True:
+                    yield self._events_queue.get_nowait()
+            except queue.Empty:
+                pass
+            t = time.time()
+            if last_tick is not None:
+                self.max_tick_gap_ms = max(self.max_tick_gap_ms, (t - last_tick) * 1e3)
+            last_tick = t
+            yield ("tick", None, t)
+
+    def _after(self, kind: str, _payload, _t: float) -> None:
+        if kind == "tick":
+            self.checkpointer.maybe(time.monotonic(), self.pipeline, self._signing_timestamp())
+
     def run(self, duration_s: float | None = None) -> dict:
         self.link.start()
         if self.radio is not None:
             self.radio.start()
         deadline = None if duration_s is None else time.monotonic() + duration_s
         p = self.pipeline
-        last_tick = None
         try:
-            while not self._stop.is_set() and (deadline is None or time.monotonic() < deadline):
-                try:
-                    kind, payload, t = self._events.get(timeout=0.002)
-                    while True:
-                        if kind == "mav":
-                            p.on_mavlink(payload, t)
-                        else:
-                            p.on_datagram(payload, t)
-                        kind, payload, t = self._events.get_nowait()
-                except queue.Empty:
-                    pass
-                t = time.time()
-                if last_tick is not None:
-                    self.max_tick_gap_ms = max(self.max_tick_gap_ms, (t - last_tick) * 1e3)
-                last_tick = t
-                p.tick(t)
-                self.checkpointer.maybe(time.monotonic(), p, self._signing_timestamp())
+            drive(p, self._events(deadline), after=self._after)
         finally:
             self.link.stop()
             if self.radio is not None:

@@ -1,17 +1,10 @@
-"""The one place sim_bridge imports pymavlink: MAVLink 2, the ardupilotmega dialect.
-
-``MAVLINK20`` must be set before pymavlink is imported anywhere in the process
-(docs/conventions.md §8).
-Encoders here are per component and never share state with a pymavlink connection.
-"""
+"""sim_bridge's MAVLink: the service's own dialect module (MAVLink 2, ardupilotmega, set up
+by ``onboard.mavlink``), per-component encoders and a robust parser. Encoders here never share
+state with a pymavlink connection."""
 
 from __future__ import annotations
 
-import os
-
-os.environ["MAVLINK20"] = "1"
-
-from pymavlink.dialects.v20 import ardupilotmega as mavlink  # noqa: E402
+from onboard.mavlink.codec import mavlink  # MAVLink 2, the ardupilotmega dialect
 
 __all__ = ["mavlink", "Encoder", "new_parser"]
 

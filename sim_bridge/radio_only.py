@@ -21,7 +21,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-import sim_bridge.mav  # noqa: F401 - sets MAVLINK20 before pymavlink.mavutil loads
 from onboard.geometry import GeoOrigin
 from onboard.mavlink.link import open_connection
 from onboard.mavlink.streams import StreamRequester, encode_request

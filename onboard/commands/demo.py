@@ -39,7 +39,6 @@ def _free_port(kind) -> int:
 
 
 def run(args) -> int:
-    import os
     import socket
     import subprocess
     import tempfile
@@ -49,12 +48,10 @@ def run(args) -> int:
     import numpy as np
     import yaml
 
-    os.environ.setdefault("MAVLINK20", "1")
-    from pymavlink import mavutil
-
     from onboard.config import Config
     from onboard.geometry import Grid
     from onboard.mavlink.codec import mavlink
+    from onboard.mavlink.link import open_connection
 
     say = (lambda *a: print(*a, file=sys.stderr, flush=True)) if args.json else print
     if args.quiet:
@@ -97,7 +94,7 @@ def run(args) -> int:
     service_cmd = [
         sys.executable, "-m", "onboard.cli", "run", "--config", str(config_path), "--fresh",
     ]  # fmt: skip
-    gcs = mavutil.mavlink_connection(f"udpin:127.0.0.1:{gcs_port}", source_system=255)
+    gcs = open_connection(f"udpin:127.0.0.1:{gcs_port}", source_system=255, source_component=190)
     bridge = subprocess.Popen(
         bridge_cmd, stdout=subprocess.DEVNULL, stderr=open(work / "bridge.log", "w")
     )
@@ -188,9 +185,18 @@ def run(args) -> int:
         from onboard.plots import plot_trajectory
 
         traj = np.asarray(s["trajectory_ne"]).reshape(-1, 2)
+        Path(args.png).parent.mkdir(parents=True, exist_ok=True)
         plot_trajectory(np.load(belief_path), grid, traj[:, 0], traj[:, 1], args.png,
-                        target_ne=target, title=f"{args.modality} demo, seed {args.seed}: "
+                        target_ne=target, estimate_ne=est,
+                        title=f"{args.modality} demo, seed {args.seed}: "
                         f"error {result['error_m']:.1f} m")  # fmt: skip
+    if args.log_dir:
+        kept = f"logs {work}"
+    else:  # a temporary folder: nothing is left behind but the picture
+        import shutil
+
+        shutil.rmtree(work, ignore_errors=True)
+        kept = "logs not kept (--log-dir DIR keeps them)"
     if args.json:
         print(json.dumps(result))
     else:
@@ -199,6 +205,6 @@ def run(args) -> int:
             f"estimate ({est[0]:.1f}, {est[1]:.1f}) m: error {result['error_m']:.1f} m, "
             f"90% radius {result['radius90_m']:.1f} m after {result['flight_s']:.0f} s, "
             f"{result['measurements']} readings, {result['targets_sent']} targets sent; "
-            f"picture {args.png}; logs {work}"
+            f"picture {args.png}; {kept}"
         )
     return 0

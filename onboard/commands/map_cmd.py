@@ -74,6 +74,11 @@ def run(args) -> int:
         phi = mapper.map(belief)
     except (ConfigError, ValueError, FileNotFoundError) as e:
         return _fail(str(e).splitlines()[0])
+    from pathlib import Path
+
+    for out in (args.out, args.coefficients_out, args.png):
+        if out:
+            Path(out).parent.mkdir(parents=True, exist_ok=True)
     np.save(args.out, phi)
     msg = f"map {args.modality}/{args.metric} ({args.method}) shape {phi.shape} -> {args.out}"
     if args.coefficients_out:

@@ -51,6 +51,10 @@ def run(args) -> int:
     except (FileNotFoundError, OSError) as e:
         print(f"onboard replay: error: {e}", file=sys.stderr)
         return 2
+    if result.messages == result.bad_data:
+        print(f"onboard replay: error: no MAVLink message in {', '.join(args.logs)} "
+              f"({result.bad_data} undecodable): not a telemetry log", file=sys.stderr)
+        return 2
     summary = result.summary(args.emitter_ned)
     if args.report:
         for path in write_report(result, args.report, args.emitter_ned):

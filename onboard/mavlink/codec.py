@@ -7,14 +7,11 @@ centimetres per second, centidegrees, radians, milliseconds since boot.
 from __future__ import annotations
 
 import math
-import os
 from dataclasses import dataclass
 
-os.environ.setdefault("MAVLINK20", "1")
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from pymavlink.dialects.v20 import ardupilotmega as mavlink  # noqa: E402
-
-from onboard.radio.wire import Reading, debug_vect_fields, reading_from_debug_vect  # noqa: E402
+from onboard.radio.wire import Reading, debug_vect_fields, reading_from_debug_vect
 
 # Position and yaw only: ignore velocity, acceleration and yaw rate (0x09F8,
 # docs/conventions.md §8).

@@ -13,7 +13,6 @@ reaches the tlog.
 from __future__ import annotations
 
 import logging
-import os
 import queue
 import threading
 import time
@@ -21,23 +20,28 @@ from collections import Counter
 from collections.abc import Callable
 from pathlib import Path
 
-os.environ.setdefault("MAVLINK20", "1")
+from pymavlink import mavutil
 
-from pymavlink import mavutil  # noqa: E402
-
-from onboard.mavlink.codec import mavlink  # noqa: E402
+from onboard.mavlink.codec import mavlink
 
 log = logging.getLogger("onboard.mavlink")
 
 
-def open_connection(spec: str, source_system: int, source_component: int):
-    """``mavutil.mavlink_connection`` with the pitfalls handled.
+def open_connection(spec: str, source_system: int = 255, source_component: int = 0):
+    """The project's one MAVLink connection factory: ``mavutil.mavlink_connection`` (live links
+    and .tlog files behind the same receive call) with the pitfalls handled.
 
-    A file path that does not exist would silently fall through to a serial open; refuse it.
+    A path that does not exist would silently fall through to a serial open; it is refused.
+    A live link reconnects by itself; a log is parsed robustly (garbage is skipped as
+    BAD_DATA, never raised).
     """
     kinds = ("tcp:", "tcpin:", "udp:", "udpin:", "udpout:", "udpbcast:", "serial:")
-    if not spec.startswith(kinds) and not spec.startswith("/dev/") and not Path(spec).exists():
-        raise ValueError(f"mavlink connection {spec!r}: not a known scheme and no such device")
+    live = spec.startswith(kinds) or spec.startswith("/dev/")
+    if not live and not Path(spec).exists():
+        raise ValueError(f"mavlink connection {spec!r}: not a known scheme and no such file "
+                         "or device")  # fmt: skip
+    if not live and Path(spec).is_file():
+        return mavutil.mavlink_connection(spec, dialect="ardupilotmega", robust_parsing=True)
     return mavutil.mavlink_connection(
         spec,
         source_system=source_system,

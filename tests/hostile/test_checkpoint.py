@@ -17,7 +17,7 @@ from onboard.sensors import Pose
 
 
 def _pipeline(config: Config, rng) -> Pipeline:
-    p = Pipeline(config, planner=None, commanding=False)
+    p = Pipeline(config, planner=None)
     for k in range(5):
         pose = Pose(*rng.uniform(0, 200, 2), 0.0)
         p.filter.update(float(rng.uniform(0, 360)), pose)
@@ -36,14 +36,14 @@ def test_round_trip_is_exact(tmp_path, config, rng):
     p = _pipeline(config, rng)
     p.engagement.state = State.DISENGAGED
     p.engagement.latch_cleared = False
-    p._ever_engaged = True
+    p.ever_engaged = True
     checkpoint.save(tmp_path / checkpoint.NAME, checkpoint.capture(p, config))
     assert not list(tmp_path.glob("*.tmp"))  # renamed into place
-    q = Pipeline(config, planner=None, commanding=False)
+    q = Pipeline(config, planner=None)
     assert checkpoint.resume(q, config, tmp_path)
     assert np.array_equal(q.filter.log_belief, p.filter.log_belief)
     assert q.measurements == p.measurements and q.rejects == p.rejects
-    assert q.targets_sent == 17 and q._ever_engaged
+    assert q.targets_sent == 17 and q.ever_engaged
     # Latched disengaged stays latched: the operator must select the guided mode again.
     assert q.engagement.state == State.DISENGAGED and not q.engagement.latch_cleared
 
@@ -51,11 +51,11 @@ def test_round_trip_is_exact(tmp_path, config, rng):
 def test_engaged_resumes_waiting_and_never_reruns_autonomy(tmp_path, config, rng):
     p = _pipeline(config, rng)
     p.engagement.state = State.ENGAGED
-    p._ever_engaged = True
+    p.ever_engaged = True
     checkpoint.save(tmp_path / checkpoint.NAME, checkpoint.capture(p, config))
-    q = Pipeline(config, planner=None, commanding=False)
+    q = Pipeline(config, planner=None)
     checkpoint.resume(q, config, tmp_path)
-    assert q.engagement.state == State.WAITING and q._ever_engaged
+    assert q.engagement.state == State.WAITING and q.ever_engaged
 
 
 @pytest.mark.parametrize(
@@ -78,7 +78,7 @@ def test_mismatch_is_set_aside_with_a_message(tmp_path, config, rng, change, cap
     data["sensor"]["bearing"] = {**dataclasses.asdict(config.sensor.bearing),
                                  **change.get("sensor", {}).get("bearing", {})}  # fmt: skip
     other = build(Config, json.loads(json.dumps(data)))
-    q = Pipeline(other, planner=None, commanding=False)
+    q = Pipeline(other, planner=None)
     with caplog.at_level(logging.WARNING, logger="onboard.service"):
         assert not checkpoint.resume(q, other, tmp_path)
     assert "mismatch" in caplog.text and "not used" in caplog.text
@@ -101,7 +101,7 @@ def test_corrupt_is_set_aside_with_a_message(tmp_path, config, rng, damage, capl
     path = tmp_path / checkpoint.NAME
     checkpoint.save(path, checkpoint.capture(_pipeline(config, rng), config))
     path.write_bytes(damage(path.read_bytes()))
-    q = Pipeline(config, planner=None, commanding=False)
+    q = Pipeline(config, planner=None)
     with caplog.at_level(logging.WARNING, logger="onboard.service"):
         ok = checkpoint.resume(q, config, tmp_path)
     if ok:  # a flip that spared every array and the header is still a valid checkpoint

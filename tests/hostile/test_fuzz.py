@@ -76,7 +76,7 @@ class Vehicle:
 
 def flying_pipeline(modality="bearing", seconds=5) -> tuple[Pipeline, Vehicle, int]:
     """A pipeline with a known vehicle and a pose history up to the returned vehicle time."""
-    p = Pipeline(_config(modality), planner=None, commanding=False)
+    p = Pipeline(_config(modality), planner=None)
     v = Vehicle()
     t = 1000
     p.on_mavlink(v.packed(v.heartbeat()), 0.0)
@@ -305,7 +305,7 @@ def test_running_service_survives_hostile_input_over_loopback(tmp_path):
             if k == 30:
                 rss0 = _rss_kb()
             time.sleep(max(0.0, wall0 + 0.01 * (k + 1) - time.monotonic()))
-        wait_until(lambda: service._events.qsize() == 0, 10.0)
+        wait_until(lambda: service._events_queue.qsize() == 0, 10.0)
         time.sleep(0.3)
         assert run.thread.is_alive(), "the service loop died"
         rss1 = _rss_kb()

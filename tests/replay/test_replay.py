@@ -48,9 +48,9 @@ def test_replay_reproduces_the_live_estimate_bit_for_bit(flight):
     assert np.array_equal(r.pipeline.filter.belief, flight["belief"])
     assert r.pipeline.trajectory_ne().tolist() == s["trajectory_ne"]
     assert r.flight_s is not None and r.flight_s >= 39.0
-    # Commanding is off in a replay: nothing was sent, but the log's targets are counted.
-    assert r.pipeline.targets_sent == 0
-    assert abs(r.targets_logged - s["targets_sent"]) <= 2
+    # The replay's pipeline makes the same targets, with nowhere to send them; the log's own
+    # are what the service wrote.
+    assert r.targets_logged == s["targets_sent"]
 
 
 def test_replay_with_another_config_reprocesses_the_flight(flight):

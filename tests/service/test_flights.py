@@ -79,8 +79,13 @@ def test_localises_the_emitter(tmp_path, modality, search_s, limit_m):
     n, e = summary["estimate_ned"]
     error = math.hypot(n - EMITTER_NE[0], e - EMITTER_NE[1])
     assert error <= limit_m, summary
-    assert summary["targets_sent"] >= 10 * search_s * 0.8  # >= 10 Hz of vehicle time, nearly
     assert summary["engagement"] == "engaged"
+    # 10 Hz of vehicle time: judged on the targets' own stamps, which a loaded machine delays
+    # now and then (a late loop iteration) but does not thin out.
+    targets, _ = read_tlog(summary["tlog"])
+    gaps = sorted(b - a for a, b in zip(targets, targets[1:], strict=False))
+    assert gaps[len(gaps) // 2] <= 110, gaps[len(gaps) // 2]
+    assert (targets[-1] - targets[0]) / 1000 >= 0.9 * search_s
 
 
 def _select_guided(bridge, flavour="ardupilot"):

@@ -1,0 +1,172 @@
+"""The service's pipeline: messages and readings in, belief, plans and position targets out.
+
+One part per role, wired here once:
+
+- ``ingest``: radio readings, matched to the vehicle's pose at their own timestamps, into the
+  belief;
+- ``authority``: when the service may command (the engagement state machine) and what the
+  operator is told about it;
+- ``plans``: the newest plan, inline or from a worker process;
+- ``commanding``: position targets while engaged, PX4's hold stream and the demo's autonomy
+  before;
+- ``telemetry``: what is asked of the autopilot, and which messages are missing;
+- ``feedback``: progress to the ground station.
+
+The pipeline knows nothing of sockets or of whether it is flying or replaying: a live link and
+a tlog feed it through the same three calls (``on_mavlink``, ``on_datagram``, ``tick``, see
+``onboard.loop``), and what it sends goes to ``send`` (nowhere in a replay). Its decisions
+depend only on the messages, their order and their local times, so a replay reproduces the live
+estimate.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from collections.abc import Callable
+
+import numpy as np
+
+from onboard.belief import Estimate
+from onboard.config import Config
+from onboard.engagement import State
+from onboard.pipeline.authority import Authority
+from onboard.pipeline.commanding import Commander
+from onboard.pipeline.feedback import Feedback
+from onboard.pipeline.ingest import Ingest, Measurement
+from onboard.pipeline.output import Output
+from onboard.pipeline.plans import TARGET_LEAD_S, Plans, timed_plan
+from onboard.pipeline.telemetry import MISSING_GRACE_S, TelemetryRequests
+from onboard.planning.base import Planner
+from onboard.sensors import Pose
+from onboard.vehicle import VehicleTracker
+
+__all__ = ["MISSING_GRACE_S", "TARGET_LEAD_S", "Measurement", "Pipeline", "timed_plan"]
+
+
+class Pipeline:
+    """State of one mission. ``send(msg, **kw)`` takes what the pipeline emits (None: nothing
+    is sent); ``tlog`` (a ``TlogWriter``) records every message handled, in order; plans come
+    from ``planner`` inline or from ``plan_submit(belief, pose)`` (a Future)."""
+
+    def __init__(self, config: Config, planner: Planner | None = None,
+                 send: Callable[..., None] | None = None, tlog=None,
+                 plan_submit: Callable[[np.ndarray, Pose], object] | None = None):
+        self.config = config
+        self.grid = config.grid_geometry
+        self.tlog = tlog
+        self.rejects: Counter[str] = Counter()
+        self.vehicle = VehicleTracker(config.field.origin,
+                                      max_age_ms=int(config.radio.max_age_s * 1000),
+                                      future_ms=int(config.radio.future_s * 1000))  # fmt: skip
+        self.out = Output(config.mavlink.system_id, send)
+        self.ingest = Ingest(config, self.vehicle, self.out.mav, self.rejects)
+        self.authority = Authority(config, self.vehicle, self.out.statustext)
+        self.plans = Plans(config, planner, plan_submit, self.rejects)
+        self.commander = Commander(config, self.vehicle, self.authority, self.plans, self.out)
+        self.telemetry = TelemetryRequests(config, self.vehicle, self.out)
+        self.feedback = Feedback(config, self.out)
+
+    # -- inputs ----------------------------------------------------------------------------
+
+    def on_mavlink(self, msg, local_s: float) -> None:
+        """One received MAVLink message (live or from a log)."""
+        kind = msg.get_type()
+        if kind == "BAD_DATA":
+            signature = "signature" in str(getattr(msg, "reason", ""))  # unsigned or forged
+            self.rejects["mavlink.bad_signature" if signature else "mavlink.bad_data"] += 1
+            return
+        if self.tlog is not None:
+            self.tlog.write(msg.get_msgbuf(), local_s)
+        if kind == "DEBUG_VECT":
+            self.ingest.debug_vect(msg)
+            return
+        if not self.vehicle.is_autopilot(msg):
+            return
+        understood = self.vehicle.handle(msg, local_s)
+        self.telemetry.observe(msg, local_s)
+        if understood == "GLOBAL_POSITION_INT":
+            self.ingest.retry_pending()
+
+    def on_datagram(self, data: bytes, local_s: float) -> None:
+        """One datagram from the local radio source."""
+        packet = self.ingest.datagram(data)
+        if packet is not None and self.tlog is not None:
+            self.tlog.write(packet, local_s)
+
+    # -- periodic work ---------------------------------------------------------------------
+
+    def tick(self, local_s: float) -> None:
+        """Telemetry requests, engagement, planning, targets, feedback; call often (>= 50 Hz
+        local)."""
+        # Before any vehicle clock: on a silent port only asking starts the telemetry.
+        self.telemetry.tick(local_s)
+        now = self.vehicle.clock.now_ms(local_s)
+        if now is None:
+            return
+        transition = self.authority.update(local_s)
+        if transition is not None and transition.new == State.ENGAGED:
+            self.commander.engaged(now)
+        self.commander.tick(now, local_s, self.ingest.filter.belief)
+        self.feedback.tick(now, self.estimate, len(self.measurements), self.rejects)
+
+    # -- state, for the service, checkpoints and summaries ---------------------------------
+
+    @property
+    def filter(self):
+        return self.ingest.filter
+
+    @property
+    def measurements(self) -> list[Measurement]:
+        return self.ingest.measurements
+
+    @measurements.setter
+    def measurements(self, value: list[Measurement]) -> None:
+        self.ingest.measurements = value
+
+    @property
+    def pending(self):
+        return self.ingest.pending
+
+    @property
+    def engagement(self):
+        return self.authority.engagement
+
+    @engagement.setter
+    def engagement(self, value) -> None:
+        self.authority.engagement = value
+
+    @property
+    def ever_engaged(self) -> bool:
+        return self.authority.ever_engaged
+
+    @ever_engaged.setter
+    def ever_engaged(self, value: bool) -> None:
+        self.authority.ever_engaged = value
+
+    @property
+    def targets_sent(self) -> int:
+        return self.commander.targets_sent
+
+    @targets_sent.setter
+    def targets_sent(self, value: int) -> None:
+        self.commander.targets_sent = value
+
+    @property
+    def hold_setpoints(self) -> int:
+        return self.commander.hold_setpoints
+
+    @hold_setpoints.setter
+    def hold_setpoints(self, value: int) -> None:
+        self.commander.hold_setpoints = value
+
+    @property
+    def plan_times_ms(self) -> list[float]:
+        return self.plans.times_ms
+
+    def estimate(self) -> Estimate:
+        return self.ingest.filter.estimate()
+
+    def trajectory_ne(self) -> np.ndarray:
+        """Measurement poses (north, east) in metres, shape (M, 2)."""
+        return np.array([[m.pose.north_m, m.pose.east_m]
+                         for m in self.measurements]).reshape(-1, 2)  # fmt: skip

@@ -1,0 +1,90 @@
+"""The newest plan: asked for every ``planner.replan_s`` of vehicle time from the newest belief,
+inline or beside the loop (a Future), and read off at the time of each target."""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections import Counter
+from collections.abc import Callable
+
+import numpy as np
+
+from onboard.config import Config
+from onboard.planning.base import Planner, Waypoint
+from onboard.sensors import Pose
+
+log = logging.getLogger("onboard.service")
+
+# How far ahead of "now" along the plan the streamed target sits (s): a carrot for the
+# autopilot's position controller, one waypoint spacing.
+TARGET_LEAD_S = 1.0
+
+
+def timed_plan(planner: Planner, belief: np.ndarray, pose: Pose) -> tuple[list[Waypoint], float]:
+    """``planner.plan`` and its duration in ms."""
+    t0 = time.perf_counter()
+    plan = list(planner.plan(belief, pose))
+    return plan, (time.perf_counter() - t0) * 1e3
+
+
+class Plans:
+    """``planner`` plans inline; ``submit(belief, pose)`` returns a Future of ``(waypoints,
+    ms)`` from a worker instead (targets keep streaming and readings keep flowing while it
+    thinks); with neither there is never a plan (a replay)."""
+
+    def __init__(self, config: Config, planner: Planner | None,
+                 submit: Callable[[np.ndarray, Pose], object] | None, rejects: Counter):
+        self.config = config
+        self.planner = planner
+        self.submit = submit
+        self.rejects = rejects
+        self.plan: list[Waypoint] = []
+        self.plan_ms: int | None = None  # vehicle time the plan's clock starts at
+        self.times_ms: list[float] = []
+        self._future = None
+        self._asked_ms = 0
+
+    def reset(self) -> None:
+        """A new engagement: no plan until one is made from now."""
+        self.plan, self.plan_ms = [], None
+
+    def update(self, now: int, belief: np.ndarray, pose: Pose) -> None:
+        """Collect a finished plan; ask for the next one when due. The plan's clock starts
+        when it was asked for."""
+        if self.planner is None and self.submit is None:
+            return
+        if self._future is not None:
+            if not self._future.done():
+                return
+            future, self._future = self._future, None
+            try:
+                self.plan, took_ms = future.result()
+                self.times_ms.append(took_ms)
+                self.plan_ms = self._asked_ms
+            except Exception:
+                self.rejects["planner.error"] += 1
+                log.exception("planner failed; keeping the previous plan")
+        due = self.plan_ms is None or now - self.plan_ms >= self.config.planner.replan_s * 1000
+        if not due or self._future is not None:
+            return
+        self._asked_ms = now
+        if self.submit is None:
+            self.plan, took_ms = timed_plan(self.planner, belief, pose)
+            self.times_ms.append(took_ms)
+            self.plan_ms = now
+            return
+        try:
+            self._future = self.submit(belief, pose)
+        except Exception as e:  # a dead planning worker: keep flying the last plan
+            self.rejects["planner.unavailable"] += 1
+            if self.rejects["planner.unavailable"] == 1:
+                log.error("planning unavailable (%s); holding the last plan", e)
+
+    def waypoint_at(self, now: int) -> Waypoint | None:
+        """The plan's waypoint ``TARGET_LEAD_S`` ahead of vehicle time ``now``; None without
+        a plan."""
+        if not self.plan:
+            return None
+        elapsed_s = (now - self.plan_ms) / 1000.0
+        return next((w for w in self.plan if w.t_s >= elapsed_s + TARGET_LEAD_S), self.plan[-1])
