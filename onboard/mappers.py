@@ -158,3 +158,25 @@ def make_mapper(method: str, grid: Grid, sensor: Sensor, metric: str, basis=None
         return NetworkMapper(grid, sensor, metric, basis, folder=folder or None,
                              symmetry=symmetry)
     raise ValueError(f"map method must be 'exact' or 'network', got {method!r}")
+
+
+def mapper_for(config, method: str | None = None, modality: str | None = None,
+               metric: str | None = None, symmetry: str | None = None,
+               fallback: bool = False) -> MapProvider:
+    """The map provider a configuration describes (``maps.*``, grid, sensor, Fourier orders),
+    each of method, modality, metric and symmetry overridable. ``fallback``: network maps
+    that cannot load (missing or mismatched packages) give exact maps, with a warning."""
+    grid, sensor = config.grid_geometry, config.sensor_for(modality)
+    metric = metric or config.maps.metric
+    basis = basis_for(grid, sensor, config.fourier.r2_order, config.fourier.se2_order)
+    method = method or config.maps.provider
+    try:
+        return make_mapper(method, grid, sensor, metric, basis,
+                           symmetry=symmetry or config.maps.symmetry,
+                           folder=config.maps.networks_dir)  # fmt: skip
+    except (ValueError, FileNotFoundError, OSError, RuntimeError) as e:
+        if not (fallback and method == "network"):
+            raise
+        log.warning("network maps unusable (%s); using exact maps", e)
+        return ExactMapper(grid, sensor, metric, basis)
+

@@ -38,18 +38,9 @@ log = logging.getLogger("onboard.service")
 
 def build_mapper(config: Config):
     """The configured map provider; network maps fall back to exact ones, with a message."""
-    from onboard import mappers
+    from onboard.mappers import mapper_for
 
-    grid, sensor = config.grid_geometry, config.sensor_for()
-    basis = mappers.basis_for(grid, sensor, config.fourier.r2_order, config.fourier.se2_order)
-    if config.maps.provider == "network":
-        try:
-            return mappers.make_mapper("network", grid, sensor, config.maps.metric, basis,
-                                       symmetry=config.maps.symmetry,
-                                       folder=config.maps.networks_dir)
-        except (ValueError, FileNotFoundError, OSError, RuntimeError) as e:
-            log.warning("network maps unusable (%s); using exact maps", e)
-    return mappers.ExactMapper(grid, sensor, config.maps.metric, basis)
+    return mapper_for(config, fallback=True)
 
 
 def build_planner(config: Config, mapper):

@@ -28,6 +28,7 @@ from onboard.radio.wire import PAYLOAD_COMPONENT_ID
 from onboard.vehicle import VehicleClock
 from sim_bridge.faults import RadioImpairment
 from sim_bridge.mav import mavlink
+from sim_bridge.options import add_radio_options, faults, sensor, strength
 from sim_bridge.radio import Emitter, MavlinkRadioOutput, RadioPayload, UdpRadioOutput
 
 # Yaw from ATTITUDE is used with a position when it is at most this much older or newer, ms.
@@ -114,8 +115,6 @@ class Telemetry:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from sim_bridge.cli import add_radio_options
-
     p = argparse.ArgumentParser(
         prog="sim-bridge radio",
         description="Radio payload only: measures from a MAVLink vehicle's telemetry pose and "
@@ -143,17 +142,16 @@ def _wait_for_origin(telemetry: Telemetry, deadline: float) -> tuple[float, floa
 
 def main(argv: list[str] | None = None) -> int:
     from onboard.commands.args import join_negative_values
-    from sim_bridge.cli import _faults, _sensor, _strength
 
     parser = build_parser()
     a = parser.parse_args(join_negative_values(parser, list(sys.argv[1:] if argv is None
                                                             else argv)))  # fmt: skip
     if a.seed is None:
         a.seed = secrets.randbelow(2**31)
-    sensor = _sensor(a)
-    if sensor is None:
+    payload_sensor = sensor(a)
+    if payload_sensor is None:
         parser.error("--radio none makes no sense for the radio-only command")
-    faults = _faults(a)
+    fault_config = faults(a)
     rng_emitter, rng_radio, rng_faults = (np.random.default_rng(s) for s in
                                           np.random.SeedSequence(a.seed).spawn(3))
     try:
@@ -175,7 +173,8 @@ def main(argv: list[str] | None = None) -> int:
                             latlon=a.emitter_latlon, field_size_m=a.field_size_m, rng=rng_emitter)
     print(f"sim-bridge radio seed={a.seed} origin={origin[0]:.7f},{origin[1]:.7f}", flush=True)
     print(emitter.describe(), flush=True)
-    payload = RadioPayload(sensor, emitter, _strength(a), RadioImpairment(faults.radio, rng_faults),
+    payload = RadioPayload(payload_sensor, emitter, strength(a),
+                           RadioImpairment(fault_config.radio, rng_faults),
                            rng_radio)
     if a.radio_out == "udp":
         out = UdpRadioOutput(*a.radio_udp)

@@ -61,3 +61,31 @@ print(sorted(k for k in sys.modules if k.split(".")[0] in ("torch", "models")))
                        timeout=120)  # fmt: skip
     assert r.returncode == 0, r.stderr
     assert r.stdout.strip() == "[]", r.stdout
+
+
+def module_graph() -> dict[str, set[str]]:
+    """Project module -> the project modules it imports (at any depth in the file)."""
+    names = {}
+    for package in PACKAGES:
+        for path in (ROOT / package).rglob("*.py"):
+            mod = ".".join(path.relative_to(ROOT).with_suffix("").parts)
+            names[mod.removesuffix(".__init__")] = path
+    graph = {}
+    for mod, path in names.items():
+        deps = set()
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            targets = []
+            if isinstance(node, ast.Import):
+                targets = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+                targets = [node.module] + [f"{node.module}.{a.name}" for a in node.names]
+            deps |= {t for t in targets if t in names and t != mod}
+        graph[mod] = deps
+    return graph
+
+
+def test_no_two_modules_import_each_other():
+    g = module_graph()
+    mutual = sorted({tuple(sorted((a, b))) for a, deps in g.items() for b in deps
+                     if a in g.get(b, ()) and not (a.startswith(b + ".") or b.startswith(a + "."))})
+    assert not mutual, mutual

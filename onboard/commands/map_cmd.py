@@ -64,13 +64,11 @@ def run(args) -> int:
     try:
         config = load_config(args.config)
         grid = config.grid_geometry
-        sensor = config.sensor_for(args.modality)
         raw = _load_belief(args.belief) if args.belief else example_belief(grid)
         belief = validate_belief(raw, grid.n)
-        basis = mappers.basis_for(grid, sensor, config.fourier.r2_order, config.fourier.se2_order)
-        mapper = mappers.make_mapper(args.method, grid, sensor, args.metric, basis,
-                                     symmetry=args.symmetry or config.maps.symmetry,
-                                     folder=config.maps.networks_dir)
+        mapper = mappers.mapper_for(config, args.method, args.modality, args.metric,
+                                    args.symmetry)
+        basis = mapper.basis
         phi = mapper.map(belief)
     except (ConfigError, ValueError, FileNotFoundError) as e:
         return _fail(str(e).splitlines()[0])
