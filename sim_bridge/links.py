@@ -23,8 +23,10 @@ import itertools
 import select
 import socket
 import time
+import types
 from dataclasses import dataclass
 
+from onboard.mavlink import signing
 from sim_bridge.faults import LinkImpairment
 from sim_bridge.mav import new_parser
 
@@ -424,6 +426,8 @@ class LinkHub:
             if self.signing_key is not None:
                 parser.signing.secret_key = self.signing_key
                 parser.signing.allow_unsigned_callback = lambda mav, msg_id: False
+                # Signature first, state after: a forged frame cannot lock a stream out.
+                parser.check_signature = types.MethodType(signing.check_signature, parser)
         try:
             msgs = parser.parse_buffer(data) or []
         except Exception:  # noqa: BLE001 - a malformed packet must never kill the link

@@ -21,6 +21,7 @@ def add_arguments(p):
     p.add_argument("--stages", help="comma-separated name prefixes to run (default: all)")
     p.add_argument("--budget-s", type=float, default=1.0, help="seconds of repeats per stage")
     p.add_argument("--no-reference", action="store_true", help="skip the plain-loop references")
+    p.add_argument("--report", metavar="FILE.md", help="also write the table as Markdown")
 
 
 def _config(args):
@@ -186,6 +187,8 @@ def run(args) -> int:
         if name in out["stages"]:
             out["stages"][name]["reference_ms"] = ms
     out["reference_ms"] = references
+    if args.report:
+        _write_report(out, args)
     if args.json:
         print(json.dumps(out, indent=1))
     else:
@@ -245,3 +248,21 @@ def cycle_stages(config):
 
         stages[f"cycle.{modality}"] = (setup, cycle)
     return stages
+
+
+def _write_report(out: dict, args) -> None:
+    from pathlib import Path
+
+    cmd = "onboard bench" + (f" --stages {args.stages}" if args.stages else "")
+    lines = [f"# `{cmd}`", "", f"{out['machine']}; n = {out['grid_n']}; medians and 90th "
+             "percentiles after warm-up, single-threaded (and with the default threads).", "",
+             "| stage | median ms | p90 ms | default threads ms |", "|---|---|---|---|"]
+    for name, st in out["stages"].items():
+        lines.append(f"| {name} | {st['median_ms']:.3f} | {st['p90_ms']:.3f} | "
+                     f"{st['median_ms_default_threads']:.3f} |")
+    for name, why in out.get("skipped", {}).items():
+        lines.append(f"| {name} | skipped: {why} | | |")
+    path = Path(args.report)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text("\n".join(lines) + "\n")
+

@@ -5,6 +5,11 @@ signing on, the link signs what it sends, and pymavlink's parser turns every inc
 that is unsigned or badly signed into ``BAD_DATA`` with the reason "Invalid signature"; the
 pipeline counts those as ``mavlink.bad_signature`` and uses nothing from them.
 
+pymavlink records a stream's timestamp before it checks the signature, so one frame with a wrong
+key and a future timestamp would make every later genuine packet of that stream look like a
+replay. ``apply`` installs a check that verifies the signature first and touches no state for
+a frame that fails it.
+
 Signing timestamps (units of 10 us since 2015-01-01) must never go backwards for a key, or the
 receivers drop our packets as replays. pymavlink starts from the wall clock, which a companion
 computer without a real-time clock may have wrong after a reboot, so the service stores the
@@ -13,8 +18,11 @@ timestamp beside its checkpoint and starts from at least the stored value plus a
 
 from __future__ import annotations
 
+import hashlib
+import hmac
 import logging
 import os
+import types
 from pathlib import Path
 
 log = logging.getLogger("onboard.mavlink")
@@ -86,6 +94,35 @@ def _allow_unsigned(mav, msg_id: int) -> bool:
     return msg_id in ALLOWED_UNSIGNED
 
 
+# A new stream is accepted when its timestamp is at most this far behind ours (10 us units):
+# one minute, as pymavlink and the MAVLink signing specification have it.
+NEW_STREAM_WINDOW = 6000 * 1000
+
+
+def check_signature(mav, msgbuf: bytearray, src_system: int, src_component: int) -> bool:
+    """pymavlink's ``check_signature`` in a safe order: signature, then timestamp, then state.
+
+    A frame signed with another key (or forged) is refused without touching the stream's
+    timestamp or ours; a genuine frame whose timestamp is not past its stream's is a replay and
+    is refused too. Only a genuine, fresh frame moves the timestamps.
+    """
+    signing = mav.signing
+    digest = hashlib.sha256(signing.secret_key + bytes(msgbuf[:-6])).digest()[:6]
+    if not hmac.compare_digest(digest, bytes(msgbuf[-6:])):
+        return False
+    tlow, thigh = mav.mav_sign_unpacker.unpack(msgbuf[-12:-6])
+    timestamp = tlow + (thigh << 32)
+    stream = (msgbuf[-13], src_system, src_component)
+    last = signing.stream_timestamps.get(stream)
+    if last is not None and timestamp <= last:
+        return False
+    if last is None and timestamp + NEW_STREAM_WINDOW < signing.timestamp:
+        return False
+    signing.stream_timestamps[stream] = timestamp
+    signing.timestamp = max(signing.timestamp, timestamp)
+    return True
+
+
 def apply(mav, key: bytes, timestamp: int, link_id: int = 0) -> None:
     """Sign outgoing and verify incoming on one pymavlink ``MAVLink`` object (``conn.mav``)."""
     s = mav.signing
@@ -94,3 +131,4 @@ def apply(mav, key: bytes, timestamp: int, link_id: int = 0) -> None:
     s.allow_unsigned_callback = _allow_unsigned
     s.link_id = link_id
     s.timestamp = int(timestamp)
+    mav.check_signature = types.MethodType(check_signature, mav)

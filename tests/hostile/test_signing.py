@@ -15,6 +15,7 @@ from pymavlink import mavutil  # noqa: E402
 from onboard.config import Config, build  # noqa: E402
 from onboard.mavlink import signing  # noqa: E402
 from onboard.mavlink.codec import mavlink  # noqa: E402
+from onboard.mavlink.link import MavlinkLink  # noqa: E402
 from onboard.service import Service  # noqa: E402
 from tests.replay.flight import (  # noqa: E402
     ORIGIN,
@@ -168,3 +169,44 @@ def test_service_ignores_unsigned_messages(tmp_path, key_file):
         planning = getattr(again, "_planning", None)  # the planning worker, if the service has one
         if planning is not None:
             planning.shutdown(wait=False, cancel_futures=True)
+
+
+def test_a_forged_frame_does_not_lock_out_the_genuine_stream():
+    """A stranger without the key sends one frame in the vehicle's own stream (system 1,
+    component 1, link 0) with a timestamp far ahead. pymavlink alone records that timestamp
+    before it checks the signature, and every later genuine frame then reads as a replay."""
+    got, bad = [], []
+    rx = free_port()
+    link = MavlinkLink(f"udpin:127.0.0.1:{rx}", heartbeat_hz=0,
+                       on_message=lambda m, t: (bad if m.get_type() == "BAD_DATA" else got)
+                       .append(m),
+                       setup=lambda conn: signing.apply(conn.mav, KEY, 0))  # fmt: skip
+    link.start()
+    out = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    now = signing.initial_timestamp(None, time.time())
+    vehicle = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    vehicle.signing.secret_key, vehicle.signing.sign_outgoing = KEY, True
+    vehicle.signing.timestamp = now
+    forger = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    forger.signing.secret_key, forger.signing.sign_outgoing = bytes(32), True  # wrong key
+    forger.signing.timestamp = now + 10**9  # about three hours ahead
+
+    def send(mav, n):
+        for _ in range(n):
+            out.sendto(mav.heartbeat_encode(2, 3, 0, 4, 4).pack(mav), ("127.0.0.1", rx))
+            time.sleep(0.01)
+
+    try:
+        send(vehicle, 5)
+        send(forger, 1)
+        send(vehicle, 20)
+        assert wait_until(lambda: len(got) >= 25, 5.0), (len(got), len(bad))
+        # A genuine frame sent again (a replay) is refused.
+        frame = vehicle.heartbeat_encode(2, 3, 0, 4, 4).pack(vehicle)
+        out.sendto(frame, ("127.0.0.1", rx))
+        out.sendto(frame, ("127.0.0.1", rx))
+        assert wait_until(lambda: len(got) == 26 and len(bad) == 2, 5.0), (len(got), len(bad))
+    finally:
+        link.stop()
+        link.join(2)
+        out.close()
