@@ -70,6 +70,7 @@ autonomy:                      # all off: the operator arms, takes off and selec
   set_mode: false
   arm: false
   takeoff: false
+  reengage_after_restart: false  # after a restart, wait for the operator to select GUIDED again
 
 logging:
   log_dir: logs

@@ -139,6 +139,10 @@ def restore(pipeline, ck: Checkpoint) -> None:
     state = State(ck.engagement_state)
     if state == State.DISENGAGED:
         pipeline.engagement = Engagement(State.DISENGAGED, latch_cleared=ck.latch_cleared)
+    elif state == State.ENGAGED and not pipeline.config.autonomy.reengage_after_restart:
+        # Whoever restarted the service, the operator decides whether it commands again: it
+        # engages once the vehicle has been seen out of the guided mode and back in it.
+        pipeline.engagement = Engagement(State.DISENGAGED, latch_cleared=False)
     else:
         pipeline.engagement = Engagement(State.WAITING)
     pipeline.ever_engaged = ck.ever_engaged

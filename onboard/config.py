@@ -183,6 +183,10 @@ class AutonomyConfig:
     set_mode: bool = False
     arm: bool = False
     takeoff: bool = False
+    # After a restart (a crash, a reboot of the companion) the belief resumes but the service
+    # stays disengaged until the operator selects the guided mode again; true lets a service
+    # that was engaged take command again by itself once the vehicle is (still) in it.
+    reengage_after_restart: bool = False
 
 
 @dataclass(frozen=True)

@@ -48,14 +48,21 @@ def test_round_trip_is_exact(tmp_path, config, rng):
     assert q.engagement.state == State.DISENGAGED and not q.engagement.latch_cleared
 
 
-def test_engaged_resumes_waiting_and_never_reruns_autonomy(tmp_path, config, rng):
+def test_engaged_resumes_latched_and_never_reruns_autonomy(tmp_path, config, rng):
     p = _pipeline(config, rng)
     p.engagement.state = State.ENGAGED
     p.ever_engaged = True
     checkpoint.save(tmp_path / checkpoint.NAME, checkpoint.capture(p, config))
     q = Pipeline(config, planner=None)
     checkpoint.resume(q, config, tmp_path)
-    assert q.engagement.state == State.WAITING and q.ever_engaged
+    # The operator must select the guided mode again (seen out of it, then in it).
+    assert q.engagement.state == State.DISENGAGED and not q.engagement.latch_cleared
+    assert q.ever_engaged
+    allowed = dataclasses.replace(config, autonomy=dataclasses.replace(
+        config.autonomy, reengage_after_restart=True))
+    r = Pipeline(allowed, planner=None)
+    checkpoint.resume(r, allowed, tmp_path)
+    assert r.engagement.state == State.WAITING and r.ever_engaged
 
 
 @pytest.mark.parametrize(

@@ -57,6 +57,25 @@ def _alive(pid: int) -> bool:
     return state != "Z"
 
 
+def _pilot_reselects_guided(mav_port: int) -> None:
+    """A ground station on the bridge switches to LOITER and back to GUIDED."""
+    from pymavlink import mavutil
+
+    gcs = mavutil.mavlink_connection(f"tcp:127.0.0.1:{mav_port}", source_system=255,
+                                     source_component=190, autoreconnect=False)  # fmt: skip
+    try:
+        assert gcs.wait_heartbeat(timeout=10)
+        for mode in (5, 4):  # LOITER, GUIDED
+            gcs.mav.command_long_send(1, 1, mavutil.mavlink.MAV_CMD_DO_SET_MODE, 0,
+                                      mavutil.mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, mode,
+                                      0, 0, 0, 0, 0)  # fmt: skip
+            assert gcs.recv_match(type="HEARTBEAT", blocking=True, timeout=10,
+                                  condition=f"HEARTBEAT.custom_mode=={mode}") is not None
+            time.sleep(0.5)  # the service hears each mode (HEARTBEAT at 4 Hz, at 10x: 0.4 s)
+    finally:
+        gcs.close()
+
+
 def test_kill_9_mid_search_then_resume_and_converge(tmp_path):
     mav_port, radio_port = free_port(__import__("socket").SOCK_STREAM), free_port()
     home_lat, home_lon, _ = ORIGIN.ned_to_geodetic(40.0, 40.0)
@@ -108,7 +127,14 @@ def test_kill_9_mid_search_then_resume_and_converge(tmp_path):
         assert m.group(2) == checkpoint.belief_digest(last.log_belief)  # resumed == last, exactly
         n0 = len(last.meas_t_ms)
         assert wait_until(lambda: (c := _latest(ck_path)) is not None
-                          and len(c.meas_t_ms) >= n0 + 50, 60.0, 0.2), "search did not go on"
+                          and len(c.meas_t_ms) >= n0 + 20, 60.0, 0.2), "readings did not go on"
+        # Resumed latched: nothing is commanded until the pilot selects GUIDED again.
+        assert _latest(ck_path).targets_sent == last.targets_sent
+        assert "disengaged" in _latest(ck_path).engagement_state
+        _pilot_reselects_guided(mav_port)
+        assert wait_until(lambda: (c := _latest(ck_path)) is not None
+                          and c.targets_sent > last.targets_sent + 400
+                          and len(c.meas_t_ms) >= n0 + 100, 90.0, 0.2), "search did not go on"
     finally:
         for p in (first, second):
             if p is not None:
