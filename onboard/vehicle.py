@@ -89,21 +89,59 @@ class VehicleStatus:
 
 class VehicleClock:
     """Vehicle time from local time: the latest ``time_boot_ms`` plus the elapsed local time
-    scaled by the measured rate (1 for a real autopilot; the speed-up for a simulator)."""
+    scaled by the measured rate (1 for a real autopilot; the speed-up for a simulator).
+
+    A sample far from where the clock says the vehicle's time is now (more than
+    ``JUMP_TOLERANCE_MS``, plus half a local second at the measured rate) is a jump. One such
+    sample alone is an outlier and is not adopted; a second, newer one that agrees with it (an
+    autopilot that rebooted, or whose clock really moved) moves the clock there: a reset.
+    """
+
+    JUMP_TOLERANCE_MS = 3000
 
     def __init__(self):
         self._anchor: tuple[float, int] | None = None
         self._first: tuple[float, int] | None = None
+        self._candidate: tuple[float, int] | None = None
         self.rate = 1.0
+        self._rate_known = False  # jumps are judged only once the rate has been measured
+        self.outliers = 0
+        self.resets = 0
 
-    def observe(self, local_s: float, boot_ms: int) -> None:
-        if self._first is None or boot_ms < self._first[1]:  # first sample, or a reboot
+    def _tolerance_ms(self) -> float:
+        return self.JUMP_TOLERANCE_MS + 500.0 * self.rate
+
+    def observe(self, local_s: float, boot_ms: int) -> str:
+        """Take one ``time_boot_ms``: ``"ok"``, ``"outlier"`` (ignore that message) or
+        ``"reset"`` (the clock moved: everything timed in the old one is void)."""
+        if self._anchor is not None and self._rate_known:
+            jump = abs(boot_ms - self.now_ms(local_s)) > self._tolerance_ms()
+            if jump and not self._confirms(local_s, boot_ms):
+                self._candidate = (local_s, boot_ms)
+                self.outliers += 1
+                return "outlier"
+            self._candidate = None
+            if jump:
+                self._anchor = self._first = (local_s, boot_ms)
+                self.resets += 1
+                return "reset"
+        if self._first is None:
             self._first = (local_s, boot_ms)
         elif local_s - self._first[0] > 0.5:
             rate = (boot_ms - self._first[1]) / 1000.0 / (local_s - self._first[0])
             self.rate = float(min(max(rate, 0.05), 200.0))
+            self._rate_known = True
         if self._anchor is None or boot_ms >= self._anchor[1]:
             self._anchor = (local_s, boot_ms)
+        return "ok"
+
+    def _confirms(self, local_s: float, boot_ms: int) -> bool:
+        """A newer sample where the last jumped one said the clock would be by now."""
+        if self._candidate is None:
+            return False
+        c_local, c_ms = self._candidate
+        expected = c_ms + max(local_s - c_local, 0.0) * self.rate * 1000.0
+        return boot_ms > c_ms and abs(boot_ms - expected) <= self._tolerance_ms()
 
     @property
     def latest_ms(self) -> int | None:
@@ -161,7 +199,11 @@ class VehicleTracker:
         kind = msg.get_type()
         t = getattr(msg, "time_boot_ms", None)
         if isinstance(t, int):
-            self.clock.observe(local_s, t)
+            verdict = self.clock.observe(local_s, t)
+            if verdict == "outlier":
+                return "clock_outlier"
+            if verdict == "reset":
+                self._forget_timed()
         if kind == "HEARTBEAT":
             # HEARTBEAT has no timestamp of its own: it is as new as the newest vehicle time.
             self.status.heartbeat = codec.decode_heartbeat(msg)
@@ -188,6 +230,15 @@ class VehicleTracker:
         else:
             return None
         return kind
+
+    def _forget_timed(self) -> None:
+        """The vehicle's clock moved (a reboot): poses and report times of the old one go."""
+        self.positions.clear()
+        self.yaws.clear()
+        st = self.status
+        # The link is alive (a fresh message moved the clock); health must be reported anew.
+        st.heartbeat_ms = self.clock.latest_ms if st.heartbeat is not None else None
+        st.estimator_ms = st.gps_ms = None
 
     # -- queries ---------------------------------------------------------------------------
 

@@ -21,6 +21,7 @@ estimate.
 
 from __future__ import annotations
 
+import logging
 from collections import Counter
 from collections.abc import Callable
 
@@ -29,6 +30,7 @@ import numpy as np
 from onboard.belief import Estimate
 from onboard.config import Config
 from onboard.engagement import State
+from onboard.mavlink.codec import mavlink
 from onboard.pipeline.authority import Authority
 from onboard.pipeline.commanding import Commander
 from onboard.pipeline.feedback import Feedback
@@ -41,6 +43,8 @@ from onboard.sensors import Pose
 from onboard.vehicle import VehicleTracker
 
 __all__ = ["MISSING_GRACE_S", "TARGET_LEAD_S", "Measurement", "Pipeline", "timed_plan"]
+
+log = logging.getLogger("onboard.service")
 
 
 class Pipeline:
@@ -82,10 +86,24 @@ class Pipeline:
             return
         if not self.vehicle.is_autopilot(msg):
             return
+        resets = self.vehicle.clock.resets
         understood = self.vehicle.handle(msg, local_s)
+        if understood == "clock_outlier":
+            self.rejects["vehicle.clock_outlier"] += 1
+            return
+        if self.vehicle.clock.resets != resets:
+            self._clock_reset()
         self.telemetry.observe(msg, local_s)
         if understood == "GLOBAL_POSITION_INT":
             self.ingest.retry_pending()
+
+    def _clock_reset(self) -> None:
+        """The autopilot's clock moved for good (it rebooted, or jumped): the pose history is
+        gone with it, and readings stamped in the old clock can never be matched."""
+        self.rejects["pose.clock_reset"] += len(self.ingest.pending)
+        self.ingest.pending.clear()
+        log.warning("the autopilot's clock jumped (a reboot?): pose history reset")
+        self.out.statustext("emitter search: autopilot clock reset", mavlink.MAV_SEVERITY_WARNING)
 
     def on_datagram(self, data: bytes, local_s: float) -> None:
         """One datagram from the local radio source."""

@@ -29,10 +29,10 @@ class Vehicle:
         self.health = health
         self.sent: list[tuple[object, dict]] = []
 
-    def feed(self, name: str, *fields) -> None:
+    def feed(self, name: str, *fields, local_s: float | None = None) -> None:
         m = getattr(self.enc, f"{name.lower()}_encode")(*fields)
         msg = mavlink.MAVLink(None).parse_char(bytearray(m.pack(self.enc)))
-        self.p.on_mavlink(msg, self.t_ms / 1000.0)
+        self.p.on_mavlink(msg, self.t_ms / 1000.0 if local_s is None else local_s)
 
     def heartbeat(self) -> None:
         self.feed("HEARTBEAT", mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_ARDUPILOTMEGA,
@@ -132,3 +132,51 @@ def test_heartbeat_loss_is_reported_while_disengaged(caplog):
             v.step(telemetry=False)
     assert "autopilot heartbeat lost" in caplog.text
     assert "emitter search: autopilot heartbeat lost" in texts(v.sent)
+
+
+def reading(v: Vehicle, bearing_deg: float = 45.0) -> None:
+    data = f'{{"v": 1, "time_boot_ms": {v.t_ms}, "bearing_deg": {bearing_deg}}}'.encode()
+    v.p.on_datagram(data, v.t_ms / 1000.0)
+
+
+def test_one_wild_timestamp_is_an_outlier_not_the_new_clock():
+    p, v = make()
+    v.heartbeat()
+    for _ in range(30):
+        v.step()
+    assert p.engagement.state.value == "engaged"
+    # One GLOBAL_POSITION_INT stamped a thousand seconds ahead, arriving now.
+    v.feed("GLOBAL_POSITION_INT", v.t_ms + 1_000_000, int(-35.3624 * 1e7), int(149.1663 * 1e7),
+           614000, 30000, 0, 0, 0, 0, local_s=v.t_ms / 1000.0)  # fmt: skip
+    for _ in range(20):
+        v.step()
+    assert p.rejects["vehicle.clock_outlier"] == 1
+    assert p.engagement.state.value == "engaged"  # not blinded: poses keep matching
+    assert abs(p.vehicle.clock.latest_ms - v.t_ms) < 200
+
+
+def test_a_reboot_resets_the_pose_history_and_measurement_resumes(caplog):
+    from dataclasses import replace
+
+    sent = []
+    config = replace(Config(), sensor=replace(Config().sensor, modality="bearing"))
+    p = Pipeline(config, send=lambda msg, **kw: sent.append((msg, kw)))
+    v = Vehicle(p)
+    v.sent = sent
+    v.heartbeat()
+    for _ in range(30):
+        v.step()
+        reading(v)
+    before = len(p.measurements)
+    assert before > 10 and p.engagement.state.value == "engaged"
+    with caplog.at_level(logging.WARNING, logger="onboard.service"):
+        v.t_ms = 1_000  # the autopilot rebooted: its clock starts again
+        for _ in range(30):
+            v.step()
+            reading(v)
+    assert "emitter search: autopilot clock reset" in texts(sent)
+    assert "pose history reset" in caplog.text and "heartbeat lost" not in caplog.text
+    assert p.vehicle.clock.resets == 1
+    assert p.engagement.state.value == "disengaged"  # its positions went with the old clock
+    assert len(p.measurements) >= before + 20  # and readings match the new clock's poses
+    assert p.measurements[-1].time_boot_ms < 5_000

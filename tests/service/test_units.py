@@ -156,3 +156,16 @@ def test_staleness_uses_vehicle_time_and_link_silence():
     # Nothing at all for 2 s of local time: stale even without vehicle time.
     assert tr.position_age_ms(5.5) >= 2000.0
     assert np.isinf(VehicleTracker(GeoOrigin()).position_age_ms(0.0))
+
+
+def test_vehicle_clock_at_a_speed_up_judges_no_jump_while_it_learns_the_rate():
+    from onboard.vehicle import VehicleClock
+
+    c = VehicleClock()
+    verdicts = [c.observe(0.005 * k, 100 * k) for k in range(400)]  # 20x: 100 ms per 5 ms
+    assert set(verdicts) == {"ok"} and c.rate == pytest.approx(20.0, rel=1e-6)
+    assert c.observe(2.0, 40_000 + 10**6) == "outlier"  # one wild sample
+    assert c.observe(2.005, 40_100) == "ok" and c.latest_ms == 40_100
+    assert c.observe(2.010, 500) == "outlier"  # a reboot: the first new sample ...
+    assert c.observe(2.015, 600) == "reset"  # ... and the second, which agrees with it
+    assert c.latest_ms == 600 and c.resets == 1 and c.outliers == 2
