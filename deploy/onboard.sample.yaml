@@ -39,6 +39,7 @@ mavlink:
   connection: tcp:127.0.0.1:5760   # e.g. udpin:127.0.0.1:14555 behind mavlink-router,
                                    # or /dev/ttyAMA0,921600 for a direct serial link
   system_id: 1                 # the vehicle's; the service is component 191
+  any_system: false            # true: the first autopilot heard is the vehicle, whatever its id
   heartbeat_hz: 1.0
   position_hz: 10.0            # GLOBAL_POSITION_INT rate asked of the autopilot
   attitude_hz: 10.0
@@ -64,6 +65,7 @@ safety:
   max_altitude_m: 60.0
   stale_position_s: 1.0       # no position for this long: stop commanding, latch
   heartbeat_timeout_s: 3.0
+  max_speed_mps: 50.0          # a position implying more is a glitch until the next ones agree
   health_timeout_s: 3.0        # estimator and GPS_RAW_INT reports older than this: no engaging
 
 autonomy:                      # all off: the operator arms, takes off and selects GUIDED

@@ -110,6 +110,10 @@ class MavlinkConfig:
 
     connection: str = "tcp:127.0.0.1:5760"
     system_id: int = 1  # the vehicle's; our component id is 191 (onboard computer)
+    # The vehicle is system_id's autopilot (component 1) and no other: other systems'
+    # heartbeats, positions and readings are ignored and counted. true: the first autopilot
+    # heard is the vehicle, whatever its id (logged as a warning).
+    any_system: bool = False
     heartbeat_hz: float = 1.0
     position_hz: float = 10.0
     attitude_hz: float = 10.0
@@ -162,13 +166,16 @@ class SafetyConfig:
     max_altitude_m: float = 60.0
     stale_position_s: float = 1.0
     heartbeat_timeout_s: float = 3.0
+    # A position this much faster than any multicopter flies, from the last one, is a glitch
+    # (or a spoof): it is not believed until the next positions agree with it.
+    max_speed_mps: float = 50.0
     # Estimator (EKF_STATUS_REPORT / ESTIMATOR_STATUS) and GPS_RAW_INT reports older than
     # this count as missing, and missing health blocks engagement.
     health_timeout_s: float = 3.0
 
     def __post_init__(self):
         _positive(self, "stale_position_s", "heartbeat_timeout_s", "health_timeout_s",
-                  "min_altitude_m")  # fmt: skip
+                  "min_altitude_m", "max_speed_mps")  # fmt: skip
         if self.geofence_margin_m < 0:
             raise ValueError(f"geofence_margin_m must be >= 0, got {self.geofence_margin_m!r}")
         if not self.min_altitude_m <= self.altitude_m <= self.max_altitude_m:

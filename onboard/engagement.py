@@ -39,6 +39,8 @@ class Conditions:
     # Why navigation cannot be trusted ("no EKF_STATUS_REPORT", "bad estimator", ...); empty
     # when the estimator and GPS reports are fresh and good.
     health: tuple[str, ...] = ()
+    # The vehicle's own state is believable (not far outside the search area, say).
+    plausible: bool = True
 
     def blockers(self) -> list[str]:
         out = []
@@ -51,6 +53,8 @@ class Conditions:
         if not self.position_fresh:
             out.append("stale position")
         out.extend(self.health)
+        if not self.plausible:
+            out.append("vehicle far outside the field")
         return out
 
 

@@ -169,8 +169,13 @@ class VehicleTracker:
         max_gap_ms: int = 1500,
         max_age_ms: int = 5000,
         future_ms: int = 1000,
+        system_id: int | None = None,
+        max_speed_mps: float = 50.0,
     ):
         self.origin = origin
+        self.max_speed_mps = max_speed_mps
+        self._jump: tuple[int, tuple] | None = None  # an implausible position, held
+        self.position_jumps = 0  # new tracks started after a confirmed jump
         # GLOBAL_POSITION_INT and ATTITUDE arrive at up to ~50 Hz; keep history_s of them.
         self.positions = TimeSeries(maxlen=int(history_s * 50))
         self.yaws = TimeSeries(maxlen=int(history_s * 50))
@@ -179,12 +184,16 @@ class VehicleTracker:
         self.max_gap_ms = max_gap_ms
         self.max_age_ms = max_age_ms
         self.future_ms = future_ms
-        self.system_id: int | None = None
+        # The vehicle's system id: pinned from the configuration, or (None) the first autopilot
+        # whose heartbeat is heard.
+        self.system_id: int | None = system_id
+        self.foreign = 0  # messages from other systems' autopilots, ignored
 
     # -- ingest ----------------------------------------------------------------------------
 
     def is_autopilot(self, msg) -> bool:
-        """Messages from the vehicle's autopilot (component 1 of its system) only."""
+        """Messages from the vehicle's autopilot (component 1 of its system) only; another
+        system's autopilot is counted in ``foreign`` and ignored."""
         if msg.get_srcComponent() != mavlink.MAV_COMP_ID_AUTOPILOT1:
             return False
         if self.system_id is None:
@@ -192,7 +201,10 @@ class VehicleTracker:
                 self.system_id = msg.get_srcSystem()
                 return True
             return False
-        return msg.get_srcSystem() == self.system_id
+        if msg.get_srcSystem() != self.system_id:
+            self.foreign += 1
+            return False
+        return True
 
     def handle(self, msg, local_s: float) -> str | None:
         """Update from one autopilot message; returns the message type it understood."""
@@ -210,11 +222,19 @@ class VehicleTracker:
             self.status.heartbeat_ms = self.clock.latest_ms
         elif kind == "GLOBAL_POSITION_INT":
             p = codec.decode_global_position(msg)
+            if not (abs(p.lat_deg) <= 90.0 and abs(p.lon_deg) <= 180.0):
+                return "bad_position"
             north, east, _ = self.origin.geodetic_to_ned(p.lat_deg, p.lon_deg)
-            if self.positions.add(p.time_boot_ms, (float(north), float(east), p.relative_alt_m)):
+            sample = (p.time_boot_ms, (float(north), float(east), p.relative_alt_m))
+            verdict = self._plausible(*sample)
+            if verdict != "GLOBAL_POSITION_INT":
+                return verdict
+            if self.positions.add(*sample):
                 self.status.relative_alt_m = p.relative_alt_m
         elif kind == "ATTITUDE":
             a = codec.decode_attitude(msg)
+            if not all(math.isfinite(v) for v in (a.roll_deg, a.pitch_deg, a.yaw_deg)):
+                return "bad_attitude"
             self.yaws.add(a.time_boot_ms, (a.yaw_deg,))
         elif kind == "EXTENDED_SYS_STATE":
             self.status.landed_state = msg.landed_state
@@ -230,6 +250,33 @@ class VehicleTracker:
         else:
             return None
         return kind
+
+    def _speed_mps(self, a: tuple[int, tuple], b: tuple[int, tuple]) -> float:
+        dt_s = (b[0] - a[0]) / 1000.0
+        d_m = math.hypot(b[1][0] - a[1][0], b[1][1] - a[1][1])
+        return math.inf if dt_s <= 0 else d_m / dt_s
+
+    def _plausible(self, t_ms: int, values: tuple) -> str:
+        """A position reachable from the last one at ``max_speed_mps`` is believed. One that is
+        not is held: the next one that agrees with it (the vehicle really is there: a GPS fix
+        regained elsewhere) starts a new track, the history before it dropped; until then the
+        positions stay stale."""
+        last_t = self.positions.last_ms
+        if last_t is None or t_ms <= last_t:
+            return "GLOBAL_POSITION_INT"  # the first, or reordered (the history refuses it)
+        if self._speed_mps((last_t, self.positions.last()), (t_ms, values)) <= self.max_speed_mps:
+            self._jump = None
+            return "GLOBAL_POSITION_INT"
+        if self._jump is not None and t_ms > self._jump[0] and (
+            self._speed_mps(self._jump, (t_ms, values)) <= self.max_speed_mps
+        ):
+            self.positions.clear()
+            self.positions.add(*self._jump)
+            self._jump = None
+            self.position_jumps += 1
+            return "GLOBAL_POSITION_INT"
+        self._jump = (t_ms, values)
+        return "implausible_position"
 
     def _forget_timed(self) -> None:
         """The vehicle's clock moved (a reboot): poses and report times of the old one go."""

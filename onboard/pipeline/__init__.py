@@ -59,9 +59,15 @@ class Pipeline:
         self.grid = config.grid_geometry
         self.tlog = tlog
         self.rejects: Counter[str] = Counter()
+        m = config.mavlink
+        if m.any_system:
+            log.warning("mavlink.any_system: the first autopilot heard is taken for the vehicle, "
+                        "whatever its system id")  # fmt: skip
         self.vehicle = VehicleTracker(config.field.origin,
                                       max_age_ms=int(config.radio.max_age_s * 1000),
-                                      future_ms=int(config.radio.future_s * 1000))  # fmt: skip
+                                      future_ms=int(config.radio.future_s * 1000),
+                                      system_id=None if m.any_system else m.system_id,
+                                      max_speed_mps=config.safety.max_speed_mps)  # fmt: skip
         self.out = Output(config.mavlink.system_id, send)
         self.ingest = Ingest(config, self.vehicle, self.out.mav, self.rejects)
         self.authority = Authority(config, self.vehicle, self.out.statustext)
@@ -84,18 +90,40 @@ class Pipeline:
         if kind == "DEBUG_VECT":
             self.ingest.debug_vect(msg)
             return
+        if kind in ("COMMAND_LONG", "COMMAND_INT") and self._for_us(msg):
+            self._unsupported(msg)
+            return
+        foreign = self.vehicle.foreign
         if not self.vehicle.is_autopilot(msg):
+            if self.vehicle.foreign != foreign:
+                self.rejects["mavlink.foreign_system"] += 1
             return
         resets = self.vehicle.clock.resets
         understood = self.vehicle.handle(msg, local_s)
-        if understood == "clock_outlier":
-            self.rejects["vehicle.clock_outlier"] += 1
+        if understood in ("clock_outlier", "bad_position", "bad_attitude",
+                          "implausible_position"):
+            self.rejects[f"vehicle.{understood}"] += 1
+            if self.rejects[f"vehicle.{understood}"] in (1, 10, 100, 1000):
+                log.warning("autopilot message ignored (%s: %d so far)", understood,
+                            self.rejects[f"vehicle.{understood}"])  # fmt: skip
             return
         if self.vehicle.clock.resets != resets:
             self._clock_reset()
         self.telemetry.observe(msg, local_s)
         if understood == "GLOBAL_POSITION_INT":
             self.ingest.retry_pending()
+
+    def _for_us(self, msg) -> bool:
+        return (msg.target_system, msg.target_component) == (
+            self.out.mav.srcSystem, self.out.mav.srcComponent)
+
+    def _unsupported(self, msg) -> None:
+        """The service takes no commands yet: every one addressed to it is answered, so that a
+        ground station does not wait or retry."""
+        self.rejects["mavlink.command_unsupported"] += 1
+        self.out.emit(self.out.mav.command_ack_encode(
+            msg.command, mavlink.MAV_RESULT_UNSUPPORTED, 0, 0, msg.get_srcSystem(),
+            msg.get_srcComponent()))  # fmt: skip
 
     def _clock_reset(self) -> None:
         """The autopilot's clock moved for good (it rebooted, or jumped): the pose history is

@@ -30,6 +30,8 @@ class Authority:
         self.epoch = 0
         self._heartbeat_known = False
         self._blockers_said: tuple[str, ...] = ()
+        self._last_reason = ""
+        self._next_reminder_ms: int | None = None
 
     def conditions(self, local_s: float) -> Conditions:
         st = self.vehicle.status
@@ -46,7 +48,18 @@ class Authority:
             position_fresh=self.vehicle.position_age_ms(local_s)
             <= safety.stale_position_s * 1000,
             health=self.vehicle.health_problems(local_s, safety.health_timeout_s * 1000),
+            plausible=self._near_the_field(),
         )
+
+    def _near_the_field(self) -> bool:
+        """Within a field's size (at least 1 km) of the field: anything farther is a glitch or
+        a spoof to be flown out of by the pilot, not a place to steer the search from."""
+        pose = self.vehicle.latest_pose()
+        if pose is None:
+            return True
+        size = self.config.field.size_m
+        slack = max(size, 1000.0)
+        return -slack <= pose.north_m <= size + slack and -slack <= pose.east_m <= size + slack
 
     def update(self, local_s: float) -> Transition | None:
         """Advance on the conditions now; says what changed."""
@@ -61,8 +74,25 @@ class Authority:
                       mavlink.MAV_SEVERITY_INFO)  # fmt: skip
             if transition.new == State.ENGAGED:
                 self.ever_engaged = True
+            self._last_reason = transition.reason
+            self._next_reminder_ms = None
         self._explain_blockers(c)
+        self._remind(local_s)
         return transition
+
+    def _remind(self, local_s: float) -> None:
+        """While disengaged, repeat it every ``rates.statustext_period_s`` of vehicle time: a
+        STATUSTEXT lost on a link that was down when it was sent is sent again."""
+        now = self.vehicle.clock.now_ms(local_s)
+        if self.engagement.state != State.DISENGAGED or now is None:
+            return
+        period_ms = int(self.config.rates.statustext_period_s * 1000)
+        if self._next_reminder_ms is None:
+            self._next_reminder_ms = now + period_ms
+        elif now >= self._next_reminder_ms:
+            self._next_reminder_ms = now + period_ms
+            self._say(f"emitter search disengaged ({self._last_reason}): select GUIDED again",
+                      mavlink.MAV_SEVERITY_INFO)  # fmt: skip
 
     def still_valid(self) -> Callable[[], bool]:
         """True while the current engagement state lasts (asked from the link's thread)."""

@@ -111,7 +111,7 @@ def test_telemetry_decoding_units():
 
 def _tracker_with_track():
     origin = GeoOrigin(-35.363261, 149.16523, 584.0)
-    tr = VehicleTracker(origin, max_age_ms=2000, future_ms=500)
+    tr = VehicleTracker(origin, max_age_ms=2000, future_ms=500, max_speed_mps=500.0)  # 100 m/s
     enc = _encoder()
     tr.handle(_parse(enc.heartbeat_encode(2, 3, 0, 4, 4), enc), 0.0)
     for k in range(11):  # north 0 -> 100 m over 1 s, yaw 350 -> 10 deg

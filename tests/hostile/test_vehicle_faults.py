@@ -1,0 +1,100 @@
+"""A faulty or hostile vehicle link, fed to the pipeline as messages: a rogue autopilot, a wild
+clock, impossible positions, NaN attitude, commands addressed to the service. Each test says
+what the pipeline does and counts."""
+
+import math
+import os
+
+os.environ["MAVLINK20"] = "1"
+
+from onboard.mavlink.codec import mavlink  # noqa: E402
+from tests.service.test_pipeline_authority import (  # noqa: E402
+    ARMED,
+    GUIDED,
+    LOITER,
+    make,
+    texts,
+)
+
+LAT, LON = int(-35.3624 * 1e7), int(149.1663 * 1e7)
+
+
+def targets(sent):
+    return [m for m, _ in sent if m.get_type() == "SET_POSITION_TARGET_GLOBAL_INT"]
+
+
+def test_a_rogue_autopilot_heard_first_is_ignored():
+    p, v = make()
+    rogue = mavlink.MAVLink(None, srcSystem=2, srcComponent=1)
+    for _ in range(5):  # system 2 heartbeats in GUIDED, armed, and reports positions
+        for m in (rogue.heartbeat_encode(2, 3, ARMED, GUIDED, 4),
+                  rogue.global_position_int_encode(v.t_ms, LAT, LON, 0, 30000, 0, 0, 0, 0)):
+            p.on_mavlink(mavlink.MAVLink(None).parse_char(bytearray(m.pack(rogue))), v.t_ms / 1e3)
+        p.tick(v.t_ms / 1e3)
+    assert p.vehicle.system_id == 1 and p.rejects["mavlink.foreign_system"] == 10
+    assert p.engagement.state.value == "waiting" and not targets(v.sent)
+    v.heartbeat()
+    for _ in range(30):
+        v.step()
+    assert p.engagement.state.value == "engaged"
+    assert {m.target_system for m, _ in v.sent if hasattr(m, "target_system")} == {1}
+
+
+def test_impossible_positions_are_not_believed_and_far_away_disengages(caplog):
+    p, v = make()
+    v.heartbeat()
+    for _ in range(30):
+        v.step()
+    assert p.engagement.state.value == "engaged"
+    far = int((-35.3624 + 0.09) * 1e7)  # 10 km north, 100 ms later
+    v.feed("GLOBAL_POSITION_INT", v.t_ms + 50, far, LON, 614000, 30000, 0, 0, 0, 0)
+    for _ in range(10):
+        v.step()
+    assert p.rejects["vehicle.implausible_position"] == 1
+    assert p.engagement.state.value == "engaged"  # one glitch: ignored
+    north_before = p.vehicle.latest_pose().north_m
+    # Positions that agree with each other there: a new track, but no search from 10 km off.
+    for k in range(1, 4):
+        v.feed("GLOBAL_POSITION_INT", v.t_ms + 10 * k, far, LON, 614000, 30000, 0, 0, 0, 0)
+    v.t_ms += 50
+    p.tick(v.t_ms / 1e3)
+    assert p.vehicle.position_jumps == 1 and p.vehicle.latest_pose().north_m > north_before + 9e3
+    assert p.engagement.state.value == "disengaged"
+    assert any("far outside the field" in t for t in texts(v.sent))
+
+
+def test_nan_attitude_is_refused_before_it_reaches_a_pose():
+    p, v = make()
+    v.heartbeat()
+    for _ in range(5):
+        v.step()
+    yaw_before = p.vehicle.latest_pose().yaw_deg
+    v.feed("ATTITUDE", v.t_ms + 1, math.nan, 0, math.nan, 0, 0, 0)
+    assert p.rejects["vehicle.bad_attitude"] == 1
+    assert p.vehicle.latest_pose().yaw_deg == yaw_before and math.isfinite(yaw_before)
+
+
+def test_commands_to_the_service_are_answered_unsupported():
+    p, v = make()
+    v.heartbeat()
+    gcs = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
+    m = gcs.command_long_encode(1, 191, mavlink.MAV_CMD_USER_1, 0, 0, 0, 0, 0, 0, 0, 0)
+    p.on_mavlink(mavlink.MAVLink(None).parse_char(bytearray(m.pack(gcs))), v.t_ms / 1e3)
+    acks = [m for m, _ in v.sent if m.get_type() == "COMMAND_ACK"]
+    assert len(acks) == 1 and acks[0].command == mavlink.MAV_CMD_USER_1
+    assert acks[0].result == mavlink.MAV_RESULT_UNSUPPORTED
+    assert (acks[0].target_system, acks[0].target_component) == (255, 190)
+
+
+def test_disengaged_is_repeated_to_the_ground_station():
+    p, v = make()
+    v.heartbeat()
+    for _ in range(30):
+        v.step()
+    v.mode = LOITER
+    v.heartbeat()
+    for _ in range(250):  # 25 s of vehicle time
+        v.step()
+    reminders = [t for t in texts(v.sent) if t.startswith("emitter search disengaged (")]
+    assert len(reminders) == 2, reminders
+
