@@ -172,18 +172,22 @@ def save(path: str | Path, ck: Checkpoint) -> None:
         "saved_unix_s": ck.saved_unix_s,
     }
     tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        np.savez(
-            f,
-            header=np.frombuffer(json.dumps(header).encode(), dtype=np.uint8),
-            log_belief=ck.log_belief,
-            meas_t_ms=ck.meas_t_ms,
-            meas_pose=ck.meas_pose,
-            meas_z=ck.meas_z,
-            meas_est=ck.meas_est,
-        )
-        f.flush()
-        os.fsync(f.fileno())
+    try:
+        with open(tmp, "wb") as f:
+            np.savez(
+                f,
+                header=np.frombuffer(json.dumps(header).encode(), dtype=np.uint8),
+                log_belief=ck.log_belief,
+                meas_t_ms=ck.meas_t_ms,
+                meas_pose=ck.meas_pose,
+                meas_z=ck.meas_z,
+                meas_est=ck.meas_est,
+            )
+            f.flush()
+            os.fsync(f.fileno())
+    except OSError:
+        tmp.unlink(missing_ok=True)  # a full disk leaves no half-written temp file behind
+        raise
     os.replace(tmp, path)
     fd = os.open(path.parent, os.O_RDONLY)
     try:

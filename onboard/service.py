@@ -28,6 +28,7 @@ from onboard import checkpoint
 from onboard.config import Config
 from onboard.loop import drive
 from onboard.mavlink import signing
+from onboard.mavlink.codec import mavlink
 from onboard.mavlink.link import MavlinkLink
 from onboard.mavlink.tlog import TlogWriter
 from onboard.pipeline import Pipeline, timed_plan
@@ -130,6 +131,7 @@ class Service:
         self._events_queue: queue.Queue = queue.Queue(maxsize=20000)
         self._stop = threading.Event()
         self.dropped_events = 0
+        self._disk_faults_said: set[str] = set()
         self.max_tick_gap_ms = 0.0  # longest local time between two ticks of the loop
         self._planning = ProcessPoolExecutor(
             max_workers=1, mp_context=multiprocessing.get_context("spawn"),
@@ -230,6 +232,21 @@ class Service:
     def _after(self, kind: str, _payload, _t: float) -> None:
         if kind == "tick":
             self.checkpointer.maybe(time.monotonic(), self.pipeline, self._signing_timestamp())
+            self._report_disk_faults()
+
+    def _report_disk_faults(self) -> None:
+        """A log or checkpoint that cannot be written is said once to the ground station; the
+        search goes on without it."""
+        faults = []
+        if self.tlog is not None and self.tlog.error is not None:
+            faults.append(("tlog", f"log: {self.tlog.error.strerror or self.tlog.error}"))
+        if self.checkpointer.errors:
+            faults.append(("checkpoint", "checkpoint not written"))
+        for what, text in faults:
+            if what not in self._disk_faults_said:
+                self._disk_faults_said.add(what)
+                self.pipeline.out.statustext(f"emitter search: {text}"[:50],
+                                             mavlink.MAV_SEVERITY_ERROR)  # fmt: skip
 
     def run(self, duration_s: float | None = None) -> dict:
         self.link.start()
@@ -288,6 +305,9 @@ class Service:
             "plan_ms_median": float(np.median(p.plan_times_ms)) if p.plan_times_ms else None,
             "resumed": self.resumed,
             "checkpoints_written": self.checkpointer.written,
+            "checkpoint_errors": self.checkpointer.errors,
+            "tlog_error": None if self.tlog is None or self.tlog.error is None
+            else str(self.tlog.error),
             "trajectory_ne": p.trajectory_ne().tolist(),
             "first_reading_ms": p.measurements[0].time_boot_ms if p.measurements else None,
             "last_reading_ms": p.measurements[-1].time_boot_ms if p.measurements else None,
