@@ -51,6 +51,7 @@ radio:
   max_age_s: 5.0               # readings older than this behind the newest pose: rejected
   future_s: 1.0                # readings this far ahead of the newest pose: rejected
   pending_max: 64              # readings waiting for the pose after them
+  min_interval_ms: 20          # readings of one source closer than this (their own time): dropped
 
 rates:
   target_hz: 10.0

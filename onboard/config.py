@@ -134,9 +134,14 @@ class RadioConfig:
     max_age_s: float = 5.0  # readings older than this behind the newest pose are rejected
     future_s: float = 1.0  # readings newer than this ahead of the newest pose are rejected
     pending_max: int = 64  # readings waiting for a later pose, at most
+    # Readings of one source closer together than this in their own time are a flood (or a
+    # duplicate): dropped and counted, never applied as independent evidence. 0: no limit.
+    min_interval_ms: int = 20
 
     def __post_init__(self):
         _positive(self, "max_age_s", "future_s", "pending_max")
+        if self.min_interval_ms < 0:
+            raise ValueError(f"min_interval_ms must be >= 0, got {self.min_interval_ms!r}")
 
 
 @dataclass(frozen=True)

@@ -36,6 +36,9 @@ from onboard.radio.udp import UdpRadioSource
 
 log = logging.getLogger("onboard.service")
 
+# Queued events handled between two ticks of the pipeline, at most.
+MAX_EVENTS_PER_TICK = 200
+
 
 def build_mapper(config: Config):
     """The configured map provider; network maps fall back to exact ones, with a message."""
@@ -219,7 +222,9 @@ class Service:
         while not self._stop.is_set() and (deadline is None or time.monotonic() < deadline):
             try:
                 yield self._events_queue.get(timeout=0.002)
-                while True:
+                # Bounded work between ticks: under a flood, targets and safety checks keep
+                # their rate (the rest of the queue waits for the next pass).
+                for _ in range(MAX_EVENTS_PER_TICK):
                     yield self._events_queue.get_nowait()
             except queue.Empty:
                 pass

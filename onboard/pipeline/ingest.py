@@ -51,6 +51,7 @@ class Ingest:
         self._decoder = mavlink.MAVLink(None)
         self.pending: deque[tuple[Reading, float]] = deque()
         self.measurements: list[Measurement] = []
+        self._last_ms: dict[str, int] = {}  # source -> time of its last accepted reading
 
     def datagram(self, data: bytes) -> bytes | None:
         """One radio datagram; returns the DEBUG_VECT packet that logs it (None if rejected)."""
@@ -65,8 +66,19 @@ class Ingest:
         except (OverflowError, struct.error):  # beyond float32: the log could not carry it
             self.rejects["udp.unrepresentable"] += 1
             return None
-        self.reading(codec.decode_reading(self._decoder.decode(bytearray(packet))))
+        self.reading(codec.decode_reading(self._decoder.decode(bytearray(packet))), "udp")
         return packet
+
+    def _paced(self, source: str, t_ms: int) -> bool:
+        """At most one reading per ``radio.min_interval_ms`` of its own time from each source;
+        the rest of a flood (and exact repeats) are dropped and counted."""
+        gap = self.config.radio.min_interval_ms
+        last = self._last_ms.get(source)
+        if last is not None and abs(t_ms - last) < max(gap, 1):
+            self.rejects["reading.duplicate" if t_ms == last else "reading.rate_limited"] += 1
+            return False
+        self._last_ms[source] = t_ms
+        return True
 
     def debug_vect(self, msg) -> None:
         """A DEBUG_VECT: a reading from the vehicle's payload, or the service's own (logged)."""
@@ -83,7 +95,8 @@ class Ingest:
             if msg.get_srcSystem() != sysid:
                 self.rejects["mavlink.foreign_system"] += 1
                 return
-        self.reading(reading)
+        # The service's own are its UDP readings as logged: a replay paces them as they were.
+        self.reading(reading, "udp" if own else f"mavlink.{msg.get_srcComponent()}")
 
     def _measurement_value(self, reading: Reading):
         """The sensor-model measurement of a reading; raises ValueError with the reason."""
@@ -97,13 +110,16 @@ class Ingest:
             return FovSensor.measurement_from_strengths(reading.forward_dbm, reading.aft_dbm)
         raise ValueError("unknown_reading")
 
-    def reading(self, reading: Reading) -> None:
+    def reading(self, reading: Reading, source: str | None = None) -> None:
+        """One reading from ``source`` (None: not paced)."""
         try:
             z = self._measurement_value(reading)
         except ValueError as e:
             reason = str(e) if str(e) in ("wrong_modality", "unknown_reading") else "out_of_range"
             self.rejects[f"reading.{reason}"] += 1
             log.debug("reading rejected (%s): %s", reason, reading)
+            return
+        if source is not None and not self._paced(source, reading.time_boot_ms):
             return
         self._match_and_apply(reading, z)
 

@@ -98,3 +98,27 @@ def test_disengaged_is_repeated_to_the_ground_station():
     reminders = [t for t in texts(v.sent) if t.startswith("emitter search disengaged (")]
     assert len(reminders) == 2, reminders
 
+
+
+def test_a_flood_of_readings_is_paced_not_applied_as_evidence():
+    """5,000 valid-looking bearings in one second of vehicle time: at most one per
+    ``radio.min_interval_ms`` of their own time is applied, the rest counted."""
+
+    p, v = make()
+    bearing = p.config.sensor.modality == "bearing"
+    v.heartbeat()
+    for _ in range(5):
+        v.step()
+    before = len(p.measurements)
+    t0 = v.t_ms
+    for k in range(5000):
+        body = (f'"bearing_deg": {45.0 + k % 7}' if bearing
+                else f'"forward_dbm": -60.0, "aft_dbm": {-61.0 - k % 7}')
+        p.on_datagram(f'{{"v": 1, "time_boot_ms": {t0 - 1000 + k // 5}, {body}}}'.encode(),
+                      t0 / 1000.0)  # fmt: skip
+    applied = len(p.measurements) - before + len(p.pending)
+    limited = p.rejects["reading.rate_limited"] + p.rejects["reading.duplicate"]
+    assert applied + limited + sum(v for k, v in p.rejects.items() if k.startswith("pose.")) \
+        == 5000
+    assert applied <= 1000 // p.config.radio.min_interval_ms + 1, applied
+    assert limited >= 4940
