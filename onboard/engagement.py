@@ -41,6 +41,7 @@ class Conditions:
     health: tuple[str, ...] = ()
     # The vehicle's own state is believable (not far outside the search area, say).
     plausible: bool = True
+    planner_ok: bool = True  # the planner is not failing plan after plan
 
     def blockers(self) -> list[str]:
         out = []
@@ -55,6 +56,8 @@ class Conditions:
         out.extend(self.health)
         if not self.plausible:
             out.append("vehicle far outside the field")
+        if not self.planner_ok:
+            out.append("planner failing")
         return out
 
 
@@ -101,8 +104,9 @@ class Engagement:
             if not ok:
                 return self._go(State.DISENGAGED, ", ".join(c.blockers()))
             return None
-        # DISENGAGED
-        if not c.guided:
+        # DISENGAGED: the latch clears when the vehicle is *seen* out of the guided mode; not
+        # knowing its mode (no heartbeat yet, after a restart) is not seeing it.
+        if c.vehicle_known and not c.guided:
             self.latch_cleared = True
         if self.latch_cleared and ok:
             return self._go(State.ENGAGED, "guided mode selected again")

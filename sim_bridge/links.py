@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import errno
 import heapq
+import ipaddress
 import itertools
 import select
 import socket
@@ -207,10 +208,26 @@ class UdpListenLink(_Link):
             pass  # no listener or a full buffer: UDP loses it, as a radio would
 
 
+def loopback_sender() -> socket.socket:
+    """A UDP socket for sending to a loopback address, bound to 127.0.0.1 (unbound, its first
+    datagram would bind it to every interface, and anyone could send to it)."""
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", 0))
+    return s
+
+
+def is_loopback(host: str) -> bool:
+    try:
+        return ipaddress.ip_address(socket.gethostbyname(host)).is_loopback
+    except (OSError, ValueError):
+        return False
+
+
 class UdpOutLink(_Link):
     def __init__(self, spec: LinkSpec):
         super().__init__(spec)
-        self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self._sock = (loopback_sender() if is_loopback(spec.host)
+                      else socket.socket(socket.AF_INET, socket.SOCK_DGRAM))  # fmt: skip
         self._sock.setblocking(False)
         self._target = (spec.host, spec.port)
 

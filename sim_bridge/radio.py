@@ -37,6 +37,7 @@ from onboard.radio.wire import (
 )
 from onboard.sensors import BearingSensor, FovSensor, Pose, Sensor
 from sim_bridge.faults import RadioImpairment, garbage_radio_datagram
+from sim_bridge.links import is_loopback, loopback_sender
 from sim_bridge.mav import Encoder, mavlink
 
 
@@ -123,7 +124,8 @@ class UdpRadioOutput:
     """Readings as JSON datagrams (``onboard.radio.wire``) to the service's local radio input."""
 
     def __init__(self, host: str, port: int):
-        self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self._sock = (loopback_sender() if is_loopback(host)
+                      else socket.socket(socket.AF_INET, socket.SOCK_DGRAM))  # fmt: skip
         self._target = (host, port)
         self.sent = 0
 

@@ -70,8 +70,9 @@ class Pipeline:
                                       max_speed_mps=config.safety.max_speed_mps)  # fmt: skip
         self.out = Output(config.mavlink.system_id, send)
         self.ingest = Ingest(config, self.vehicle, self.out.mav, self.rejects)
-        self.authority = Authority(config, self.vehicle, self.out.statustext)
         self.plans = Plans(config, planner, plan_submit, self.rejects)
+        self.authority = Authority(config, self.vehicle, self.out.statustext,
+                                   planner_ok=lambda: not self.plans.failing)
         self.commander = Commander(config, self.vehicle, self.authority, self.plans, self.out)
         self.telemetry = TelemetryRequests(config, self.vehicle, self.out)
         self.feedback = Feedback(config, self.out)

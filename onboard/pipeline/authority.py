@@ -21,10 +21,12 @@ class Authority:
     """``engagement`` and the ``epoch`` that every transition bumps: a target made under an
     earlier epoch is not sent (``still_valid``)."""
 
-    def __init__(self, config: Config, vehicle: VehicleTracker, say: Say):
+    def __init__(self, config: Config, vehicle: VehicleTracker, say: Say,
+                 planner_ok: Callable[[], bool] = lambda: True):
         self.config = config
         self.vehicle = vehicle
         self._say = say
+        self._planner_ok = planner_ok
         self.engagement = Engagement()
         self.ever_engaged = False
         self.epoch = 0
@@ -49,6 +51,7 @@ class Authority:
             <= safety.stale_position_s * 1000,
             health=self.vehicle.health_problems(local_s, safety.health_timeout_s * 1000),
             plausible=self._near_the_field(),
+            planner_ok=self._planner_ok(),
         )
 
     def _near_the_field(self) -> bool:

@@ -19,6 +19,8 @@ log = logging.getLogger("onboard.service")
 # How far ahead of "now" along the plan the streamed target sits (s): a carrot for the
 # autopilot's position controller, one waypoint spacing.
 TARGET_LEAD_S = 1.0
+# Plans that failed in a row before the planner counts as failing (it disengages).
+FAILING_AFTER = 3
 
 
 def timed_plan(planner: Planner, belief: np.ndarray, pose: Pose) -> tuple[list[Waypoint], float]:
@@ -44,10 +46,16 @@ class Plans:
         self.times_ms: list[float] = []
         self._future = None
         self._asked_ms = 0
+        self.errors_in_a_row = 0
+
+    @property
+    def failing(self) -> bool:
+        return self.errors_in_a_row >= FAILING_AFTER
 
     def reset(self) -> None:
         """A new engagement: no plan until one is made from now."""
         self.plan, self.plan_ms = [], None
+        self.errors_in_a_row = 0
 
     def update(self, now: int, belief: np.ndarray, pose: Pose) -> None:
         """Collect a finished plan; ask for the next one when due. The plan's clock starts
@@ -62,17 +70,22 @@ class Plans:
                 self.plan, took_ms = future.result()
                 self.times_ms.append(took_ms)
                 self.plan_ms = self._asked_ms
+                self.errors_in_a_row = 0
             except Exception:
-                self.rejects["planner.error"] += 1
-                log.exception("planner failed; keeping the previous plan")
+                self._failed()
         due = self.plan_ms is None or now - self.plan_ms >= self.config.planner.replan_s * 1000
         if not due or self._future is not None:
             return
         self._asked_ms = now
         if self.submit is None:
-            self.plan, took_ms = timed_plan(self.planner, belief, pose)
+            try:
+                self.plan, took_ms = timed_plan(self.planner, belief, pose)
+            except Exception:
+                self._failed()
+                return
             self.times_ms.append(took_ms)
             self.plan_ms = now
+            self.errors_in_a_row = 0
             return
         try:
             self._future = self.submit(belief, pose)
@@ -80,6 +93,13 @@ class Plans:
             self.rejects["planner.unavailable"] += 1
             if self.rejects["planner.unavailable"] == 1:
                 log.error("planning unavailable (%s); holding the last plan", e)
+
+    def _failed(self) -> None:
+        self.rejects["planner.error"] += 1
+        self.errors_in_a_row += 1
+        if self.errors_in_a_row in (1, FAILING_AFTER):
+            log.exception("planner failed (%d in a row); keeping the previous plan",
+                          self.errors_in_a_row)  # fmt: skip
 
     def waypoint_at(self, now: int) -> Waypoint | None:
         """The plan's waypoint ``TARGET_LEAD_S`` ahead of vehicle time ``now``; None without

@@ -31,7 +31,8 @@ class UdpRadioSource(threading.Thread):
         super().__init__(name=f"radio-udp[{listen}]", daemon=True)
         host, port = parse_host_port(listen)
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        # No SO_REUSEADDR: a second process must not be able to bind the port and take the
+        # readings (for UDP it would share the port, and the newest socket gets them).
         self.sock.bind((host, port))
         self.sock.settimeout(0.1)
         self.address = self.sock.getsockname()

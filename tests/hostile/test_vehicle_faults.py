@@ -122,3 +122,26 @@ def test_a_flood_of_readings_is_paced_not_applied_as_evidence():
         == 5000
     assert applied <= 1000 // p.config.radio.min_interval_ms + 1, applied
     assert limited >= 4940
+
+
+def test_a_planner_that_fails_plan_after_plan_disengages():
+    from onboard.config import Config
+    from onboard.pipeline import Pipeline
+    from tests.service.test_pipeline_authority import Vehicle
+
+    class Broken:
+        name = "broken"
+
+        def plan(self, belief, pose):
+            raise IndexError("as a NaN yaw once made the objective do")
+
+    sent = []
+    p = Pipeline(Config(), planner=Broken(), send=lambda msg, **kw: sent.append((msg, kw)))
+    v = Vehicle(p)
+    v.sent = sent
+    v.heartbeat()
+    for _ in range(60):  # 6 s: a plan is asked for every second of vehicle time
+        v.step()
+    assert p.rejects["planner.error"] == 3
+    assert p.engagement.state.value == "disengaged"
+    assert any("planner failing" in t for t in texts(sent))

@@ -169,3 +169,13 @@ def test_vehicle_clock_at_a_speed_up_judges_no_jump_while_it_learns_the_rate():
     assert c.observe(2.010, 500) == "outlier"  # a reboot: the first new sample ...
     assert c.observe(2.015, 600) == "reset"  # ... and the second, which agrees with it
     assert c.latest_ms == 600 and c.resets == 1 and c.outliers == 2
+
+
+def test_the_latch_clears_only_when_the_vehicle_is_seen_out_of_guided():
+    e = Engagement(State.DISENGAGED)  # as resumed after a restart
+    assert e.update(cond(vehicle_known=False, guided=False)) is None  # no heartbeat yet
+    assert not e.latch_cleared
+    assert e.update(cond()) is None and e.state == State.DISENGAGED  # still latched
+    e.update(cond(guided=False))
+    assert e.latch_cleared and e.update(cond()).new == State.ENGAGED
+
