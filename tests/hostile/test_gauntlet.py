@@ -1,0 +1,115 @@
+"""One long flight through the faults, each once: link garbage throughout, a reading flood, a
+wild vehicle timestamp injected on the link, a full disk. The service must stay engaged after
+each, find the emitter, and keep its memory flat.
+
+``GAUNTLET_SIM_S`` simulated seconds (default 600, CI-sized; 1800 for the 30-minute soak) at
+``GAUNTLET_SPEEDUP`` (default 20).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import socket
+import time
+from pathlib import Path
+
+from onboard.mavlink.codec import mavlink
+from sim_bridge.faults import FaultConfig, LinkFaultConfig
+from tests.replay.flight import (
+    EMITTER_NE,
+    ORIGIN,
+    Running,
+    free_port,
+    make_bridge,
+    service_config,
+    wait_until,
+)
+
+SIM_S = float(os.environ.get("GAUNTLET_SIM_S", "600"))
+SPEEDUP = float(os.environ.get("GAUNTLET_SPEEDUP", "20"))
+
+
+def _rss_kb() -> int:
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1])
+    return 0
+
+
+def test_gauntlet(tmp_path):
+    from onboard.service import Service
+
+    radio_port = free_port()
+    faults = FaultConfig(link=LinkFaultConfig(loss_pct=1.0, garbage_rate_hz=0.5))
+    bridge = make_bridge(radio_port, speedup=SPEEDUP, faults=faults, start=False)
+    service = Service(service_config(bridge, radio_port, tmp_path, mission="gauntlet",
+                                     logging={"checkpoint_period_s": 0.5}))  # fmt: skip
+    bridge.start()
+    run = Running(service)
+    p = service.pipeline
+    engaged = lambda: p.engagement.state.value == "engaged"  # noqa: E731
+    rss = []
+    try:
+        assert wait_until(engaged, 60), p.engagement.state
+        t0 = bridge.now_s
+        step = (SIM_S - (t0 - 0.0)) / 5.0
+
+        def fly_to(t_s):
+            deadline = time.monotonic() + 3.0 * (t_s - bridge.now_s) / SPEEDUP + 30.0
+            while bridge.now_s < t_s and time.monotonic() < deadline:
+                assert run.thread.is_alive(), "service loop died"
+                rss.append(_rss_kb())
+                time.sleep(0.25)
+            assert bridge.now_s >= t_s
+
+        fly_to(t0 + step)
+        # A flood: 5,000 valid-looking readings as fast as one socket sends them.
+        flood = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        now_ms = int(bridge.now_s * 1000)
+        applied_before = len(p.measurements)
+        limited_before = p.rejects["reading.rate_limited"] + p.rejects["reading.duplicate"]
+        for k in range(5000):
+            body = f'{{"v": 1, "time_boot_ms": {now_ms - 500 + k // 5}, "bearing_deg": 90.0}}'
+            flood.sendto(body.encode(), ("127.0.0.1", radio_port))
+        flood.close()
+        fly_to(bridge.now_s + step / 2)
+        assert engaged(), "after the flood"
+        # The kernel's socket buffer takes some of the burst; of what arrives, one reading per
+        # 20 ms of the flood's own 1 s of timestamps is applied, beside the bridge's own.
+        limited = p.rejects["reading.rate_limited"] + p.rejects["reading.duplicate"]
+        flood_counts = (limited - limited_before, len(p.measurements) - applied_before)
+        # A wild timestamp: one GLOBAL_POSITION_INT from the vehicle's autopilot a thousand
+        # seconds ahead, handed to the service as its link thread hands what it receives (the
+        # simulator's router does not forward a packet claiming its own ids).
+        enc = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+        lat, lon, _ = ORIGIN.ned_to_geodetic(100.0, 100.0)
+        wild = enc.global_position_int_encode(int(bridge.now_s * 1000) + 1_000_000,
+                                              int(lat * 1e7), int(lon * 1e7), 614000, 30000,
+                                              0, 0, 0, 0)  # fmt: skip
+        service._put(("mav", mavlink.MAVLink(None).parse_char(bytearray(wild.pack(enc))),
+                      time.time()))  # fmt: skip
+        fly_to(bridge.now_s + step / 2)
+        assert engaged(), "after the wild timestamp"
+        # The disk fills up.
+        service.tlog._file = open("/dev/full", "ab")  # noqa: SIM115
+        service.checkpointer.path = Path("/dev/full/checkpoint.npz")
+        fly_to(min(bridge.now_s + step, SIM_S))
+        assert engaged(), "after the full disk"
+        fly_to(SIM_S)
+    finally:
+        summary = run.stop()
+        bridge.stop()
+    n, e = summary["estimate_ned"]
+    error = math.hypot(n - EMITTER_NE[0], e - EMITTER_NE[1])
+    r = summary["rejects"]
+    print(f"\ngauntlet {SIM_S:.0f} s at {SPEEDUP:g}x: flood dropped / applied {flood_counts}, "
+          f"error {error:.1f} m, rejects {r}, dropped events {summary['dropped_events']}, "
+          f"tlog {summary['tlog_error']}, checkpoint errors {summary['checkpoint_errors']}, "
+          f"RSS {rss[len(rss) // 4] / 1024:.0f} -> {rss[-1] / 1024:.0f} MB")
+    assert summary["engagement"] == "engaged" and error <= 10.0, summary["estimate_ned"]
+    assert flood_counts[0] >= 1000 and flood_counts[1] <= 51 + step / 2 * 2.5, flood_counts
+    assert r.get("vehicle.clock_outlier", 0) >= 1
+    assert summary["tlog_error"] and summary["checkpoint_errors"] > 0
+    assert rss[-1] - rss[len(rss) // 4] < 150 * 1024, "RSS kept growing"
