@@ -183,6 +183,9 @@ def run(args) -> int:
                 f"   ({default_threads} threads: {multi['median_ms']:.3f} ms)",
                 flush=True,
             )
+    if not prefixes or any("loop.flood".startswith(x) or x.startswith("loop.flood")
+                           for x in prefixes):  # fmt: skip
+        out["stages"]["loop.flood"] = _flood_stage(config, args)
     for name, ms in references.items():
         if name in out["stages"]:
             out["stages"][name]["reference_ms"] = ms
@@ -265,4 +268,22 @@ def _write_report(out: dict, args) -> None:
     path = Path(args.report)
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text("\n".join(lines) + "\n")
+
+
+def _flood_stage(config, args) -> dict:
+    """``loop.flood``: the loop in real time under 5,000 readings a second; its medians are of
+    the gaps between targets (ms), and ``max_target_gap_ms`` the longest."""
+    import numpy as np
+
+    from onboard.flood import run_flood
+
+    r = run_flood(config, rate_hz=5000.0, seconds=max(3.0, 3.0 * args.budget_s))
+    entry = {"median_ms": r["median_target_gap_ms"], "p90_ms": r["max_target_gap_ms"],
+             "median_ms_default_threads": r["median_target_gap_ms"],
+             "p90_ms_default_threads": r["max_target_gap_ms"], "repeats": r["targets"], **r}
+    if not args.json:
+        print(f"{'loop.flood':34s} target gap median {r['median_target_gap_ms']:7.1f} ms, "
+              f"max {r['max_target_gap_ms']:7.1f} ms; {r['readings_offered']} readings offered, "
+              f"{r['readings_applied']} applied; backlog {r['backlog_at_end']}", flush=True)
+    return {k: (float(v) if isinstance(v, np.floating) else v) for k, v in entry.items()}
 

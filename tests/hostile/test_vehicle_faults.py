@@ -145,3 +145,13 @@ def test_a_planner_that_fails_plan_after_plan_disengages():
     assert p.rejects["planner.error"] == 3
     assert p.engagement.state.value == "disengaged"
     assert any("planner failing" in t for t in texts(sent))
+
+
+def test_the_flood_bench_runs_the_loop_engaged_and_paced():
+    from onboard.config import Config
+    from onboard.flood import run_flood
+
+    r = run_flood(Config(), rate_hz=2000.0, seconds=1.0, warmup_s=1.0)
+    assert r["engaged"] and r["targets"] > 0
+    assert r["readings_applied"] + r["rate_limited"] + r["backlog_at_end"] <= r["readings_offered"]
+    assert r["readings_applied"] <= 2 * 1000 // Config().radio.min_interval_ms + 1
