@@ -95,6 +95,7 @@ class Checkpoint:
     rejects: dict
     targets_sent: int
     hold_setpoints: int
+    applied: int  # every reading applied (the arrays keep the newest of them)
     saved_unix_s: float
 
 
@@ -126,6 +127,7 @@ def capture(pipeline, config: Config) -> Checkpoint:
         rejects=dict(pipeline.rejects),
         targets_sent=pipeline.targets_sent,
         hold_setpoints=pipeline.hold_setpoints,
+        applied=pipeline.applied,
         saved_unix_s=time.time(),
     )
 
@@ -154,6 +156,7 @@ def restore(pipeline, ck: Checkpoint) -> None:
     pipeline.rejects.update(ck.rejects)
     pipeline.targets_sent = ck.targets_sent
     pipeline.hold_setpoints = ck.hold_setpoints
+    pipeline.applied = ck.applied
 
 
 def save(path: str | Path, ck: Checkpoint) -> None:
@@ -169,6 +172,7 @@ def save(path: str | Path, ck: Checkpoint) -> None:
         "rejects": ck.rejects,
         "targets_sent": ck.targets_sent,
         "hold_setpoints": ck.hold_setpoints,
+        "applied": ck.applied,
         "saved_unix_s": ck.saved_unix_s,
     }
     tmp = path.with_name(path.name + ".tmp")
@@ -239,6 +243,8 @@ def load(path: str | Path) -> Checkpoint:
             rejects={str(k): int(v) for k, v in dict(header["rejects"]).items()},
             targets_sent=int(header["targets_sent"]),
             hold_setpoints=int(header["hold_setpoints"]),
+            # Written before the flight record was bounded: every applied reading is there.
+            applied=int(header.get("applied", len(arrays["meas_t_ms"]))),
             saved_unix_s=float(header["saved_unix_s"]),
         )
     except (KeyError, TypeError, ValueError) as e:

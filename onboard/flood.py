@@ -101,7 +101,7 @@ def _run(config: Config, rate_hz: float, seconds: float, warmup_s: float) -> dic
     return {
         "engaged": p.engagement.state.value == "engaged",
         "readings_offered": offered,
-        "readings_applied": len(p.measurements),
+        "readings_applied": p.applied,
         "rate_limited": p.rejects["reading.rate_limited"] + p.rejects["reading.duplicate"],
         "targets": len(during),
         "max_target_gap_ms": float(gaps.max()),

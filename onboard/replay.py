@@ -71,7 +71,7 @@ class ReplayResult:
             "estimate_ned": [e.mean_north_m, e.mean_east_m],
             "radius90_m": e.radius90_m,
             "flight_s": self.flight_s,
-            "measurements": len(p.measurements),
+            "measurements": p.applied,
             "targets_sent": self.targets_logged,
         }
         if emitter_ne is not None:
@@ -142,11 +142,12 @@ class _Recorder:
             n, e, _ = p.vehicle.positions.last()
             r.track_ne.append((n, e))
             r.last_ms = last if r.last_ms is None else max(r.last_ms, last)
-        for m in p.measurements[self._n_before :]:
+        new = p.applied - self._n_before
+        for m in (p.measurements[-new:] if new > 0 else []):
             est = m.estimate
             r.samples.append(Sample(m.time_boot_ms / 1000.0, est.mean_north_m, est.mean_east_m,
                                     est.radius90_m, est.entropy_nats))  # fmt: skip
-        self._n_before = len(p.measurements)
+        self._n_before = p.applied
 
 
 def write_report(

@@ -296,7 +296,7 @@ class Service:
             "estimate_ned": [e.mean_north_m, e.mean_east_m],
             "radius90_m": e.radius90_m,
             "entropy_nats": e.entropy_nats,
-            "measurements": len(p.measurements),
+            "measurements": p.applied,
             # Written to the link (earlier runs of the mission included); the rest were
             # dropped as stale or made under an ended state, or were still queued at the end.
             "targets_sent": self._targets_before + self.link.written["target"],

@@ -154,7 +154,7 @@ class Pipeline:
         if transition is not None and transition.new == State.ENGAGED:
             self.commander.engaged(now)
         self.commander.tick(now, local_s, self.ingest.filter.belief)
-        self.feedback.tick(now, self.estimate, len(self.measurements), self.rejects)
+        self.feedback.tick(now, self.estimate, self.applied, self.rejects)
 
     # -- state, for the service, checkpoints and summaries ---------------------------------
 
@@ -169,6 +169,16 @@ class Pipeline:
     @measurements.setter
     def measurements(self, value: list[Measurement]) -> None:
         self.ingest.measurements = value
+
+    @property
+    def applied(self) -> int:
+        """Readings applied to the belief since the mission began (``measurements`` keeps the
+        newest ``RECORD_MAX``)."""
+        return self.ingest.applied
+
+    @applied.setter
+    def applied(self, value: int) -> None:
+        self.ingest.applied = value
 
     @property
     def pending(self):

@@ -25,6 +25,10 @@ from onboard.vehicle import PoseRejected, VehicleTracker
 
 log = logging.getLogger("onboard.service")
 
+# Applied readings kept in memory (about 1.4 kB each): the newest, for the summary's trajectory
+# and the checkpoint; ``Ingest.applied`` counts them all.
+RECORD_MAX = 20_000
+
 
 @dataclass(frozen=True)
 class Measurement:
@@ -51,6 +55,7 @@ class Ingest:
         self._decoder = mavlink.MAVLink(None)
         self.pending: deque[tuple[Reading, float]] = deque()
         self.measurements: list[Measurement] = []
+        self.applied = 0  # every reading applied to the belief, kept or not
         self._last_ms: dict[str, int] = {}  # source -> time of its last accepted reading
 
     def datagram(self, data: bytes) -> bytes | None:
@@ -144,6 +149,9 @@ class Ingest:
         self.measurements.append(
             Measurement(reading.time_boot_ms, pose, float(z), self.filter.estimate())
         )
+        self.applied += 1
+        if len(self.measurements) > RECORD_MAX:  # a bounded flight record: the oldest tenth goes
+            del self.measurements[: RECORD_MAX // 10]
         return True
 
     def retry_pending(self) -> None:

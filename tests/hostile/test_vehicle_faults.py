@@ -155,3 +155,19 @@ def test_the_flood_bench_runs_the_loop_engaged_and_paced():
     assert r["engaged"] and r["targets"] > 0
     assert r["readings_applied"] + r["rate_limited"] + r["backlog_at_end"] <= r["readings_offered"]
     assert r["readings_applied"] <= 2 * 1000 // Config().radio.min_interval_ms + 1
+
+
+def test_the_flight_record_in_memory_is_bounded(monkeypatch):
+    from onboard.pipeline import ingest
+
+    monkeypatch.setattr(ingest, "RECORD_MAX", 50)
+    p, v = make()  # the default FOV sensor: readings are two strengths
+    v.heartbeat()
+    for _ in range(5):
+        v.step()
+    for _ in range(200):
+        v.step()
+        data = f'{{"v": 1, "time_boot_ms": {v.t_ms}, "forward_dbm": -60.0, "aft_dbm": -65.0}}'
+        p.on_datagram(data.encode(), v.t_ms / 1000.0)
+    assert p.applied >= 190 and len(p.measurements) <= 50
+    assert p.measurements[-1].time_boot_ms == v.t_ms  # the newest are the ones kept
