@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import errno
 import heapq
-import ipaddress
 import itertools
 import select
 import socket
@@ -28,6 +27,7 @@ import types
 from dataclasses import dataclass
 
 from onboard.mavlink import signing
+from onboard.mavlink.link import is_loopback
 from sim_bridge.faults import LinkImpairment
 from sim_bridge.mav import new_parser
 
@@ -214,13 +214,6 @@ def loopback_sender() -> socket.socket:
     s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     s.bind(("127.0.0.1", 0))
     return s
-
-
-def is_loopback(host: str) -> bool:
-    try:
-        return ipaddress.ip_address(socket.gethostbyname(host)).is_loopback
-    except (OSError, ValueError):
-        return False
 
 
 class UdpOutLink(_Link):

@@ -27,6 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from onboard.geometry import GeoOrigin, bearing_deg, wrap_deg
+from onboard.mavlink.link import is_loopback
 from onboard.radio.wire import (
     PAYLOAD_COMPONENT_ID,
     BearingReading,
@@ -37,7 +38,7 @@ from onboard.radio.wire import (
 )
 from onboard.sensors import BearingSensor, FovSensor, Pose, Sensor
 from sim_bridge.faults import RadioImpairment, garbage_radio_datagram
-from sim_bridge.links import is_loopback, loopback_sender
+from sim_bridge.links import loopback_sender
 from sim_bridge.mav import Encoder, mavlink
 
 

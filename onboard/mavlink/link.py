@@ -12,8 +12,10 @@ reaches the tlog.
 
 from __future__ import annotations
 
+import ipaddress
 import logging
 import queue
+import socket
 import threading
 import time
 from collections import Counter
@@ -42,13 +44,26 @@ def open_connection(spec: str, source_system: int = 255, source_component: int =
                          "or device")  # fmt: skip
     if not live and Path(spec).is_file():
         return mavutil.mavlink_connection(spec, dialect="ardupilotmega", robust_parsing=True)
-    return mavutil.mavlink_connection(
+    conn = mavutil.mavlink_connection(
         spec,
         source_system=source_system,
         source_component=source_component,
         autoreconnect=True,
         dialect="ardupilotmega",
     )
+    if spec.startswith("udpout:") and is_loopback(spec.split(":")[1]):
+        # Unbound, the first datagram would bind the socket on every interface, and anyone
+        # could send to it: to a loopback peer it listens on loopback only.
+        conn.port.bind(("127.0.0.1", 0))
+    return conn
+
+
+def is_loopback(host: str) -> bool:
+    """Whether ``host`` (a name or an address) is this machine's loopback."""
+    try:
+        return ipaddress.ip_address(socket.gethostbyname(host)).is_loopback
+    except (OSError, ValueError):
+        return False
 
 
 class MavlinkLink(threading.Thread):

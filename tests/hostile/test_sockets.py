@@ -30,3 +30,13 @@ def test_simulator_senders_to_loopback_bind_loopback():
     finally:
         link.close()
         radio.close()
+
+
+def test_the_service_link_to_a_loopback_peer_binds_loopback():
+    from onboard.mavlink.link import open_connection
+
+    conn = open_connection("udpout:127.0.0.1:14550", 1, 191)
+    try:
+        assert conn.port.getsockname()[0] == "127.0.0.1"
+    finally:
+        conn.close()
