@@ -26,7 +26,7 @@ from onboard.belief import validate_belief  # noqa: E402
 from onboard.config import Config, build  # noqa: E402
 from onboard.mavlink.codec import mavlink  # noqa: E402
 from onboard.pipeline import Pipeline  # noqa: E402
-from tests.replay.flight import ORIGIN, Running, free_port, wait_until  # noqa: E402
+from tests.replay.flight import ORIGIN, Running, free_port, rss_kb, wait_until  # noqa: E402
 
 SETTINGS = settings(max_examples=100, deadline=None, derandomize=True,
                     suppress_health_check=[HealthCheck.function_scoped_fixture,
@@ -218,10 +218,10 @@ def test_burst_of_1000_readings_a_second_for_10_s_keeps_memory_bounded():
         p.tick(t / 1000.0)
         if k == 9:
             gc.collect()
-            warm = _rss_kb() * 1024
+            warm = rss_kb() * 1024
         assert time.monotonic() - t0 < 60.0
     gc.collect()
-    end = _rss_kb() * 1024
+    end = rss_kb() * 1024
     assert_valid(p)
     applied = len(p.measurements) - m0
     rejects = p.rejects - r0
@@ -244,14 +244,6 @@ class _Autopilot:
 
     def send(self, data: bytes):
         self.sock.sendto(data, self.to)
-
-
-def _rss_kb() -> int:
-    with open("/proc/self/status") as f:
-        for line in f:
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1])
-    return 0
 
 
 def test_running_service_survives_hostile_input_over_loopback(tmp_path):
@@ -303,12 +295,12 @@ def test_running_service_survives_hostile_input_over_loopback(tmp_path):
                     sent["send_error"] += 1
                 sent["radio"] += 1
             if k == 30:
-                rss0 = _rss_kb()
+                rss0 = rss_kb()
             time.sleep(max(0.0, wall0 + 0.01 * (k + 1) - time.monotonic()))
         wait_until(lambda: service._events_queue.qsize() == 0, 10.0)
         time.sleep(0.3)
         assert run.thread.is_alive(), "the service loop died"
-        rss1 = _rss_kb()
+        rss1 = rss_kb()
     finally:
         summary = run.stop()
         ap.sock.close()

@@ -22,20 +22,13 @@ from tests.replay.flight import (
     Running,
     free_port,
     make_bridge,
+    rss_kb,
     service_config,
     wait_until,
 )
 
 SIM_S = float(os.environ.get("GAUNTLET_SIM_S", "600"))
 SPEEDUP = float(os.environ.get("GAUNTLET_SPEEDUP", "20"))
-
-
-def _rss_kb() -> int:
-    with open("/proc/self/status") as f:
-        for line in f:
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1])
-    return 0
 
 
 def test_gauntlet(tmp_path):
@@ -60,7 +53,7 @@ def test_gauntlet(tmp_path):
             deadline = time.monotonic() + 3.0 * (t_s - bridge.now_s) / SPEEDUP + 30.0
             while bridge.now_s < t_s and time.monotonic() < deadline:
                 assert run.thread.is_alive(), "service loop died"
-                rss.append(_rss_kb())
+                rss.append(rss_kb())
                 time.sleep(0.25)
             assert bridge.now_s >= t_s
 

@@ -17,18 +17,17 @@ from sim_bridge.faults import (
     ModeChange,
     RadioFaultConfig,
 )
-from tests.replay.flight import Running, free_port, make_bridge, service_config, wait_until
+from tests.replay.flight import (
+    Running,
+    free_port,
+    make_bridge,
+    rss_kb,
+    service_config,
+    wait_until,
+)
 
 SIM_S = float(os.environ.get("SOAK_SIM_S", "120"))
 SPEEDUP = float(os.environ.get("SOAK_SPEEDUP", "20"))
-
-
-def _rss_kb() -> int:
-    with open("/proc/self/status") as f:
-        for line in f:
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1])
-    return 0
 
 
 def test_soak_with_loss_and_latency(tmp_path):
@@ -75,7 +74,7 @@ def test_soak_with_loss_and_latency(tmp_path):
             while bridge.now_s < SIM_S and time.monotonic() - t_wall < wall_limit:
                 assert run.thread.is_alive(), "service loop died"
                 assert bridge.error is None, bridge.error
-                samples.append((bridge.now_s, _rss_kb(), service._events_queue.qsize(),
+                samples.append((bridge.now_s, rss_kb(), service._events_queue.qsize(),
                                 len(p.pending)))
                 time.sleep(0.5)
             assert bridge.now_s >= SIM_S, f"simulation reached only {bridge.now_s:.0f} s"
