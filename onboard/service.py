@@ -311,6 +311,7 @@ class Service:
             "resumed": self.resumed,
             "checkpoints_written": self.checkpointer.written,
             "checkpoint_errors": self.checkpointer.errors,
+            "clock_resets": p.vehicle.clock.resets,
             "tlog_error": None if self.tlog is None or self.tlog.error is None
             else str(self.tlog.error),
             "trajectory_ne": p.trajectory_ne().tolist(),

@@ -144,6 +144,7 @@ class Autopilot:
         self._mav = mav
         self._broadcast = broadcast
         self.t_s = 0.0
+        self.boot_s = 0.0  # simulated time of the last (clock) restart: time_boot_ms counts from it
         self.mode: ModeInfo = self.flavour.mode(self.flavour.boot_mode)
         self.armed = False
         self.gps_lost = False
@@ -163,6 +164,10 @@ class Autopilot:
         self._battery_pct = 100.0
 
     # -- state queries --------------------------------------------------------------------------
+
+    @property
+    def time_boot_ms(self) -> int:
+        return int(round((self.t_s - self.boot_s) * 1000)) % 2**32
 
     @property
     def ahrs_ready(self) -> bool:
@@ -545,8 +550,8 @@ class Autopilot:
         during GPS loss); HOME_POSITION and GPS_GLOBAL_ORIGIN wait for the first fix.
         """
         mav, veh, home = self._mav, self.vehicle, self.home
-        t_ms = int(round(self.t_s * 1000)) % 2**32
-        t_us = int(round(self.t_s * 1e6))
+        t_ms = self.time_boot_ms
+        t_us = int(round((self.t_s - self.boot_s) * 1e6))
         lat, lon, alt = home.ned_to_geodetic(*veh.position_ned_m)
         vn, ve, vd = veh.velocity_ned_mps
         if name == "HEARTBEAT":

@@ -152,6 +152,7 @@ class Bridge:
             self._self_ids.add((ap_cfg.system_id, self.radio_out.encoder.component_id))
         self._gps_lost = False
         self._mode_changes = sorted(config.faults.pilot.mode_changes, key=lambda m: m.t_s)
+        self._clock_restarts = sorted(config.faults.autopilot.clock_restarts)
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.readings_sent = 0
@@ -182,6 +183,10 @@ class Bridge:
             self.autopilot.set_gps_lost(lost)
         while self._mode_changes and self._mode_changes[0].t_s <= t:
             self.autopilot.pilot_mode_change(self._mode_changes.pop(0).mode)
+        while self._clock_restarts and self._clock_restarts[0] <= t:
+            self._clock_restarts.pop(0)
+            self.autopilot.boot_s = t
+            self.autopilot.status_text("Clock restarted (simulated reboot)")
         self.hub.inject_garbage(t)
 
     def _radio_step(self, t: float) -> None:
@@ -193,12 +198,12 @@ class Bridge:
             out.heartbeat()
         if isinstance(out, UdpRadioOutput):
             for _ in range(self.payload.impairment.garbage.count_due(t)):
-                out.send_raw(self.payload.garbage(self.clock.time_boot_ms))
+                out.send_raw(self.payload.garbage(self.autopilot.time_boot_ms))
         if t + 1e-9 < self._next_radio_s:
             return
         self._next_radio_s += 1.0 / self.config.radio.rate_hz
         n, e, yaw = self.autopilot.true_pose()
-        reading = self.payload.measure(self.clock.time_boot_ms, t, n, e, yaw)
+        reading = self.payload.measure(self.autopilot.time_boot_ms, t, n, e, yaw)
         if reading is not None:
             out.send(reading)
             self.readings_sent += 1

@@ -103,6 +103,14 @@ class PilotFaultConfig:
 
 
 @dataclass(frozen=True)
+class AutopilotFaultConfig:
+    """``clock_restarts``: simulated times at which the autopilot's ``time_boot_ms`` starts
+    again from zero, as after a reboot (the simulated vehicle itself flies on)."""
+
+    clock_restarts: tuple[float, ...] = ()
+
+
+@dataclass(frozen=True)
 class RadioFaultConfig:
     """Corruption of radio readings (probabilities per reading, Hz, percent)."""
 
@@ -125,6 +133,7 @@ class FaultConfig:
     gps: GpsFaultConfig = field(default_factory=GpsFaultConfig)
     pilot: PilotFaultConfig = field(default_factory=PilotFaultConfig)
     radio: RadioFaultConfig = field(default_factory=RadioFaultConfig)
+    autopilot: AutopilotFaultConfig = field(default_factory=AutopilotFaultConfig)
 
 
 # -- parsing ------------------------------------------------------------------------------------
@@ -178,6 +187,11 @@ def _section(cls, d, path: str):
             kwargs[k] = _intervals(v, p)
         elif k == "mode_changes":
             kwargs[k] = _mode_changes(v, p)
+        elif k == "clock_restarts":
+            if not (isinstance(v, list) and all(isinstance(t, (int, float))
+                                                and not isinstance(t, bool) for t in v)):
+                raise FaultConfigError(f"{p}: must be a list of times, got {v!r}")
+            kwargs[k] = tuple(float(t) for t in v)
         else:
             if isinstance(v, bool) or not isinstance(v, (int, float)):
                 raise FaultConfigError(f"{p}: must be a number, got {v!r}")
@@ -195,7 +209,7 @@ def faults_from_dict(d, path: str = "faults") -> FaultConfig:
     if not isinstance(d, dict):
         raise FaultConfigError(f"{path}: must be a mapping, got {type(d).__name__}")
     sections = {"link": LinkFaultConfig, "gps": GpsFaultConfig, "pilot": PilotFaultConfig,
-                "radio": RadioFaultConfig}
+                "radio": RadioFaultConfig, "autopilot": AutopilotFaultConfig}
     for k in d:
         if k not in sections:
             raise FaultConfigError(f"{path}.{k}: unknown key (known: {', '.join(sections)})")

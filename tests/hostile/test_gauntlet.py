@@ -1,6 +1,7 @@
 """One long flight through the faults, each once: link garbage throughout, a reading flood, a
-wild vehicle timestamp injected on the link, a full disk. The service must stay engaged after
-each, find the emitter, and keep its memory flat.
+wild vehicle timestamp injected on the link, a full disk, and the autopilot's clock starting
+again (as after a reboot). The service must stay engaged after each (after the clock restart,
+once the pilot has selected GUIDED again), find the emitter, and keep its memory flat.
 
 ``GAUNTLET_SIM_S`` simulated seconds (default 600, CI-sized; 1800 for the 30-minute soak) at
 ``GAUNTLET_SPEEDUP`` (default 20).
@@ -15,15 +16,17 @@ import time
 from pathlib import Path
 
 from onboard.mavlink.codec import mavlink
-from sim_bridge.faults import FaultConfig, LinkFaultConfig
+from sim_bridge.faults import AutopilotFaultConfig, FaultConfig, LinkFaultConfig
 from tests.replay.flight import (
     EMITTER_NE,
     ORIGIN,
     Running,
     free_port,
     make_bridge,
+    pilot_reselects_guided,
     rss_kb,
     service_config,
+    tcp_url,
     wait_until,
 )
 
@@ -35,7 +38,9 @@ def test_gauntlet(tmp_path):
     from onboard.service import Service
 
     radio_port = free_port()
-    faults = FaultConfig(link=LinkFaultConfig(loss_pct=1.0, garbage_rate_hz=0.5))
+    restart_s = 0.8 * SIM_S
+    faults = FaultConfig(link=LinkFaultConfig(loss_pct=1.0, garbage_rate_hz=0.5),
+                         autopilot=AutopilotFaultConfig(clock_restarts=(restart_s,)))
     bridge = make_bridge(radio_port, speedup=SPEEDUP, faults=faults, start=False)
     service = Service(service_config(bridge, radio_port, tmp_path, mission="gauntlet",
                                      logging={"checkpoint_period_s": 0.5}))  # fmt: skip
@@ -88,8 +93,14 @@ def test_gauntlet(tmp_path):
         # The disk fills up.
         service.tlog._file = open("/dev/full", "ab")  # noqa: SIM115
         service.checkpointer.path = Path("/dev/full/checkpoint.npz")
-        fly_to(min(bridge.now_s + step, SIM_S))
+        fly_to(min(bridge.now_s + step, restart_s - 5.0))
         assert engaged(), "after the full disk"
+        # The autopilot's clock starts again: the pose history goes, the service disengages
+        # and says so; the pilot selects GUIDED again and the search goes on.
+        fly_to(restart_s + 5.0)
+        assert p.vehicle.clock.resets >= 1 and not engaged()
+        pilot_reselects_guided(tcp_url(bridge))
+        assert wait_until(engaged, 30), p.engagement.state
         fly_to(SIM_S)
     finally:
         summary = run.stop()
@@ -103,6 +114,6 @@ def test_gauntlet(tmp_path):
           f"RSS {rss[len(rss) // 4] / 1024:.0f} -> {rss[-1] / 1024:.0f} MB")
     assert summary["engagement"] == "engaged" and error <= 10.0, summary["estimate_ned"]
     assert flood_counts[0] >= 1000 and flood_counts[1] <= 51 + step / 2 * 2.5, flood_counts
-    assert r.get("vehicle.clock_outlier", 0) >= 1
+    assert r.get("vehicle.clock_outlier", 0) >= 1 and summary["clock_resets"] >= 1
     assert summary["tlog_error"] and summary["checkpoint_errors"] > 0
     assert rss[-1] - rss[len(rss) // 4] < 150 * 1024, "RSS kept growing"

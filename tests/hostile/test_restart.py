@@ -16,7 +16,13 @@ from pathlib import Path
 import yaml
 
 from onboard import checkpoint
-from tests.replay.flight import EMITTER_NE, ORIGIN, free_port, wait_until
+from tests.replay.flight import (
+    EMITTER_NE,
+    ORIGIN,
+    free_port,
+    pilot_reselects_guided,
+    wait_until,
+)
 
 
 def _latest(path):
@@ -55,25 +61,6 @@ def _alive(pid: int) -> bool:
     except OSError:
         return False
     return state != "Z"
-
-
-def _pilot_reselects_guided(mav_port: int) -> None:
-    """A ground station on the bridge switches to LOITER and back to GUIDED."""
-    from pymavlink import mavutil
-
-    gcs = mavutil.mavlink_connection(f"tcp:127.0.0.1:{mav_port}", source_system=255,
-                                     source_component=190, autoreconnect=False)  # fmt: skip
-    try:
-        assert gcs.wait_heartbeat(timeout=10)
-        for mode in (5, 4):  # LOITER, GUIDED
-            gcs.mav.command_long_send(1, 1, mavutil.mavlink.MAV_CMD_DO_SET_MODE, 0,
-                                      mavutil.mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, mode,
-                                      0, 0, 0, 0, 0)  # fmt: skip
-            assert gcs.recv_match(type="HEARTBEAT", blocking=True, timeout=10,
-                                  condition=f"HEARTBEAT.custom_mode=={mode}") is not None
-            time.sleep(0.5)  # the service hears each mode (HEARTBEAT at 4 Hz, at 10x: 0.4 s)
-    finally:
-        gcs.close()
 
 
 def test_kill_9_mid_search_then_resume_and_converge(tmp_path):
@@ -131,7 +118,7 @@ def test_kill_9_mid_search_then_resume_and_converge(tmp_path):
         # Resumed latched: nothing is commanded until the pilot selects GUIDED again.
         assert _latest(ck_path).targets_sent == last.targets_sent
         assert "disengaged" in _latest(ck_path).engagement_state
-        _pilot_reselects_guided(mav_port)
+        pilot_reselects_guided(f"tcp:127.0.0.1:{mav_port}")
         assert wait_until(lambda: (c := _latest(ck_path)) is not None
                           and c.targets_sent > last.targets_sent + 400
                           and len(c.meas_t_ms) >= n0 + 100, 90.0, 0.2), "search did not go on"

@@ -101,6 +101,25 @@ class Running:
         return self.summary
 
 
+def pilot_reselects_guided(url: str) -> None:
+    """A ground station on the vehicle's link switches to LOITER and back to GUIDED."""
+    from pymavlink import mavutil
+
+    gcs = mavutil.mavlink_connection(url, source_system=255, source_component=190,
+                                     autoreconnect=False)  # fmt: skip
+    try:
+        assert gcs.wait_heartbeat(timeout=10)
+        for mode in (5, 4):  # LOITER, GUIDED
+            gcs.mav.command_long_send(1, 1, mavutil.mavlink.MAV_CMD_DO_SET_MODE, 0,
+                                      mavutil.mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, mode,
+                                      0, 0, 0, 0, 0)  # fmt: skip
+            assert gcs.recv_match(type="HEARTBEAT", blocking=True, timeout=10,
+                                  condition=f"HEARTBEAT.custom_mode=={mode}") is not None
+            time.sleep(0.5)  # the service hears each mode (HEARTBEAT at 4 Hz)
+    finally:
+        gcs.close()
+
+
 def rss_kb() -> int:
     """This process's resident memory, kB."""
     with open("/proc/self/status") as f:

@@ -34,6 +34,7 @@ pilot:
   mode_changes:
     - {t_s: 90, mode: LOITER}
 radio: {outlier_prob: 0.02, nan_prob: 0.01, garbage_rate_hz: 0.2, loss_pct: 1, outages: []}
+autopilot: {clock_restarts: [120]}
 """
 
 
@@ -45,6 +46,7 @@ def test_yaml_full_schedule_parses(tmp_path):
     assert fc.gps.loss == (Interval(60, 75),)
     assert fc.pilot.mode_changes == (ModeChange(90, "LOITER"),)
     assert fc.radio.nan_prob == 0.01 and fc.link.jitter_ms == 20
+    assert fc.autopilot.clock_restarts == (120.0,)
 
 
 @pytest.mark.parametrize(
@@ -57,8 +59,10 @@ def test_yaml_full_schedule_parses(tmp_path):
         ({"gps": {"loss": [[5, 2]]}}, "faults.gps.loss[0]"),
         ({"radio": {"nan_prob": 2}}, "faults.radio"),
         ({"link": {"loss_pct": "lots"}}, "faults.link.loss_pct"),
+        ({"autopilot": {"clock_restarts": 5}}, "faults.autopilot.clock_restarts"),
     ],
-    ids=["top", "link-key", "mode-change-key", "bad-interval", "bad-prob", "bad-type"],
+    ids=["top", "link-key", "mode-change-key", "bad-interval", "bad-prob", "bad-type",
+         "bad-restarts"],
 )
 def test_yaml_errors_name_the_key_path(doc, path):
     with pytest.raises(FaultConfigError) as e:
