@@ -87,7 +87,7 @@ class MapsConfig:
     # Network maps: average each network over the field's eight symmetries (d4: the eight
     # views in one batch, 3-5 times the inference time) or run it once (none). A network
     # trained on canonically oriented beliefs (the FOV ones, bearing Fisher coefficients) runs
-    # once either way. d4 flies better (README, Planning).
+    # once either way. d4 flies better (reports/search/search.md).
     symmetry: Literal["d4", "none"] = "d4"
     # Folder of the network packages (<modality>_<metric>_<kind>.npz); empty: the shipped ones.
     networks_dir: str = ""

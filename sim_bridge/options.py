@@ -83,7 +83,8 @@ def add_radio_options(p: argparse.ArgumentParser) -> None:
                    metavar="LAT,LON", help="emitter latitude/longitude, deg")
     p.add_argument("--seed", type=int, help="seed of every random draw (default: random, printed)")
     f = p.add_argument_group("faults (times in simulated seconds since boot)")
-    f.add_argument("--faults", metavar="FILE.yaml", help="fault schedule (format in README); "
+    f.add_argument("--faults", metavar="FILE.yaml",
+                   help="fault schedule (format in docs/sim-bridge.md); "
                    "the flags below override or extend it")
     f.add_argument("--radio-outlier-prob", type=float, help="reading replaced by a uniform one")
     f.add_argument("--radio-nan-prob", type=float, help="reading replaced by NaN")

@@ -19,7 +19,7 @@ def add_arguments(p):
     p.add_argument(
         "--coefficients-out",
         help="output .npy for the coefficients: bearing real (K+1, K+1) [k1 north, k2 east]; "
-        "FOV complex (2K+1, 2K+1, K) [q+K, l+K, s-1] (README, 'Coefficient layout')",
+        "FOV complex (2K+1, 2K+1, K) [q+K, l+K, s-1] (docs/commands.md, 'Coefficient layout')",
     )
     p.add_argument("--method", choices=["exact", "network"], default="exact")
     p.add_argument(
