@@ -95,7 +95,12 @@ class Telemetry:
     def poll(self, timeout_s: float) -> str | None:
         """Receive at most one message (waiting up to ``timeout_s``), then ask for what is
         missing; returns the type of a message from the vehicle."""
-        msg = self.conn.recv_match(blocking=True, timeout=timeout_s)
+        try:
+            msg = self.conn.recv_match(blocking=True, timeout=timeout_s)
+        except OSError as e:  # the vehicle's link went away: keep trying, as the service does
+            print(f"sim-bridge radio: link {e}; retrying", file=sys.stderr, flush=True)
+            time.sleep(1.0)
+            return None
         now = time.monotonic()
         kind = None if msg is None else self.tracker.update(msg, now)
         t = self.tracker
