@@ -33,18 +33,14 @@ def test_a_rogue_autopilot_heard_first_is_ignored():
         p.tick(v.t_ms / 1e3)
     assert p.vehicle.system_id == 1 and p.rejects["mavlink.foreign_system"] == 10
     assert p.engagement.state.value == "waiting" and not targets(v.sent)
-    v.heartbeat()
-    for _ in range(30):
-        v.step()
+    v.engage()
     assert p.engagement.state.value == "engaged"
     assert {m.target_system for m, _ in v.sent if hasattr(m, "target_system")} == {1}
 
 
 def test_impossible_positions_are_not_believed_and_far_away_disengages(caplog):
     p, v = make()
-    v.heartbeat()
-    for _ in range(30):
-        v.step()
+    v.engage()
     assert p.engagement.state.value == "engaged"
     far = int((-35.3624 + 0.09) * 1e7)  # 10 km north, 100 ms later
     v.feed("GLOBAL_POSITION_INT", v.t_ms + 50, far, LON, 614000, 30000, 0, 0, 0, 0)
@@ -88,11 +84,8 @@ def test_commands_to_the_service_are_answered_unsupported():
 
 def test_disengaged_is_repeated_to_the_ground_station():
     p, v = make()
-    v.heartbeat()
-    for _ in range(30):
-        v.step()
-    v.mode = LOITER
-    v.heartbeat()
+    v.engage()
+    v.pilot_selects(LOITER)
     for _ in range(250):  # 25 s of vehicle time
         v.step()
     reminders = [t for t in texts(v.sent) if t.startswith("emitter search disengaged (")]

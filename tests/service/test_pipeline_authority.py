@@ -52,6 +52,17 @@ class Vehicle:
                     self.feed("GPS_RAW_INT", 0, 3, lat, lon, 0, 0, 0, 0, 0, 10)
         self.p.tick(self.t_ms / 1000.0)
 
+    def engage(self) -> None:
+        """A heartbeat, then 3 s of telemetry: guided, armed, airborne, healthy: engaged."""
+        self.heartbeat()
+        for _ in range(30):
+            self.step()
+
+    def pilot_selects(self, mode: int) -> None:
+        self.mode = mode
+        self.heartbeat()
+        self.step()
+
 
 def make(health: bool = True) -> tuple[Pipeline, Vehicle]:
     sent = []
@@ -103,29 +114,21 @@ def test_missing_health_blocks_engagement_and_says_why(caplog):
 
 def test_targets_are_valid_only_briefly_and_while_their_state_lasts():
     p, v = make()
-    v.heartbeat()
-    for _ in range(30):
-        v.step()
+    v.engage()
     assert p.engagement.state.value == "engaged"
     targets = [(m, kw) for m, kw in v.sent if m.get_type() == "SET_POSITION_TARGET_GLOBAL_INT"]
     _, kw = targets[-1]
     assert kw["tag"] == "target" and kw["still_valid"]()
     assert kw["expires_s"] == pytest.approx(v.t_ms / 1000.0 + 0.3, abs=1e-6)
-    v.mode = LOITER  # the pilot takes over
-    v.heartbeat()
-    v.step()
+    v.pilot_selects(LOITER)  # the pilot takes over
     assert p.engagement.state.value == "disengaged"
     assert not kw["still_valid"]()  # queued but not yet written: the link drops it
 
 
 def test_heartbeat_loss_is_reported_while_disengaged(caplog):
     p, v = make()
-    v.heartbeat()
-    for _ in range(30):
-        v.step()
-    v.mode = LOITER
-    v.heartbeat()
-    v.step()
+    v.engage()
+    v.pilot_selects(LOITER)
     assert p.engagement.state.value == "disengaged"
     with caplog.at_level(logging.WARNING, logger="onboard.service"):
         for _ in range(50):  # 5 s of silence
@@ -141,9 +144,7 @@ def reading(v: Vehicle, bearing_deg: float = 45.0) -> None:
 
 def test_one_wild_timestamp_is_an_outlier_not_the_new_clock():
     p, v = make()
-    v.heartbeat()
-    for _ in range(30):
-        v.step()
+    v.engage()
     assert p.engagement.state.value == "engaged"
     # One GLOBAL_POSITION_INT stamped a thousand seconds ahead, arriving now.
     v.feed("GLOBAL_POSITION_INT", v.t_ms + 1_000_000, int(-35.3624 * 1e7), int(149.1663 * 1e7),
