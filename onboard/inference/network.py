@@ -212,7 +212,7 @@ class GraphNetwork:
                 raise NonFiniteOutput(f"{self.source}: the network's output is not finite")
             return np.mean([self._moved_back(y[e], e) for e in range(len(y))], axis=0)
         e = int(np.argmax(self._score @ flat)) if self.canonical else self._identity
-        moved = flat[self._perm[e]].reshape(b.shape)
+        moved = b if e == self._identity else flat[self._perm[e]].reshape(b.shape)
         y = self._run(belief_features(moved, *self._features))[0]
         if not np.isfinite(y.sum()):
             raise NonFiniteOutput(f"{self.source}: the network's output is not finite")

@@ -6,7 +6,7 @@ import time
 from pathlib import Path
 
 from onboard.mavlink.tlog import TlogWriter
-from tests.replay.flight import Running, free_port, make_bridge, service_config, wait_until
+from tests.replay.flight import Running, start_flight, wait_until
 
 
 def test_tlog_on_a_full_device_stops_writing_and_keeps_the_error(tmp_path):
@@ -22,11 +22,7 @@ def test_tlog_on_a_full_device_stops_writing_and_keeps_the_error(tmp_path):
 
 
 def test_a_full_disk_in_flight_is_said_and_the_search_goes_on(tmp_path):
-    from onboard.service import Service
-
-    radio = free_port()
-    bridge = make_bridge(radio, speedup=10.0, start=False)
-    service = Service(service_config(bridge, radio, tmp_path, logging={"checkpoint_period_s": 0.2}))
+    bridge, service, _ = start_flight(tmp_path, logging={"checkpoint_period_s": 0.2})
     texts = []
     send = service._send
 
@@ -36,7 +32,6 @@ def test_a_full_disk_in_flight_is_said_and_the_search_goes_on(tmp_path):
         send(msg, **kw)
 
     service._send = service.pipeline.out._send = watched
-    bridge.start()
     run = Running(service)
     try:
         assert wait_until(lambda: service.pipeline.engagement.state.value == "engaged", 60)

@@ -21,11 +21,9 @@ from tests.replay.flight import (
     EMITTER_NE,
     ORIGIN,
     Running,
-    free_port,
-    make_bridge,
     pilot_reselects_guided,
     rss_kb,
-    service_config,
+    start_flight,
     tcp_url,
     wait_until,
 )
@@ -35,16 +33,12 @@ SPEEDUP = float(os.environ.get("GAUNTLET_SPEEDUP", "20"))
 
 
 def test_gauntlet(tmp_path):
-    from onboard.service import Service
-
-    radio_port = free_port()
     restart_s = 0.8 * SIM_S
     faults = FaultConfig(link=LinkFaultConfig(loss_pct=1.0, garbage_rate_hz=0.5),
                          autopilot=AutopilotFaultConfig(clock_restarts=(restart_s,)))
-    bridge = make_bridge(radio_port, speedup=SPEEDUP, faults=faults, start=False)
-    service = Service(service_config(bridge, radio_port, tmp_path, mission="gauntlet",
-                                     logging={"checkpoint_period_s": 0.5}))  # fmt: skip
-    bridge.start()
+    bridge, service, radio_port = start_flight(
+        tmp_path, speedup=SPEEDUP, bridge_overrides={"faults": faults}, mission="gauntlet",
+        logging={"checkpoint_period_s": 0.5})  # fmt: skip
     run = Running(service)
     p = service.pipeline
     engaged = lambda: p.engagement.state.value == "engaged"  # noqa: E731

@@ -76,6 +76,19 @@ def service_config(bridge: Bridge, radio_port: int | None, log_dir, mission: str
     return build(Config, data)
 
 
+def start_flight(tmp_path, modality: str = "bearing", speedup: float = 10.0,
+                 bridge_overrides: dict | None = None, **sections):
+    """A bridge and a Service on it, the simulated clock started once the service is built
+    (starting its planning worker takes seconds of wall time, a minute of flight at 20x);
+    returns ``(bridge, service, radio_port)``."""
+    radio = free_port()
+    bridge = make_bridge(radio, speedup=speedup, modality=modality, start=False,
+                         **(bridge_overrides or {}))  # fmt: skip
+    service = Service(service_config(bridge, radio, tmp_path, modality=modality, **sections))
+    bridge.start()
+    return bridge, service, radio
+
+
 class Running:
     """A Service in a thread; ``stop()`` returns its summary."""
 

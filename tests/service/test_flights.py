@@ -16,7 +16,6 @@ os.environ["MAVLINK20"] = "1"
 from pymavlink import mavutil  # noqa: E402
 
 from onboard.mavlink.codec import mavlink, px4_custom_mode  # noqa: E402
-from onboard.service import Service  # noqa: E402
 from sim_bridge.faults import (  # noqa: E402
     FaultConfig,
     GpsFaultConfig,
@@ -27,9 +26,8 @@ from sim_bridge.faults import (  # noqa: E402
 from tests.replay.flight import (  # noqa: E402
     EMITTER_NE,
     Running,
-    free_port,
     make_bridge,
-    service_config,
+    start_flight,
     tcp_url,
     wait_until,
 )
@@ -54,12 +52,7 @@ def read_tlog(path):
 
 
 def _start(tmp_path, modality="bearing", speedup=10.0, bridge_overrides=None, **sections):
-    radio = free_port()
-    bridge = make_bridge(radio, speedup=speedup, modality=modality, start=False,
-                         **(bridge_overrides or {}))  # fmt: skip
-    cfg = service_config(bridge, radio, tmp_path, modality=modality, **sections)
-    service = Service(cfg)  # starting the planning worker takes seconds: before the clock runs
-    bridge.start()
+    bridge, service, _ = start_flight(tmp_path, modality, speedup, bridge_overrides, **sections)
     return bridge, service
 
 
