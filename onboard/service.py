@@ -17,6 +17,7 @@ import queue
 import signal
 import threading
 import time
+from collections import Counter
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict
 from pathlib import Path
@@ -135,6 +136,7 @@ class Service:
         self._stop = threading.Event()
         self.dropped_events = 0
         self._disk_faults_said: set[str] = set()
+        self._link_rejects_taken: Counter[str] = Counter()
         self.max_tick_gap_ms = 0.0  # longest local time between two ticks of the loop
         self._planning = ProcessPoolExecutor(
             max_workers=1, mp_context=multiprocessing.get_context("spawn"),
@@ -236,8 +238,19 @@ class Service:
 
     def _after(self, kind: str, _payload, _t: float) -> None:
         if kind == "tick":
+            self._take_link_rejects()
             self.checkpointer.maybe(time.monotonic(), self.pipeline, self._signing_timestamp())
             self._report_disk_faults()
+
+    def _take_link_rejects(self) -> None:
+        """What the link thread could not parse or verify it counts instead of queueing; the
+        counts join the pipeline's rejects here."""
+        for key, total in (("mavlink.bad_data", self.link.bad_data),
+                           ("mavlink.bad_signature", self.link.bad_signature)):
+            new = total - self._link_rejects_taken[key]
+            if new:
+                self.pipeline.rejects[key] += new
+                self._link_rejects_taken[key] = total
 
     def _report_disk_faults(self) -> None:
         """A log or checkpoint that cannot be written is said once to the ground station; the
@@ -266,6 +279,7 @@ class Service:
             if self.radio is not None:
                 self.radio.stop()
             self.link.join(timeout=2)
+            self._take_link_rejects()
             try:
                 self.worker_rss_mb = self._planning.submit(_worker_rss_mb).result(timeout=5)
             except Exception:

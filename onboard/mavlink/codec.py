@@ -202,3 +202,8 @@ def encode_message_interval(mav, target_system: int, target_component: int, msg_
 def encode_command(mav, target_system: int, target_component: int, command: int, *params):
     p = list(params) + [0.0] * (7 - len(params))
     return mav.command_long_encode(target_system, target_component, command, 0, *p)
+
+
+def is_bad_signature(msg) -> bool:
+    """Whether a BAD_DATA message is a frame refused for its signature (unsigned or forged)."""
+    return "signature" in str(getattr(msg, "reason", ""))

@@ -8,6 +8,13 @@ A queued message may carry a deadline and a validity check: a TCP link that reco
 its thread for seconds, and a position target sent after that would steer by a state that has
 ended. Such a message is dropped (counted per tag) instead, and only what was actually written
 reaches the tlog.
+
+Receiving is bounded. One pass parses at most ``MAX_MESSAGES_PER_PASS`` messages before the
+thread sends again, so a flood of input cannot hold back the targets and the heartbeat. What
+does not parse (line noise, and with signing every unsigned or badly signed frame) is counted
+here, ``bad_data`` and ``bad_signature``, and not handed on: over TCP, 100 kB of noise parses into
+about 6,000 such pieces, which would otherwise crowd genuine messages out of the receiver's
+queue.
 """
 
 from __future__ import annotations
@@ -24,9 +31,14 @@ from pathlib import Path
 
 from pymavlink import mavutil
 
-from onboard.mavlink.codec import mavlink
+from onboard.mavlink.codec import is_bad_signature, mavlink
 
 log = logging.getLogger("onboard.mavlink")
+
+# Messages parsed in one receive pass before the outbox and the heartbeat get their turn.
+MAX_MESSAGES_PER_PASS = 200
+# How long a pass waits for input when nothing is buffered (s): the outbox's latency.
+IDLE_WAIT_S = 0.01
 
 
 def open_connection(spec: str, source_system: int = 255, source_component: int = 0):
@@ -34,8 +46,8 @@ def open_connection(spec: str, source_system: int = 255, source_component: int =
     and .tlog files behind the same receive call) with the pitfalls handled.
 
     A path that does not exist would silently fall through to a serial open; it is refused.
-    A live link reconnects by itself; a log is parsed robustly (garbage is skipped as
-    BAD_DATA, never raised).
+    A live link reconnects by itself; both parse robustly (garbage is skipped as BAD_DATA,
+    never raised).
     """
     kinds = ("tcp:", "tcpin:", "udp:", "udpin:", "udpout:", "udpbcast:", "serial:")
     live = spec.startswith(kinds) or spec.startswith("/dev/")
@@ -96,6 +108,9 @@ class MavlinkLink(threading.Thread):
         self.dropped = 0
         self.written: Counter[str] = Counter()  # tag -> messages written
         self.expired: Counter[str] = Counter()  # tag -> dropped for age or an ended state
+        self.full_passes = 0  # receive passes that stopped at MAX_MESSAGES_PER_PASS
+        self.bad_data = 0  # BAD_DATA pieces: noise, broken frames
+        self.bad_signature = 0  # BAD_DATA for a missing, wrong or replayed signature
         self.tlog = None  # a TlogWriter: every sent packet is logged after it went out
 
     @property
@@ -137,6 +152,30 @@ class MavlinkLink(threading.Thread):
         if self.tlog is not None:
             self.tlog.write(msg.get_msgbuf(), time.time())
 
+    def _receive_pass(self) -> None:
+        """Hand on what has arrived, at most ``MAX_MESSAGES_PER_PASS`` messages; wait up to
+        ``IDLE_WAIT_S`` for input only when there was none."""
+        for _ in range(MAX_MESSAGES_PER_PASS):
+            msg = self.conn.recv_msg()
+            if msg is None:
+                break
+            if msg.get_type() == "BAD_DATA":
+                if is_bad_signature(msg):
+                    self.bad_signature += 1
+                else:
+                    self.bad_data += 1
+                continue
+            self.received += 1
+            try:
+                self._on_message(msg, time.time())
+            except Exception:
+                self.callback_errors += 1
+                log.exception("message handler failed on %s", msg.get_type())
+        else:
+            self.full_passes += 1
+            return
+        self.conn.select(IDLE_WAIT_S)
+
     def run(self) -> None:
         next_heartbeat = time.monotonic()
         while not self._halt.is_set():
@@ -162,19 +201,10 @@ class MavlinkLink(threading.Thread):
                     except Exception as e:  # a closed socket; autoreconnect will retry
                         self.send_errors += 1
                         log.debug("send failed on %s: %s", self.spec, e)
-                msg = self.conn.recv_match(blocking=True, timeout=0.01)
+                self._receive_pass()
             except Exception as e:  # socket errors: keep the thread alive, retry shortly
                 log.warning("link %s: %s", self.spec, e)
                 time.sleep(0.1)
-                continue
-            if msg is None:
-                continue
-            self.received += 1
-            try:
-                self._on_message(msg, time.time())
-            except Exception:
-                self.callback_errors += 1
-                log.exception("message handler failed on %s", msg.get_type())
         try:
             self.conn.close()
         except Exception:

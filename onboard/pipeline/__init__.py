@@ -30,7 +30,7 @@ import numpy as np
 from onboard.belief import Estimate
 from onboard.config import Config
 from onboard.engagement import State
-from onboard.mavlink.codec import mavlink
+from onboard.mavlink.codec import is_bad_signature, mavlink
 from onboard.pipeline.authority import Authority
 from onboard.pipeline.commanding import Commander
 from onboard.pipeline.feedback import Feedback
@@ -83,7 +83,7 @@ class Pipeline:
         """One received MAVLink message (live or from a log)."""
         kind = msg.get_type()
         if kind == "BAD_DATA":
-            signature = "signature" in str(getattr(msg, "reason", ""))  # unsigned or forged
+            signature = is_bad_signature(msg)  # unsigned or forged
             self.rejects["mavlink.bad_signature" if signature else "mavlink.bad_data"] += 1
             return
         if self.tlog is not None:

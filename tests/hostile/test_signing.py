@@ -175,11 +175,10 @@ def test_a_forged_frame_does_not_lock_out_the_genuine_stream():
     """A stranger without the key sends one frame in the vehicle's own stream (system 1,
     component 1, link 0) with a timestamp far ahead. pymavlink alone records that timestamp
     before it checks the signature, and every later genuine frame then reads as a replay."""
-    got, bad = [], []
+    got = []
     rx = free_port()
     link = MavlinkLink(f"udpin:127.0.0.1:{rx}", heartbeat_hz=0,
-                       on_message=lambda m, t: (bad if m.get_type() == "BAD_DATA" else got)
-                       .append(m),
+                       on_message=lambda m, t: got.append(m),
                        setup=lambda conn: signing.apply(conn.mav, KEY, 0))  # fmt: skip
     link.start()
     out = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -200,12 +199,13 @@ def test_a_forged_frame_does_not_lock_out_the_genuine_stream():
         send(vehicle, 5)
         send(forger, 1)
         send(vehicle, 20)
-        assert wait_until(lambda: len(got) >= 25, 5.0), (len(got), len(bad))
+        assert wait_until(lambda: len(got) >= 25, 5.0), (len(got), link.bad_signature)
         # A genuine frame sent again (a replay) is refused.
         frame = vehicle.heartbeat_encode(2, 3, 0, 4, 4).pack(vehicle)
         out.sendto(frame, ("127.0.0.1", rx))
         out.sendto(frame, ("127.0.0.1", rx))
-        assert wait_until(lambda: len(got) == 26 and len(bad) == 2, 5.0), (len(got), len(bad))
+        assert wait_until(lambda: len(got) == 26 and link.bad_signature == 2, 5.0), (
+            len(got), link.bad_signature)
     finally:
         link.stop()
         link.join(2)
