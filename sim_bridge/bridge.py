@@ -25,7 +25,7 @@ from sim_bridge.clock import ClockConfig, SimClock
 from sim_bridge.commands import CommandHandler
 from sim_bridge.faults import FaultConfig, LinkImpairment, RadioImpairment
 from sim_bridge.links import LinkHub, LinkSpec
-from sim_bridge.mav import Encoder
+from sim_bridge.mav import Encoder, mavlink
 from sim_bridge.radio import (
     Emitter,
     FovStrengthModel,
@@ -153,6 +153,9 @@ class Bridge:
         self._gps_lost = False
         self._mode_changes = sorted(config.faults.pilot.mode_changes, key=lambda m: m.t_s)
         self._clock_restarts = sorted(config.faults.autopilot.clock_restarts)
+        self._forgeries = sorted(config.faults.link.forgeries)
+        self._last_position_frame: bytes | None = None  # what a forger replays
+        self.forged_sent = 0
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.readings_sent = 0
@@ -187,7 +190,28 @@ class Bridge:
             self._clock_restarts.pop(0)
             self.autopilot.boot_s = t
             self.autopilot.status_text("Clock restarted (simulated reboot)")
+        while self._forgeries and self._forgeries[0] <= t:
+            self._forgeries.pop(0)
+            self._forge()
         self.hub.inject_garbage(t)
+
+    def _forge(self) -> None:
+        """A stranger without the key speaks for the autopilot (``link.forgeries``)."""
+        ap = self.config.autopilot
+        forger = mavlink.MAVLink(None, srcSystem=ap.system_id, srcComponent=ap.component_id)
+        key = self.config.signing_key or bytes(32)
+        forger.signing.secret_key = bytes(b ^ 0x5A for b in key)  # not the key
+        forger.signing.sign_outgoing = True
+        ahead = 3 * 3600 * 100_000  # three hours, in the 10 us units of signing timestamps
+        forger.signing.timestamp = signing.initial_timestamp(None, time.time()) + ahead
+        lat, lon, _ = ap.home.ned_to_geodetic(10_000.0, 0.0)
+        frame = forger.global_position_int_encode(
+            self.autopilot.time_boot_ms, int(lat * 1e7), int(lon * 1e7),
+            int(ap.home.alt_m * 1000) + 30_000, 30_000, 0, 0, 0, 0).pack(forger)
+        frames = [frame] + ([self._last_position_frame] if self._last_position_frame else [])
+        for data in frames:
+            self.hub.inject(data)
+            self.forged_sent += 1
 
     def _radio_step(self, t: float) -> None:
         if self.payload is None:
@@ -228,6 +252,8 @@ class Bridge:
                 if name not in built:
                     msg = self.autopilot.build(name)
                     built[name] = None if msg is None else self.encoder.pack(msg)
+                    if name == "GLOBAL_POSITION_INT" and built[name] is not None:
+                        self._last_position_frame = built[name]
                 if built[name] is not None:
                     self.hub.send_to_link(link, built[name], t)
         self._radio_step(t)

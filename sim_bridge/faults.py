@@ -10,6 +10,7 @@ with their path)::
       jitter_ms: 20       # extra delay, uniform in [0, jitter_ms]
       outages: [[30, 40]] # nothing passes for t in [30, 40) s
       garbage_rate_hz: 0  # random-byte datagrams/chunks injected toward peers (Poisson)
+      forgeries: [200]    # a stranger's frames in the autopilot's name (see LinkFaultConfig)
     gps:
       loss: [[60, 75]]    # no fix: position messages stop, EKF/GPS health flags go bad
     pilot:
@@ -64,13 +65,20 @@ def _check_prob(name: str, v: float, hi: float = 1.0) -> None:
 
 @dataclass(frozen=True)
 class LinkFaultConfig:
-    """Impairment of every MAVLink link (percent, milliseconds, Hz)."""
+    """Impairment of every MAVLink link (percent, milliseconds, Hz).
+
+    ``forgeries``: simulated times at which a stranger on the link sends, toward every peer,
+    two frames in the autopilot's name: a GLOBAL_POSITION_INT 10 km away signed with a wrong
+    key and a timestamp three hours ahead, then a replay of the autopilot's last genuine
+    GLOBAL_POSITION_INT, byte for byte.
+    """
 
     loss_pct: float = 0.0
     latency_ms: float = 0.0
     jitter_ms: float = 0.0
     outages: tuple[Interval, ...] = ()
     garbage_rate_hz: float = 0.0
+    forgeries: tuple[float, ...] = ()
 
     def __post_init__(self):
         _check_prob("loss_pct", self.loss_pct, 100.0)
@@ -187,7 +195,7 @@ def _section(cls, d, path: str):
             kwargs[k] = _intervals(v, p)
         elif k == "mode_changes":
             kwargs[k] = _mode_changes(v, p)
-        elif k == "clock_restarts":
+        elif k in ("clock_restarts", "forgeries"):
             if not (isinstance(v, list) and all(isinstance(t, (int, float))
                                                 and not isinstance(t, bool) for t in v)):
                 raise FaultConfigError(f"{p}: must be a list of times, got {v!r}")

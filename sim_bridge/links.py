@@ -485,9 +485,12 @@ class LinkHub:
 
     def inject_garbage(self, now_s: float) -> None:
         for _ in range(self.impairment.garbage.count_due(now_s)):
-            data = self.impairment.garbage_bytes()
-            for ch in self.channels():
-                self._write(ch, data)
+            self.inject(self.impairment.garbage_bytes())
+
+    def inject(self, data: bytes) -> None:
+        """Bytes from outside the vehicle, to every peer at once (no loss or delay)."""
+        for ch in self.channels():
+            self._write(ch, data)
 
     def close(self) -> None:
         for link in self.links:

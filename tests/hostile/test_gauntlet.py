@@ -1,7 +1,8 @@
-"""One long flight through the faults, each once: link garbage throughout, a reading flood, a
-wild vehicle timestamp injected on the link, a full disk, and the autopilot's clock starting
-again (as after a reboot). The service must stay engaged after each (after the clock restart,
-once the pilot has selected GUIDED again), find the emitter, and keep its memory flat.
+"""One long, signed flight through the faults, each once: link garbage throughout, a reading
+flood, a wild vehicle timestamp injected on the link, a full disk, a forged and a replayed
+frame in the autopilot's name, and the autopilot's clock starting again (as after a reboot).
+The service must stay engaged after each (after the clock restart, once the pilot has selected
+GUIDED again), find the emitter, and keep its memory flat.
 
 ``GAUNTLET_SIM_S`` simulated seconds (default 600, CI-sized; 1800 for the 30-minute soak) at
 ``GAUNTLET_SPEEDUP`` (default 20).
@@ -32,13 +33,20 @@ SIM_S = float(os.environ.get("GAUNTLET_SIM_S", "600"))
 SPEEDUP = float(os.environ.get("GAUNTLET_SPEEDUP", "20"))
 
 
+KEY = bytes(range(32))
+
+
 def test_gauntlet(tmp_path):
-    restart_s = 0.8 * SIM_S
-    faults = FaultConfig(link=LinkFaultConfig(loss_pct=1.0, garbage_rate_hz=0.5),
+    forge_s, restart_s = 0.6 * SIM_S, 0.8 * SIM_S
+    faults = FaultConfig(link=LinkFaultConfig(loss_pct=1.0, garbage_rate_hz=0.5,
+                                              forgeries=(forge_s,)),
                          autopilot=AutopilotFaultConfig(clock_restarts=(restart_s,)))
+    key_file = tmp_path / "signing.key"
+    key_file.write_bytes(KEY)
     bridge, service, radio_port = start_flight(
-        tmp_path, speedup=SPEEDUP, bridge_overrides={"faults": faults}, mission="gauntlet",
-        logging={"checkpoint_period_s": 0.5})  # fmt: skip
+        tmp_path, speedup=SPEEDUP, bridge_overrides={"faults": faults, "signing_key": KEY},
+        mission="gauntlet", logging={"checkpoint_period_s": 0.5},
+        mavlink={"signing_key_file": str(key_file)})  # fmt: skip
     run = Running(service)
     p = service.pipeline
     engaged = lambda: p.engagement.state.value == "engaged"  # noqa: E731
@@ -87,13 +95,18 @@ def test_gauntlet(tmp_path):
         # The disk fills up.
         service.tlog._file = open("/dev/full", "ab")  # noqa: SIM115
         service.checkpointer.path = Path("/dev/full/checkpoint.npz")
-        fly_to(min(bridge.now_s + step, restart_s - 5.0))
+        fly_to(min(bridge.now_s + step, forge_s - 5.0))
         assert engaged(), "after the full disk"
+        # A stranger's position 10 km away under a wrong key, and a replayed genuine frame.
+        forged_before = p.rejects["mavlink.bad_signature"]
+        fly_to(forge_s + 10.0)
+        assert bridge.forged_sent == 2 and engaged(), "after the forged frames"
+        forged = p.rejects["mavlink.bad_signature"] - forged_before
         # The autopilot's clock starts again: the pose history goes, the service disengages
         # and says so; the pilot selects GUIDED again and the search goes on.
         fly_to(restart_s + 5.0)
         assert p.vehicle.clock.resets >= 1 and not engaged()
-        pilot_reselects_guided(tcp_url(bridge))
+        pilot_reselects_guided(tcp_url(bridge), signing_key=KEY)
         assert wait_until(engaged, 30), p.engagement.state
         fly_to(SIM_S)
     finally:
@@ -103,11 +116,13 @@ def test_gauntlet(tmp_path):
     error = math.hypot(n - EMITTER_NE[0], e - EMITTER_NE[1])
     r = summary["rejects"]
     print(f"\ngauntlet {SIM_S:.0f} s at {SPEEDUP:g}x: flood dropped / applied {flood_counts}, "
-          f"error {error:.1f} m, rejects {r}, dropped events {summary['dropped_events']}, "
+          f"forged frames refused {forged}, error {error:.1f} m, rejects {r}, "
+          f"dropped events {summary['dropped_events']}, "
           f"tlog {summary['tlog_error']}, checkpoint errors {summary['checkpoint_errors']}, "
           f"RSS {rss[len(rss) // 4] / 1024:.0f} -> {rss[-1] / 1024:.0f} MB")
     assert summary["engagement"] == "engaged" and error <= 10.0, summary["estimate_ned"]
     assert flood_counts[0] >= 1000 and flood_counts[1] <= 51 + step / 2 * 2.5, flood_counts
     assert r.get("vehicle.clock_outlier", 0) >= 1 and summary["clock_resets"] >= 1
+    assert forged == 2, forged
     assert summary["tlog_error"] and summary["checkpoint_errors"] > 0
     assert rss[-1] - rss[len(rss) // 4] < 150 * 1024, "RSS kept growing"

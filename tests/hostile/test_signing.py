@@ -210,3 +210,36 @@ def test_a_forged_frame_does_not_lock_out_the_genuine_stream():
         link.stop()
         link.join(2)
         out.close()
+
+
+def test_forged_and_replayed_frames_on_a_live_link_are_refused():
+    """The simulator's ``link.forgeries`` fault, over TCP: a stranger sends a position 10 km
+    away in the autopilot's name, signed with a wrong key and a timestamp three hours ahead,
+    then replays the autopilot's last genuine position frame. Both are refused, and genuine
+    positions keep coming."""
+    from sim_bridge.faults import FaultConfig, LinkFaultConfig
+
+    bridge = make_bridge(None, speedup=5.0, signing_key=KEY,
+                         faults=FaultConfig(link=LinkFaultConfig(forgeries=(3.0,))))  # fmt: skip
+    positions = []
+    link = MavlinkLink(tcp_url(bridge), heartbeat_hz=1.0,
+                       on_message=lambda m, t: positions.append(m.lat * 1e-7)
+                       if m.get_type() == "GLOBAL_POSITION_INT" else None,
+                       setup=lambda conn: signing.apply(
+                           conn.mav, KEY, signing.initial_timestamp(None, time.time())))
+    link.start()
+    try:
+        # The service asks for positions; a silent ArduPilot link sends none unasked.
+        link.send(link.mav.command_long_encode(1, 1, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
+                                               mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
+                                               100_000, 0, 0, 0, 0, 0))  # fmt: skip
+        assert wait_until(lambda: bridge.forged_sent == 2, 20.0), bridge.forged_sent
+        before = len(positions)
+        assert wait_until(lambda: len(positions) >= before + 10, 10.0)
+        assert link.bad_signature == 2, link.bad_signature
+        home_lat = positions[0]
+        assert all(abs(lat - home_lat) < 0.01 for lat in positions)  # 10 km is 0.09 deg
+    finally:
+        link.stop()
+        link.join(2)
+        bridge.stop()

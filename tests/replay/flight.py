@@ -114,12 +114,14 @@ class Running:
         return self.summary
 
 
-def pilot_reselects_guided(url: str) -> None:
+def pilot_reselects_guided(url: str, signing_key: bytes | None = None) -> None:
     """A ground station on the vehicle's link switches to LOITER and back to GUIDED."""
     from pymavlink import mavutil
 
     gcs = mavutil.mavlink_connection(url, source_system=255, source_component=190,
                                      autoreconnect=False)  # fmt: skip
+    if signing_key is not None:
+        gcs.setup_signing(signing_key, sign_outgoing=True)
     try:
         assert gcs.wait_heartbeat(timeout=10)
         for mode in (5, 4):  # LOITER, GUIDED
