@@ -4,6 +4,9 @@ state with a pymavlink connection."""
 
 from __future__ import annotations
 
+import time
+
+from onboard.mavlink import signing
 from onboard.mavlink.codec import mavlink  # MAVLink 2, the ardupilotmega dialect
 
 __all__ = ["mavlink", "Encoder", "new_parser"]
@@ -35,7 +38,9 @@ class Encoder:
         return self.mav.srcComponent
 
     def pack(self, msg) -> bytes:
-        """Serialise one message (MAVLink 2 framing), advancing the sequence number."""
+        """Serialise one message (MAVLink 2 framing), advancing the sequence number; a signed
+        one is stamped no earlier than the clock, as an autopilot does."""
+        signing.keep_up(self.mav, time.time())
         self.mav.send(msg)
         return self._sink.buf
 

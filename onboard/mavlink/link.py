@@ -31,6 +31,7 @@ from pathlib import Path
 
 from pymavlink import mavutil
 
+from onboard.mavlink import signing
 from onboard.mavlink.codec import is_bad_signature, mavlink
 
 log = logging.getLogger("onboard.mavlink")
@@ -147,6 +148,7 @@ class MavlinkLink(threading.Thread):
         ))  # fmt: skip
 
     def _write(self, msg) -> None:
+        signing.keep_up(self.conn.mav, time.time())
         self.conn.mav.send(msg)
         self.sent += 1
         if self.tlog is not None:

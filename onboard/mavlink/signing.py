@@ -14,6 +14,12 @@ Signing timestamps (units of 10 us since 2015-01-01) must never go backwards for
 receivers drop our packets as replays. pymavlink starts from the wall clock, which a companion
 computer without a real-time clock may have wrong after a reboot, so the service stores the
 timestamp beside its checkpoint and starts from at least the stored value plus a margin.
+
+After the start pymavlink only counts packets (one unit each), so a link sending tens of
+packets a second falls behind real time by nearly a second every second; a peer that meets
+the stream afresh (a ground station joining, an autopilot after a reboot) refuses a stream more
+than a minute behind its own clock. ``keep_up`` moves the timestamp up to the clock before each
+send, as an autopilot does with its own.
 """
 
 from __future__ import annotations
@@ -82,12 +88,24 @@ def write_timestamp(directory: str | Path, timestamp: int) -> None:
     os.replace(tmp, p)
 
 
+def clock_timestamp(now_unix_s: float) -> int:
+    """The signing timestamp of a wall-clock time (10 us units since 2015-01-01)."""
+    return int(max(now_unix_s - 1420070400, 0) * 100_000)
+
+
 def initial_timestamp(stored: int | None, now_unix_s: float) -> int:
     """Where to start signing: the clock, or past the stored value if that is later."""
-    clock = int(max(now_unix_s - 1420070400, 0) * 100_000)
+    clock = clock_timestamp(now_unix_s)
     if stored is None:
         return clock
     return max(clock, stored + RESTART_MARGIN)
+
+
+def keep_up(mav, now_unix_s: float) -> None:
+    """Move an outgoing signing timestamp up to the clock; it never goes back."""
+    s = mav.signing
+    if s.sign_outgoing:
+        s.timestamp = max(s.timestamp, clock_timestamp(now_unix_s))
 
 
 def _allow_unsigned(mav, msg_id: int) -> bool:

@@ -243,3 +243,22 @@ def test_forged_and_replayed_frames_on_a_live_link_are_refused():
         link.stop()
         link.join(2)
         bridge.stop()
+
+
+def test_a_long_signed_flight_is_not_refused_by_a_peer_that_joins_late():
+    """pymavlink counts one timestamp unit (10 us) per packet; ten packets a second for ten
+    minutes leave a stream ten minutes behind the clock, and a ground station joining then (or
+    an autopilot after a reboot) refuses a new stream more than a minute behind its own."""
+    rx = free_port()
+    peer = mavutil.mavlink_connection(f"udpin:127.0.0.1:{rx}", source_system=255)
+    peer.setup_signing(KEY, sign_outgoing=True)  # its clock: now
+    ten_minutes_ago = signing.initial_timestamp(None, time.time() - 600.0)
+    link = MavlinkLink(f"udpout:127.0.0.1:{rx}", on_message=lambda m, t: None, heartbeat_hz=20,
+                       setup=lambda conn: signing.apply(conn.mav, KEY, ten_minutes_ago))
+    link.start()
+    try:
+        assert peer.recv_match(type="HEARTBEAT", blocking=True, timeout=5) is not None
+    finally:
+        link.stop()
+        link.join(2)
+        peer.close()
