@@ -1,10 +1,22 @@
-"""Histogram (grid) Bayes filter over emitter positions, in log space (docs/conventions.md §3).
+"""Bayes filter over where the emitter is, in log space (docs/belief.md, docs/conventions.md §3).
 
-``b(t) <- b(t) P(z | x, t)``, normalised. The belief is kept as log-probabilities so that no cell
-underflows to zero; each update's likelihood is additionally floored at ``floor`` times its
-largest value, so one wild reading (a reflection, a glitch) cannot lock a cell at zero. With the
-default floor of 1e-6 a bearing reading only starts to be treated as an outlier beyond 5.3 sigma;
-FOV likelihoods (ratio 9 at most) are never floored.
+The paper's filter is a histogram over the field's cells, ``b(t) <- b(t) P(z | x, t)``,
+normalised. A real search leaves that closed world, so the filter can carry more hypotheses:
+
+- **outside**: the emitter is beyond the field, at one of a coarse ring of points (two cells
+  apart) reaching ``outside_band_m`` past each edge; its readings follow the same sensor model;
+- **absent**: no emitter the model describes: every reading is uniform (``log_uniform``);
+- **noise levels**: the sensor may be noisier than configured; each located hypothesis is
+  carried once per level of ``noise_levels`` (``Sensor.noisier``; None: the modality's
+  ``DEFAULT_NOISE_LEVELS``) and the levels are marginalised, so the posterior learns how noisy
+  the readings are;
+- **outliers**: each reading is, with probability ``outlier_weight``, uniform whatever the
+  emitter's position: ``P(z | x) = (1 - w) P_model(z | x) + w u(z)``.
+
+With all of these off (the defaults of the class) it is the paper's filter. Each update's
+likelihood is also floored at ``floor`` times its largest value over the located hypotheses, so
+one wild reading cannot lock a hypothesis at zero. The information maps and planners see
+``belief``: the cells' probabilities given that the emitter is in the field.
 """
 
 from __future__ import annotations
@@ -13,22 +25,72 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.special import logsumexp
 
 from onboard.geometry import Grid
 from onboard.sensors import Pose, Sensor
 
+# A hypothesis this many nats below the best is as good as gone but can still come back.
+LOG_RANGE = 700.0
+# How much noisier than configured the sensor may be, when the configuration does not say. FOV
+# readings from a sensor with little contrast look like readings with no emitter at all, so it
+# gets a narrower range than the bearing sensor (1.33 takes 0.9 / 0.1 to 0.8 / 0.2).
+DEFAULT_NOISE_LEVELS = {"bearing": (1.0, 1.5, 2.0, 3.0), "fov": (1.0, 1.33)}
+# Sub-points per side of each cell (and outside point) when the 90 % radius is measured: each
+# hypothesis's probability is spread evenly over its square.
+RADIUS_SUBDIVISION = 4
+
 
 @dataclass(frozen=True)
 class Estimate:
-    """Summary of a belief. Metres in the local NED frame; entropy in nats."""
+    """Summary of a belief. Metres in the local NED frame; entropy in nats.
+
+    ``mean_*``: the posterior mean over every located hypothesis (cells and outside points);
+    ``map_*``: the field's most likely cell; ``radius90_m``: the radius of the disc around the
+    mean holding 90 % of all probability, or None when no disc does (too much is on "absent");
+    ``p_outside``, ``p_absent``: the probabilities of those hypotheses; ``status``: ``located``
+    (a 90 % disc and neither beyond ``warn_p``), ``outside``, ``absent`` or ``unresolved``.
+    """
 
     mean_north_m: float
     mean_east_m: float
     map_cell: tuple[int, int]
     map_north_m: float
     map_east_m: float
-    radius90_m: float
+    radius90_m: float | None
     entropy_nats: float
+    p_outside: float = 0.0
+    p_absent: float = 0.0
+    status: str = "located"
+
+    @property
+    def located(self) -> bool:
+        return self.status == "located"
+
+    def describe(self) -> str:
+        """One line for people: the estimate, or why there is none."""
+        if self.status == "outside":
+            return (f"no estimate: the emitter is likely outside the field (p {self.p_outside:.2f}"
+                    f", toward north {self.mean_north_m:.0f} m east {self.mean_east_m:.0f} m)")
+        if self.status == "absent":
+            return (f"no estimate: the readings look like no emitter the sensor model "
+                    f"describes (p {self.p_absent:.2f})")
+        radius = "none" if self.radius90_m is None else f"{self.radius90_m:.1f} m"
+        text = (f"north {self.mean_north_m:.1f} m east {self.mean_east_m:.1f} m, 90 % radius "
+                f"{radius}")
+        if self.status == "unresolved":
+            text = "no estimate yet: " + text
+        return text + f" (p outside {self.p_outside:.2f}, absent {self.p_absent:.2f})"
+
+    def short(self) -> str:
+        """At most 50 characters, for a STATUSTEXT."""
+        if self.status == "outside":
+            return f"no est: outside p{self.p_outside:.2f}"
+        if self.status == "absent":
+            return f"no est: no emitter p{self.p_absent:.2f}"
+        if self.radius90_m is None:
+            return f"no est yet N{self.mean_north_m:.0f} E{self.mean_east_m:.0f}"
+        return f"est N{self.mean_north_m:.0f} E{self.mean_east_m:.0f} r90 {self.radius90_m:.0f}m"
 
 
 def validate_belief(belief: np.ndarray, n: int | None = None) -> np.ndarray:
@@ -57,27 +119,50 @@ def entropy_nats(belief: np.ndarray) -> float:
     return float(-(p * np.log(p)).sum())
 
 
-def estimate(belief: np.ndarray, grid: Grid) -> Estimate:
-    """Mean, most likely cell, entropy and the radius around the mean holding 90 % of the mass.
+def radius90(north, east, size_m, mass, centre, level: float = 0.9) -> float | None:
+    """Radius of the disc around ``centre`` that holds ``level`` of the probability, each
+    point's ``mass`` spread evenly over its square of side ``size_m`` (``RADIUS_SUBDIVISION``
+    sub-points a side, so exact to within ``size_m / (2 RADIUS_SUBDIVISION)``); None when all
+    the points together hold less than ``level``.
 
-    The radius is the smallest cell-centre distance from the mean at which the cumulative mass
-    of the cells within reaches 0.9 (a cell counts whole; resolution is one cell).
+    Points are taken heaviest first until what is left is below 1e-12, so that a converged
+    belief costs a few points, not the whole grid.
     """
+    mass = np.asarray(mass, dtype=float).ravel()
+    if mass.sum() < level - 1e-12:
+        return None
+    order = np.argsort(mass)[::-1]
+    left = mass.sum() - np.cumsum(mass[order])
+    keep = order[: int(np.searchsorted(-left, -1e-12)) + 1]
+    north, east = np.ravel(north)[keep], np.ravel(east)[keep]
+    size = np.broadcast_to(np.asarray(size_m, dtype=float), mass.shape)[keep]
+    k = RADIUS_SUBDIVISION
+    offsets = (np.arange(k) + 0.5) / k - 0.5  # fractions of a side
+    sub_n, sub_e, sub_mass = np.broadcast_arrays(
+        north[:, None, None] + size[:, None, None] * offsets[None, :, None],
+        east[:, None, None] + size[:, None, None] * offsets[None, None, :],
+        (mass[keep] / (k * k))[:, None, None])
+    sub_mass = sub_mass.ravel()
+    dist = np.hypot(sub_n - centre[0], sub_e - centre[1]).ravel()
+    by = np.argsort(dist, kind="stable")
+    cum = np.cumsum(sub_mass[by])
+    i = min(int(np.searchsorted(cum, level - 1e-12)), dist.size - 1)
+    return float(dist[by[i]])
+
+
+def estimate(belief: np.ndarray, grid: Grid) -> Estimate:
+    """The estimate of a field-only belief (no outside or absent hypotheses)."""
     north, east = grid.centres_ne_m
     mn = float((belief * north).sum())
     me = float((belief * east).sum())
     i, j = np.unravel_index(int(np.argmax(belief)), belief.shape)
-    dist = np.hypot(north - mn, east - me).ravel()
-    order = np.argsort(dist, kind="stable")
-    cum = np.cumsum(belief.ravel()[order])
-    k = min(int(np.searchsorted(cum, 0.9 - 1e-12)), dist.size - 1)
     return Estimate(
         mean_north_m=mn,
         mean_east_m=me,
         map_cell=(int(i), int(j)),
         map_north_m=float(north[i, j]),
         map_east_m=float(east[i, j]),
-        radius90_m=float(dist[order[k]]),
+        radius90_m=radius90(north, east, grid.cell_m, belief, (mn, me)),
         entropy_nats=entropy_nats(belief),
     )
 
@@ -88,8 +173,45 @@ def log_normalise(log_b: np.ndarray) -> np.ndarray:
     return log_b - (m + math.log(np.exp(log_b - m).sum()))
 
 
+def outside_points(grid: Grid, band_m: float) -> tuple[np.ndarray, np.ndarray, float]:
+    """Centres (north, east) of the outside hypotheses and their spacing: a square lattice two
+    cells apart covering the band ``band_m`` wide (rounded up to whole spacings) around the
+    field, the field itself left out."""
+    spacing = 2.0 * grid.cell_m
+    rings = max(1, math.ceil(band_m / spacing - 1e-9))
+    k = 2 * rings + math.ceil(grid.size_m / spacing - 1e-9)
+    axis = -rings * spacing + (np.arange(k) + 0.5) * spacing
+    north, east = np.meshgrid(axis, axis, indexing="ij")
+    outside = ~((north > 0) & (north < grid.size_m) & (east > 0) & (east < grid.size_m))
+    return north[outside], east[outside], spacing
+
+
+def check_parameters(*, floor, diffusion, outside_prior, absent_prior, outlier_weight,
+                     noise_levels, outside_band_m, warn_p) -> None:
+    """Raise ValueError naming the first filter parameter out of its range."""
+    if not 0.0 <= floor < 1.0:
+        raise ValueError(f"floor must be in [0, 1), got {floor!r}")
+    if not 0.0 <= diffusion < 1.0:
+        raise ValueError(f"diffusion must be in [0, 1), got {diffusion!r}")
+    if not (0.0 <= outside_prior and 0.0 <= absent_prior and outside_prior + absent_prior < 1.0):
+        raise ValueError("outside_prior and absent_prior must be >= 0 with a sum below 1, got "
+                         f"{outside_prior!r} and {absent_prior!r}")
+    if not 0.0 <= outlier_weight < 1.0:
+        raise ValueError(f"outlier_weight must be in [0, 1), got {outlier_weight!r}")
+    if noise_levels is not None and (
+            not noise_levels or any(not (math.isfinite(v) and v >= 1.0) for v in noise_levels)):
+        raise ValueError(f"noise_levels must be a list of numbers >= 1, got {noise_levels!r}")
+    if outside_band_m is not None and not (math.isfinite(outside_band_m) and outside_band_m > 0):
+        raise ValueError(f"outside_band_m must be > 0, got {outside_band_m!r}")
+    if not 0.0 < warn_p <= 1.0:
+        raise ValueError(f"warn_p must be in (0, 1], got {warn_p!r}")
+
+
 class HistogramFilter:
-    """Grid Bayes filter for one sensor. Holds ``log_belief`` (n, n), log-sum-exp = 0."""
+    """Bayes filter for one sensor over the field's cells and the optional open-world
+    hypotheses (module docstring). ``log_joint`` has shape ``(levels, points)``: the field's
+    cells (row-major, as ``Grid``) then the outside points; ``log_absent`` is the absent
+    hypothesis. Together they log-sum-exp to zero."""
 
     def __init__(
         self,
@@ -97,57 +219,196 @@ class HistogramFilter:
         sensor: Sensor,
         floor: float = 1e-6,
         diffusion: float = 0.0,
+        *,
+        outside_prior: float = 0.0,
+        absent_prior: float = 0.0,
+        outlier_weight: float = 0.0,
+        noise_levels: tuple[float, ...] | None = (1.0,),
+        outside_band_m: float | None = None,
+        warn_p: float = 0.5,
     ):
-        if not 0.0 <= floor < 1.0:
-            raise ValueError(f"filter floor must be in [0, 1), got {floor!r}")
-        if not 0.0 <= diffusion < 1.0:
-            raise ValueError(f"filter diffusion must be in [0, 1), got {diffusion!r}")
+        check_parameters(floor=floor, diffusion=diffusion, outside_prior=outside_prior,
+                         absent_prior=absent_prior, outlier_weight=outlier_weight,
+                         noise_levels=noise_levels, outside_band_m=outside_band_m,
+                         warn_p=warn_p)  # fmt: skip
         self.grid = grid
         self.sensor = sensor
         self._log_floor = math.log(floor) if floor > 0 else -math.inf
         self.diffusion = diffusion
+        self.outlier_weight = outlier_weight
+        self.warn_p = warn_p
+        if noise_levels is None:
+            noise_levels = DEFAULT_NOISE_LEVELS[sensor.modality]
+        self.levels = tuple(float(v) for v in noise_levels)
+        self.variants = tuple(sensor if v == 1.0 else sensor.noisier(v) for v in self.levels)
+        north, east = (a.ravel() for a in grid.centres_ne_m)
+        sizes = np.full(north.size, grid.cell_m)
+        if outside_prior > 0:
+            band = grid.size_m / 2 if outside_band_m is None else outside_band_m
+            on, oe, spacing = outside_points(grid, band)
+            north, east = np.concatenate([north, on]), np.concatenate([east, oe])
+            sizes = np.concatenate([sizes, np.full(on.size, spacing)])
+        self.cells = grid.n * grid.n
+        self.points_north_m, self.points_east_m, self.point_size_m = north, east, sizes
+        # The prior: field, outside and absent as configured, uniform within each, levels alike.
+        field_p = 1.0 - outside_prior - absent_prior
+        k = len(self.levels)
+        prior = np.empty(north.size)
+        prior[: self.cells] = math.log(field_p / (k * self.cells))
+        if north.size > self.cells:
+            prior[self.cells:] = math.log(outside_prior / (k * (north.size - self.cells)))
+        self._log_prior = np.broadcast_to(prior, (k, north.size)).copy()
+        self._log_prior_absent = math.log(absent_prior) if absent_prior > 0 else -math.inf
         self.updates = 0
         self.reset()
 
+    @classmethod
+    def from_config(cls, config, grid: Grid, sensor: Sensor) -> HistogramFilter:
+        """The filter a ``FilterConfig`` describes."""
+        return cls(grid, sensor, floor=config.floor, diffusion=config.diffusion,
+                   outside_prior=config.outside_prior, absent_prior=config.absent_prior,
+                   outlier_weight=config.outlier_weight, noise_levels=config.noise_levels,
+                   outside_band_m=config.outside_band_m, warn_p=config.warn_p)  # fmt: skip
+
+    # -- state ----------------------------------------------------------------------------------
+
     def reset(self) -> None:
-        """Uniform prior."""
-        n = self.grid.n
-        self.log_belief = np.full((n, n), -math.log(n * n))
+        """Back to the prior."""
+        self.log_joint = self._log_prior.copy()
+        self.log_absent = self._log_prior_absent
         self.updates = 0
 
     @property
-    def belief(self) -> np.ndarray:
-        """The belief as probabilities, shape (n, n), sums to 1."""
-        b = np.exp(self.log_belief)
-        return b / b.sum()
+    def shape(self) -> tuple[int, int]:
+        return self.log_joint.shape
+
+    def set_state(self, log_joint: np.ndarray, log_absent: float) -> None:
+        """Restore a state saved from ``log_joint`` and ``log_absent`` (checkpoints)."""
+        log_joint = np.asarray(log_joint, dtype=np.float64)
+        if log_joint.shape != self.shape:
+            raise ValueError(f"belief state must have shape {self.shape}, got {log_joint.shape}")
+        total = np.logaddexp(logsumexp(log_joint), log_absent)
+        if not (np.all(np.isfinite(log_joint)) and math.isfinite(total)
+                and abs(total) < 1e-6):
+            raise ValueError("belief state is not a normalised set of finite log-probabilities")
+        self.log_joint = log_joint.copy()
+        self.log_absent = float(log_absent)
 
     def set_belief(self, belief: np.ndarray) -> None:
+        """Put a field belief (n, n) in place: all of the probability in the field, spread over
+        the noise levels as the prior spreads it."""
         b = validate_belief(belief, self.grid.n)
         with np.errstate(divide="ignore"):
-            log_b = np.log(b)
-        # A restored belief must stay revisable: lift exact zeros to a tiny mass.
-        self.log_belief = log_normalise(np.maximum(log_b, log_b.max() - 700.0))
+            log_b = np.log(b).ravel()
+        log_b = log_normalise(np.maximum(log_b, log_b.max() - LOG_RANGE))
+        log_levels = logsumexp(self._log_prior[:, : self.cells], axis=1)
+        log_levels = log_levels - logsumexp(log_levels)
+        joint = np.full(self.shape, -LOG_RANGE - 50.0)
+        joint[:, : self.cells] = log_levels[:, None] + log_b[None, :]
+        self.log_joint = joint - logsumexp(joint)
+        self.log_absent = -math.inf
 
-    def update(self, z, pose: Pose) -> None:
-        """Bayes update with measurement ``z`` taken at ``pose``; invalid ``z`` raises ValueError.
+    # -- what it believes -----------------------------------------------------------------------
 
-        ``log b += max(log P(z | pose, t), max_t log P + log floor)``, then normalise; optionally
-        mix a fraction ``diffusion`` of uniform mass back in (for a slowly moving target).
-        """
+    def _point_log_mass(self) -> np.ndarray:
+        """log P(emitter at point), levels marginalised, shape (points,)."""
+        return logsumexp(self.log_joint, axis=0)
+
+    @property
+    def belief(self) -> np.ndarray:
+        """The field's cells given that the emitter is in the field, shape (n, n), sums to 1."""
+        log_cells = self._point_log_mass()[: self.cells]
+        b = np.exp(log_normalise(log_cells))
+        return (b / b.sum()).reshape(self.grid.n, self.grid.n)
+
+    @property
+    def p_absent(self) -> float:
+        return float(math.exp(self.log_absent))
+
+    @property
+    def p_outside(self) -> float:
+        if self.shape[1] == self.cells:
+            return 0.0
+        return float(math.exp(logsumexp(self.log_joint[:, self.cells:])))
+
+    @property
+    def p_field(self) -> float:
+        return float(math.exp(logsumexp(self.log_joint[:, : self.cells])))
+
+    def noise_posterior(self) -> np.ndarray:
+        """P(noise level | readings, emitter present), shape (levels,)."""
+        log_levels = logsumexp(self.log_joint, axis=1)
+        return np.exp(log_levels - logsumexp(log_levels))
+
+    # -- update ---------------------------------------------------------------------------------
+
+    def log_likelihood(self, z, pose: Pose) -> tuple[np.ndarray, float]:
+        """``log P(z | hypothesis)`` for the located hypotheses (levels, points) and for absent;
+        invalid ``z`` or pose raises ValueError."""
         if not (math.isfinite(pose.north_m) and math.isfinite(pose.east_m)):
             raise ValueError(f"pose must be finite, got {pose}")
         if self.sensor.modality == "fov" and not math.isfinite(pose.yaw_deg):
             raise ValueError(f"pose yaw must be finite for the fov sensor, got {pose}")
-        log_lik = self.sensor.log_likelihood(z, pose, self.grid)
-        log_lik = np.maximum(log_lik, log_lik.max() + self._log_floor)
-        log_b = log_normalise(self.log_belief + log_lik)
+        n, e = self.points_north_m, self.points_east_m
+        ll = np.stack([s.log_likelihood_at(z, pose, n, e) for s in self.variants])
+        log_u = self.sensor.log_uniform()
+        w = self.outlier_weight
+        if w > 0:
+            ll = np.logaddexp(ll + math.log1p(-w), log_u + math.log(w))
+        return np.maximum(ll, ll.max() + self._log_floor), log_u
+
+    def update(self, z, pose: Pose) -> None:
+        """Bayes update with measurement ``z`` taken at ``pose``; invalid ``z`` raises ValueError.
+
+        ``log b += log P(z | h)`` for every hypothesis h, then normalise; optionally mix a
+        fraction ``diffusion`` of the prior back in (for a slowly moving target).
+        """
+        ll, ll_absent = self.log_likelihood(z, pose)
+        joint = self.log_joint + ll
+        absent = self.log_absent + ll_absent
+        total = np.logaddexp(logsumexp(joint), absent)
+        joint, absent = joint - total, absent - total
         if self.diffusion > 0.0:
-            n2 = self.grid.n**2
-            log_b = np.logaddexp(log_b + math.log1p(-self.diffusion), math.log(self.diffusion / n2))
-        # Keep the dynamic range finite: a cell 700 nats below the best is as good as gone but
-        # can still come back.
-        self.log_belief = np.maximum(log_b, log_b.max() - 700.0)
+            keep, mix = math.log1p(-self.diffusion), math.log(self.diffusion)
+            joint = np.logaddexp(joint + keep, self._log_prior + mix)
+            absent = float(np.logaddexp(absent + keep, self._log_prior_absent + mix))
+        best = max(joint.max(), absent)
+        self.log_joint = np.maximum(joint, best - LOG_RANGE)
+        self.log_absent = absent if absent == -math.inf else max(absent, best - LOG_RANGE)
+        renorm = np.logaddexp(logsumexp(self.log_joint), self.log_absent)
+        self.log_joint -= renorm
+        self.log_absent -= renorm
         self.updates += 1
 
     def estimate(self) -> Estimate:
-        return estimate(self.belief, self.grid)
+        mass = np.exp(self._point_log_mass())
+        p_absent = self.p_absent
+        located = mass.sum()
+        n, e = self.points_north_m, self.points_east_m
+        mn, me = float((mass * n).sum() / located), float((mass * e).sum() / located)
+        cells = mass[: self.cells]
+        ij = int(np.argmax(cells))
+        i, j = divmod(ij, self.grid.n)
+        p_outside = float(mass[self.cells:].sum())
+        radius = radius90(n, e, self.point_size_m, mass, (mn, me))
+        everything = np.append(mass, p_absent)
+        if p_outside >= self.warn_p:
+            status = "outside"
+        elif p_absent >= self.warn_p:
+            status = "absent"
+        elif radius is None:
+            status = "unresolved"
+        else:
+            status = "located"
+        return Estimate(
+            mean_north_m=mn,
+            mean_east_m=me,
+            map_cell=(i, j),
+            map_north_m=float(n[ij]),
+            map_east_m=float(e[ij]),
+            radius90_m=radius,
+            entropy_nats=entropy_nats(everything / everything.sum()),
+            p_outside=p_outside,
+            p_absent=p_absent,
+            status=status,
+        )

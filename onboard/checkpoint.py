@@ -5,11 +5,13 @@ fsync, rename, fsync of the folder) by the service at least every
 ``logging.checkpoint_period_s`` seconds of wall time (1 s by default) and at stop. It holds:
 
 - ``identity``: mission id, grid, field origin, sensor and filter parameters. A checkpoint
-  whose identity differs from the running configuration is never used: it is renamed aside
-  (``checkpoint.npz.mismatch-<stamp>``) with a message naming the first difference. A file that
+  whose identity (or file format) differs from the running configuration is never used: it is
+  renamed aside (``checkpoint.npz.mismatch-<stamp>``) with a message naming the first
+  difference. A file that
   cannot be read is renamed aside as ``.corrupt-<stamp>``.
-- the filter's log-belief (restored bit for bit), its update count, the measurement table
-  (time, pose, value, estimate after it), reject counts, targets sent;
+- the filter's state (every hypothesis's log-probability, restored bit for bit), its update
+  count, the measurement table (time, pose, value, estimate after it), reject counts, targets
+  sent;
 - engagement: the state, the latch and whether the mission ever engaged. A service that was
   latched ``disengaged`` resumes latched (the operator must select the guided mode again);
   otherwise it resumes ``waiting`` and engages when the vehicle is seen in the guided mode. It
@@ -24,6 +26,7 @@ import dataclasses
 import hashlib
 import json
 import logging
+import math
 import os
 import threading
 import time
@@ -39,7 +42,10 @@ from onboard.sensors import Pose
 
 log = logging.getLogger("onboard.service")
 
-FORMAT = 1
+FORMAT = 2
+# Estimate fields in the measurement table: radius NaN when None, status as its index.
+STATUSES = ("located", "outside", "absent", "unresolved")
+EST_COLUMNS = 11
 NAME = "checkpoint.npz"
 
 
@@ -83,7 +89,8 @@ def _first_difference(a, b, path: str = "") -> str | None:
 @dataclass
 class Checkpoint:
     identity: dict
-    log_belief: np.ndarray  # (n, n), log-sum-exp 0
+    log_joint: np.ndarray  # (levels, points), with log_absent log-sum-exp 0
+    log_absent: float
     updates: int
     engagement_state: str
     latch_cleared: bool
@@ -91,7 +98,7 @@ class Checkpoint:
     meas_t_ms: np.ndarray  # (M,) int64, vehicle time of each applied reading
     meas_pose: np.ndarray  # (M, 3) north_m, east_m, yaw_deg
     meas_z: np.ndarray  # (M,)
-    meas_est: np.ndarray  # (M, 8) Estimate fields, map_cell as two columns
+    meas_est: np.ndarray  # (M, EST_COLUMNS) Estimate fields, map_cell as two columns
     rejects: dict
     targets_sent: int
     hold_setpoints: int
@@ -100,13 +107,17 @@ class Checkpoint:
 
 
 def _est_row(e: Estimate) -> list[float]:
+    radius = math.nan if e.radius90_m is None else e.radius90_m
     return [e.mean_north_m, e.mean_east_m, float(e.map_cell[0]), float(e.map_cell[1]),
-            e.map_north_m, e.map_east_m, e.radius90_m, e.entropy_nats]  # fmt: skip
+            e.map_north_m, e.map_east_m, radius, e.entropy_nats, e.p_outside, e.p_absent,
+            float(STATUSES.index(e.status))]  # fmt: skip
 
 
 def _est_from_row(r) -> Estimate:
+    radius = None if math.isnan(r[6]) else float(r[6])
     return Estimate(float(r[0]), float(r[1]), (int(r[2]), int(r[3])), float(r[4]), float(r[5]),
-                    float(r[6]), float(r[7]))  # fmt: skip
+                    radius, float(r[7]), float(r[8]), float(r[9]),
+                    STATUSES[int(r[10])])  # fmt: skip
 
 
 def capture(pipeline, config: Config) -> Checkpoint:
@@ -114,7 +125,8 @@ def capture(pipeline, config: Config) -> Checkpoint:
     ms = pipeline.measurements
     return Checkpoint(
         identity=identity(config),
-        log_belief=pipeline.filter.log_belief.copy(),
+        log_joint=pipeline.filter.log_joint.copy(),
+        log_absent=float(pipeline.filter.log_absent),
         updates=pipeline.filter.updates,
         engagement_state=pipeline.engagement.state.value,
         latch_cleared=pipeline.engagement.latch_cleared,
@@ -123,7 +135,8 @@ def capture(pipeline, config: Config) -> Checkpoint:
         meas_pose=np.array([[m.pose.north_m, m.pose.east_m, m.pose.yaw_deg] for m in ms],
                            dtype=np.float64).reshape(-1, 3),
         meas_z=np.array([m.z for m in ms], dtype=np.float64),
-        meas_est=np.array([_est_row(m.estimate) for m in ms], dtype=np.float64).reshape(-1, 8),
+        meas_est=np.array([_est_row(m.estimate) for m in ms],
+                          dtype=np.float64).reshape(-1, EST_COLUMNS),
         rejects=dict(pipeline.rejects),
         targets_sent=pipeline.targets_sent,
         hold_setpoints=pipeline.hold_setpoints,
@@ -136,7 +149,7 @@ def restore(pipeline, ck: Checkpoint) -> None:
     """Put a (checked) checkpoint's state into a fresh pipeline."""
     from onboard.pipeline import Measurement
 
-    pipeline.filter.log_belief = ck.log_belief.copy()
+    pipeline.filter.set_state(ck.log_joint, ck.log_absent)
     pipeline.filter.updates = ck.updates
     state = State(ck.engagement_state)
     if state == State.DISENGAGED:
@@ -181,7 +194,8 @@ def save(path: str | Path, ck: Checkpoint) -> None:
             np.savez(
                 f,
                 header=np.frombuffer(json.dumps(header).encode(), dtype=np.uint8),
-                log_belief=ck.log_belief,
+                log_joint=ck.log_joint,
+                log_absent=np.array(ck.log_absent),
                 meas_t_ms=ck.meas_t_ms,
                 meas_pose=ck.meas_pose,
                 meas_z=ck.meas_z,
@@ -205,25 +219,33 @@ def load(path: str | Path) -> Checkpoint:
     try:
         with np.load(path, allow_pickle=False) as z:
             header = json.loads(bytes(z["header"]).decode())
-            arrays = {k: np.array(z[k]) for k in
-                      ("log_belief", "meas_t_ms", "meas_pose", "meas_z", "meas_est")}  # fmt: skip
+            if isinstance(header, dict) and header.get("format") != FORMAT:
+                arrays = {}
+            else:
+                arrays = {k: np.array(z[k]) for k in
+                          ("log_joint", "log_absent", "meas_t_ms", "meas_pose", "meas_z",
+                           "meas_est")}  # fmt: skip
     except (OSError, ValueError, KeyError, EOFError, UnicodeDecodeError) as e:
         raise CheckpointError("corrupt", f"{path}: {type(e).__name__}: {e}") from None
     except Exception as e:  # zipfile.BadZipFile and friends: anything unreadable is corrupt
         raise CheckpointError("corrupt", f"{path}: {type(e).__name__}: {e}") from None
-    if not isinstance(header, dict) or header.get("format") != FORMAT:
-        raise CheckpointError("corrupt", f"{path}: unknown format {header!r:.80}")
-    lb = arrays["log_belief"]
+    if not isinstance(header, dict) or "format" not in header:
+        raise CheckpointError("corrupt", f"{path}: no format in {header!r:.80}")
+    if header["format"] != FORMAT:
+        raise CheckpointError("mismatch", f"file format {header['format']!r}, this version "
+                                          f"reads {FORMAT}")  # fmt: skip
+    lj, la = arrays["log_joint"], arrays["log_absent"]
     m = len(arrays["meas_t_ms"])
     ok = (
-        lb.ndim == 2
-        and lb.shape[0] == lb.shape[1]
-        and lb.dtype == np.float64
-        and np.all(np.isfinite(lb))
-        and abs(float(np.logaddexp.reduce(lb.ravel()))) < 1e-6
+        lj.ndim == 2
+        and lj.dtype == np.float64
+        and la.shape == ()
+        and np.all(np.isfinite(lj))
+        and not np.isnan(la)
+        and abs(float(np.logaddexp(np.logaddexp.reduce(lj.ravel()), la))) < 1e-6
         and arrays["meas_pose"].shape == (m, 3)
         and arrays["meas_z"].shape == (m,)
-        and arrays["meas_est"].shape == (m, 8)
+        and arrays["meas_est"].shape == (m, EST_COLUMNS)
     )
     if not ok:
         raise CheckpointError("corrupt", f"{path}: arrays fail their checks")
@@ -231,7 +253,8 @@ def load(path: str | Path) -> Checkpoint:
         State(header["engagement_state"])
         return Checkpoint(
             identity=header["identity"],
-            log_belief=lb,
+            log_joint=lj,
+            log_absent=float(la),
             updates=int(header["updates"]),
             engagement_state=header["engagement_state"],
             latch_cleared=bool(header["latch_cleared"]),
@@ -256,9 +279,12 @@ def check(ck: Checkpoint, config: Config) -> None:
     diff = _first_difference(ck.identity, identity(config))
     if diff:
         raise CheckpointError("mismatch", diff)
-    n = config.grid_geometry.n
-    if ck.log_belief.shape != (n, n):
-        raise CheckpointError("mismatch", f"belief shape {ck.log_belief.shape} != ({n}, {n})")
+    from onboard.belief import HistogramFilter
+
+    shape = HistogramFilter.from_config(config.filter, config.grid_geometry,
+                                        config.sensor_for()).shape  # fmt: skip
+    if ck.log_joint.shape != shape:
+        raise CheckpointError("mismatch", f"belief shape {ck.log_joint.shape} != {shape}")
 
 
 def set_aside(path: Path, reason: str) -> Path:
@@ -286,10 +312,10 @@ def load_for(config: Config, directory: str | Path) -> Checkpoint | None:
     return ck
 
 
-def belief_digest(log_belief: np.ndarray) -> str:
-    """Short fingerprint of a log-belief's exact bytes (for logs and tests)."""
-    data = np.ascontiguousarray(log_belief, dtype=np.float64).tobytes()
-    return hashlib.sha256(data).hexdigest()[:16]
+def belief_digest(log_joint: np.ndarray, log_absent: float) -> str:
+    """Short fingerprint of a filter state's exact bytes (for logs and tests)."""
+    data = np.ascontiguousarray(log_joint, dtype=np.float64).tobytes()
+    return hashlib.sha256(data + np.float64(log_absent).tobytes()).hexdigest()[:16]
 
 
 def resume(pipeline, config: Config, directory: str | Path) -> bool:
@@ -301,10 +327,11 @@ def resume(pipeline, config: Config, directory: str | Path) -> bool:
     e = pipeline.filter.estimate()
     log.info(
         "resumed mission %s from %s saved %.1f s ago: %d readings, engagement %s, estimate "
-        "north %.1f m east %.1f m, 90%% radius %.1f m, belief sha256 %s", config.mission_id,
+        "north %.1f m east %.1f m, 90%% radius %s m, belief sha256 %s", config.mission_id,
         Path(directory) / NAME, time.time() - ck.saved_unix_s, len(ck.meas_t_ms),
-        pipeline.engagement.state.value, e.mean_north_m, e.mean_east_m, e.radius90_m,
-        belief_digest(ck.log_belief),
+        pipeline.engagement.state.value, e.mean_north_m, e.mean_east_m,
+        "none" if e.radius90_m is None else f"{e.radius90_m:.1f}",
+        belief_digest(ck.log_joint, ck.log_absent),
     )  # fmt: skip
     return True
 

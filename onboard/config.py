@@ -15,6 +15,7 @@ from typing import Literal
 
 import yaml
 
+from onboard.belief import check_parameters as check_filter_parameters
 from onboard.geometry import GeoOrigin, Grid
 from onboard.sensors import BearingSensor, FovSensor, Sensor
 
@@ -51,14 +52,21 @@ class SensorConfig:
 
 @dataclass(frozen=True)
 class FilterConfig:
+    """The belief's hypotheses (docs/belief.md). Setting ``outside_prior``, ``absent_prior``
+    and ``outlier_weight`` to 0 and ``noise_levels`` to ``[1]`` gives the paper's field-only
+    filter."""
+
     floor: float = 1e-6
     diffusion: float = 0.0
+    outside_prior: float = 0.1
+    absent_prior: float = 0.1
+    outlier_weight: float = 0.05
+    noise_levels: tuple[float, ...] | None = None  # None: the modality's default
+    outside_band_m: float | None = None  # how far past the field outside reaches; half of it
+    warn_p: float = 0.5  # p_outside or p_absent at which there is no estimate and a warning
 
     def __post_init__(self):
-        if not 0.0 <= self.floor < 1.0:
-            raise ValueError(f"floor must be in [0, 1), got {self.floor!r}")
-        if not 0.0 <= self.diffusion < 1.0:
-            raise ValueError(f"diffusion must be in [0, 1), got {self.diffusion!r}")
+        check_filter_parameters(**dataclasses.asdict(self))
 
 
 @dataclass(frozen=True)

@@ -40,8 +40,10 @@ class Sample:
     t_s: float
     north_m: float
     east_m: float
-    radius90_m: float
+    radius90_m: float | None
     entropy_nats: float
+    p_outside: float = 0.0
+    p_absent: float = 0.0
 
 
 @dataclass
@@ -70,6 +72,9 @@ class ReplayResult:
             "modality": p.config.sensor.modality,
             "estimate_ned": [e.mean_north_m, e.mean_east_m],
             "radius90_m": e.radius90_m,
+            "p_outside": e.p_outside,
+            "p_absent": e.p_absent,
+            "status": e.status,
             "flight_s": self.flight_s,
             "measurements": p.applied,
             "targets_sent": self.targets_logged,
@@ -146,7 +151,8 @@ class _Recorder:
         for m in (p.measurements[-new:] if new > 0 else []):
             est = m.estimate
             r.samples.append(Sample(m.time_boot_ms / 1000.0, est.mean_north_m, est.mean_east_m,
-                                    est.radius90_m, est.entropy_nats))  # fmt: skip
+                                    est.radius90_m, est.entropy_nats, est.p_outside,
+                                    est.p_absent))  # fmt: skip
         self._n_before = p.applied
 
 
@@ -182,7 +188,8 @@ def write_report(
         ax1.set_xlabel("vehicle time (s)")
         ax1.set_ylabel("entropy (nats)", color="b")
         ax2 = ax1.twinx()
-        ax2.plot(t, [s.radius90_m for s in result.samples], "r-", label="90 % radius (m)")
+        ax2.plot(t, [np.nan if s.radius90_m is None else s.radius90_m for s in result.samples],
+                 "r-", label="90 % radius (m)")
         ax2.set_ylabel("90 % radius (m)", color="r")
         ax1.set_title("belief over time")
         fig.tight_layout()
@@ -212,8 +219,8 @@ def write_report(
         f"applied, {s['targets_sent']} position targets logged while engaged",
         "- search time after engagement: "
         + (f"{s['flight_s']:.1f} s" if s["flight_s"] is not None else "never engaged"),
-        f"- final estimate: north {s['estimate_ned'][0]:.1f} m, east {s['estimate_ned'][1]:.1f} m"
-        f", 90 % radius {s['radius90_m']:.1f} m, entropy {s['entropy_nats']:.2f} nats",
+        f"- final estimate: {result.pipeline.estimate().describe()}, entropy "
+        f"{s['entropy_nats']:.2f} nats",
     ]
     if emitter_ne is not None:
         lines.append(f"- emitter: north {emitter_ne[0]:.1f} m, east {emitter_ne[1]:.1f} m; "

@@ -18,7 +18,7 @@ the FOV model gives ``p_side``.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Literal
 
 import numpy as np
@@ -39,9 +39,8 @@ class Pose:
     yaw_deg: float = 0.0
 
 
-def _bearings_to_cells(pose: Pose, grid: Grid) -> tuple[np.ndarray, np.ndarray]:
-    """Bearing (deg) from the pose to every cell centre and a co-location mask, shape (n, n)."""
-    north, east = grid.centres_ne_m
+def _bearings_to(pose: Pose, north, east) -> tuple[np.ndarray, np.ndarray]:
+    """Bearing (deg) from the pose to each point and a co-location mask, the points' shape."""
     beta = bearing_deg(pose.north_m, pose.east_m, north, east)
     colocated = np.hypot(north - pose.north_m, east - pose.east_m) < COLOCATED_M
     return beta, colocated
@@ -94,9 +93,21 @@ class BearingSensor:
 
     def log_likelihood(self, z_deg: float, pose: Pose, grid: Grid) -> np.ndarray:
         """``log p(z | pose, target cell)`` for every target cell, shape ``(n, n)``."""
+        return self.log_likelihood_at(z_deg, pose, *grid.centres_ne_m)
+
+    def log_likelihood_at(self, z_deg: float, pose: Pose, north, east) -> np.ndarray:
+        """``log p(z | pose, target at (north, east))`` for arrays of target positions."""
         z = self.validate(z_deg)
-        beta, colocated = _bearings_to_cells(pose, grid)
+        beta, colocated = _bearings_to(pose, north, east)
         return np.log(self.density(z, beta, colocated))
+
+    def log_uniform(self) -> float:
+        """Log-density of a reading that carries no information: uniform over 360 degrees."""
+        return -math.log(360.0)
+
+    def noisier(self, level: float) -> BearingSensor:
+        """The same sensor with ``level`` times the noise (sigma capped at 90 degrees)."""
+        return replace(self, sigma_deg=min(self.sigma_deg * level, 90.0))
 
     # -- discretised measurement (mutual information) -----------------------------------------
 
@@ -189,10 +200,25 @@ class FovSensor:
 
     def log_likelihood(self, z: int, pose: Pose, grid: Grid) -> np.ndarray:
         """``log P(z | pose, target cell)`` for every target cell, shape ``(n, n)``."""
+        return self.log_likelihood_at(z, pose, *grid.centres_ne_m)
+
+    def log_likelihood_at(self, z: int, pose: Pose, north, east) -> np.ndarray:
+        """``log P(z | pose, target at (north, east))`` for arrays of target positions."""
         z = self.validate(z)
-        beta, colocated = _bearings_to_cells(pose, grid)
+        beta, colocated = _bearings_to(pose, north, east)
         p1 = self.p_one(beta, pose.yaw_deg, colocated)
         return np.log(p1 if z == 1 else 1.0 - p1)
+
+    def log_uniform(self) -> float:
+        """Log-probability of a reading that carries no information: a fair coin."""
+        return -math.log(2.0)
+
+    def noisier(self, level: float) -> FovSensor:
+        """The same sectors with ``level`` times less contrast: each probability moves toward
+        ``p_side`` by the factor ``1 / level``."""
+        c = 1.0 / level
+        return replace(self, p_front=self.p_side + c * (self.p_front - self.p_side),
+                       p_back=self.p_side + c * (self.p_back - self.p_side))
 
     def sector_kernels(self, grid: Grid) -> tuple[np.ndarray, np.ndarray]:
         """Indicator kernels of the front and back sectors per heading, each ``(H, 2n-1, 2n-1)``.

@@ -291,15 +291,8 @@ class Service:
             summary = self.summary()
             np.save(self.log_dir / "belief.npy", self.pipeline.filter.belief)
             (self.log_dir / "summary.json").write_text(json.dumps(summary, indent=1))
-            log.info(
-                "stopped: %s",
-                json.dumps(
-                    {
-                        k: summary[k]
-                        for k in ("estimate_ned", "radius90_m", "measurements", "targets_sent")
-                    }
-                ),
-            )
+            log.info("stopped: %s; %s", self.pipeline.estimate().describe(), json.dumps(
+                {k: summary[k] for k in ("measurements", "targets_sent")}))
         return summary
 
     def summary(self) -> dict:
@@ -309,6 +302,9 @@ class Service:
             "modality": self.config.sensor.modality,
             "estimate_ned": [e.mean_north_m, e.mean_east_m],
             "radius90_m": e.radius90_m,
+            "p_outside": e.p_outside,
+            "p_absent": e.p_absent,
+            "status": e.status,
             "entropy_nats": e.entropy_nats,
             "measurements": p.applied,
             # Written to the link (earlier runs of the mission included); the rest were

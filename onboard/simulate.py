@@ -1,10 +1,10 @@
 """Offline search simulator (no MAVLink): planner in the loop, sampled measurements, filter.
 
 One step of ``dt_s`` seconds: the vehicle moves toward the current waypoint within its speed
-and yaw-rate limits (and stays inside the field), measures from its true pose with the sensor
-model, and the belief is updated. The planner is called every ``replan_every`` steps (and
-whenever its waypoints run out); waypoints are consumed one per step, so planners space them
-``dt_s`` apart.
+and yaw-rate limits (and stays inside the field), measures from its true pose (with the sensor
+model, or with ``measure`` when the world differs from the model), and the belief is updated.
+The planner is called every ``replan_every`` steps (and whenever its waypoints run out);
+waypoints are consumed one per step, so planners space them ``dt_s`` apart.
 """
 
 from __future__ import annotations
@@ -79,12 +79,21 @@ def simulate_search(
     *,
     kinematics: Kinematics = Kinematics(),
     replan_every: int = 1,
-    filter_floor: float = 1e-6,
+    filter_config=None,
+    measure: Callable[[Pose, np.random.Generator], object] | None = None,
     record_beliefs: bool = False,
     on_step: Callable[[int, HistogramFilter, Pose], None] | None = None,
 ) -> SearchResult:
-    """Fly ``steps`` measurement steps; ``on_step(k, filter, pose)`` sees each updated belief."""
-    filt = HistogramFilter(grid, sensor, floor=filter_floor)
+    """Fly ``steps`` measurement steps; ``on_step(k, filter, pose)`` sees each updated belief.
+
+    ``filter_config``: a ``FilterConfig`` (default: the paper's field-only filter);
+    ``measure(pose, rng)``: the reading the world gives (default: ``sensor.sample`` toward
+    ``target_ne_m``).
+    """
+    if filter_config is None:
+        filt = HistogramFilter(grid, sensor)
+    else:
+        filt = HistogramFilter.from_config(filter_config, grid, sensor)
     result = SearchResult(target_ne_m=(float(target_ne_m[0]), float(target_ne_m[1])))
     pose = start
     queue: list[Waypoint] = []
@@ -97,7 +106,10 @@ def simulate_search(
             since_plan = 0
         pose = move_toward(pose, queue.pop(0), grid, kinematics)
         since_plan += 1
-        z = sensor.sample(pose, result.target_ne_m, rng)
+        if measure is None:
+            z = sensor.sample(pose, result.target_ne_m, rng)
+        else:
+            z = measure(pose, rng)
         filt.update(z, pose)
         result.poses.append(pose)
         result.measurements.append(z)

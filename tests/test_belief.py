@@ -3,7 +3,14 @@ import math
 import numpy as np
 import pytest
 
-from onboard.belief import HistogramFilter, entropy_nats, estimate, validate_belief
+from onboard.belief import (
+    HistogramFilter,
+    entropy_nats,
+    estimate,
+    outside_points,
+    radius90,
+    validate_belief,
+)
 from onboard.geometry import Grid
 from onboard.sensors import BearingSensor, FovSensor, Pose
 
@@ -71,7 +78,7 @@ def test_never_nan_or_zero_under_adversarial_sequences(rng, sensor):
         f.update(z, pose)
         b = f.belief
         assert np.all(np.isfinite(b)) and b.sum() == pytest.approx(1.0)
-        assert np.all(np.isfinite(f.log_belief))
+        assert np.all(np.isfinite(f.log_joint))
     assert f.estimate().radius90_m > 0
 
 
@@ -92,10 +99,10 @@ def test_one_wild_reading_does_not_lock_out_the_truth(rng):
 def test_bad_bearing_rejected_and_belief_kept(bad):
     f = HistogramFilter(Grid(), BearingSensor())
     f.update(45.0, Pose(10, 10))
-    before = f.log_belief.copy()
+    before = f.log_joint.copy()
     with pytest.raises(ValueError):
         f.update(bad, Pose(20, 20))
-    assert np.array_equal(before, f.log_belief)
+    assert np.array_equal(before, f.log_joint)
 
 
 @pytest.mark.parametrize("bad", [2, -1, 0.5, float("nan"), "1"])
@@ -119,12 +126,13 @@ def test_estimate_on_known_beliefs():
     b[2, 7] = 1.0
     e = estimate(b, grid)
     assert (e.mean_north_m, e.mean_east_m) == (25.0, 75.0)
-    assert e.map_cell == (2, 7) and e.radius90_m == 0.0 and e.entropy_nats == 0.0
+    assert e.map_cell == (2, 7) and e.entropy_nats == 0.0
+    # One cell holding everything: its mass spread over the 10 m square, 4 x 4 sub-points; 90 %
+    # of it needs the corner sub-points, 3/8 of a side from the centre on both axes.
+    assert e.radius90_m == pytest.approx(math.hypot(3.75, 3.75))
     u = np.full((10, 10), 0.01)
     e = estimate(u, grid)
     assert e.entropy_nats == pytest.approx(math.log(100))
-    d = np.hypot(*(c - 50.0 for c in grid.centres_ne_m))
-    assert e.radius90_m == pytest.approx(np.sort(d.ravel())[89])
     assert entropy_nats(u) == pytest.approx(math.log(100))
 
 
@@ -152,3 +160,194 @@ def test_set_belief_and_diffusion():
     assert f.belief[1, 1] == pytest.approx(1.0)
     f.update(45.0, Pose(5.0, 5.0))
     assert f.belief.min() >= 0.1 / 64 * 0.99
+
+
+# -- the open world: outside, absent, noise levels, outliers -----------------------------------
+
+OPEN = dict(outside_prior=0.15, absent_prior=0.1, outlier_weight=0.07, noise_levels=(1.0, 2.0),
+            outside_band_m=40.0)
+
+
+def scalar_likelihood(sensor, z, pose, north, east):
+    """``P(z | emitter at (north, east))`` from the sensor's scalar model."""
+    colocated = math.hypot(north - pose.north_m, east - pose.east_m) < 1e-9
+    beta = math.degrees(math.atan2(east - pose.east_m, north - pose.north_m)) % 360
+    if sensor.modality == "bearing":
+        return float(sensor.density(z, beta, colocated))
+    p1 = float(sensor.p_one(beta, pose.yaw_deg, colocated))
+    return p1 if z == 1 else 1 - p1
+
+
+def reference_open_posterior(f, sensor, readings):
+    """Every hypothesis by hand: prior, then the product of its likelihoods, normalised."""
+    grid = f.grid
+    c = grid.centres_m
+    points = [(c[i], c[j], grid.cell_m) for i in range(grid.n) for j in range(grid.n)]
+    band = OPEN["outside_band_m"]
+    spacing = 2 * grid.cell_m
+    rings = math.ceil(band / spacing)
+    k = 2 * rings + math.ceil(grid.size_m / spacing)
+    axis = [-rings * spacing + (a + 0.5) * spacing for a in range(k)]
+    outside = [(n, e, spacing) for n in axis for e in axis
+               if not (0 < n < grid.size_m and 0 < e < grid.size_m)]
+    levels = OPEN["noise_levels"]
+    field_p = 1 - OPEN["outside_prior"] - OPEN["absent_prior"]
+    u = 1 / 360 if sensor.modality == "bearing" else 0.5
+    w = OPEN["outlier_weight"]
+    post = {}
+    for lev in levels:
+        s = sensor.noisier(lev)
+        for idx, (n, e, _) in enumerate(points + outside):
+            prior = (field_p / (len(levels) * len(points)) if idx < len(points)
+                     else OPEN["outside_prior"] / (len(levels) * len(outside)))
+            lp = math.log(prior)
+            for z, pose in readings:
+                lp += math.log((1 - w) * scalar_likelihood(s, z, pose, n, e) + w * u)
+            post[(lev, idx)] = lp
+    post["absent"] = math.log(OPEN["absent_prior"]) + len(readings) * math.log(u)
+    top = max(post.values())
+    total = sum(math.exp(v - top) for v in post.values())
+    post = {key: math.exp(v - top) / total for key, v in post.items()}
+    cells = np.zeros(grid.n * grid.n)
+    for (_, idx), v in ((key, v) for key, v in post.items() if key != "absent"):
+        if idx < len(points):
+            cells[idx] += v
+    p_out = sum(v for key, v in post.items() if key != "absent" and key[1] >= len(points))
+    by_level = [sum(v for key, v in post.items() if key != "absent" and key[0] == lev)
+                for lev in levels]
+    return (cells.reshape(grid.n, grid.n) / cells.sum(), p_out, post["absent"],
+            np.array(by_level) / sum(by_level), len(outside))
+
+
+@pytest.mark.parametrize("sensor", SENSORS, ids=lambda s: s.modality)
+def test_open_world_update_matches_reference_loop(rng, sensor):
+    grid = Grid(size_m=100.0, n=6)
+    f = HistogramFilter(grid, sensor, floor=0.0, **OPEN)
+    target = rng.uniform(-30, 130, 2)
+    readings = []
+    for _ in range(6):
+        pose = Pose(*rng.uniform(0, 100, 2), rng.uniform(0, 360))
+        z = sensor.sample(pose, target, rng)
+        readings.append((z, pose))
+        f.update(z, pose)
+    cells, p_out, p_abs, levels, n_outside = reference_open_posterior(f, sensor, readings)
+    assert f.shape == (2, 36 + n_outside)
+    assert np.allclose(f.belief, cells, rtol=1e-9, atol=1e-300)
+    assert f.p_outside == pytest.approx(p_out, rel=1e-9, abs=1e-300)
+    assert f.p_absent == pytest.approx(p_abs, rel=1e-9, abs=1e-300)
+    assert np.allclose(f.noise_posterior(), levels, rtol=1e-9)
+    assert f.p_field + f.p_outside + f.p_absent == pytest.approx(1.0)
+
+
+def test_outside_points_ring_the_field():
+    grid = Grid(size_m=100.0, n=10)
+    north, east, spacing = outside_points(grid, 25.0)
+    assert spacing == 20.0
+    inside = (north > 0) & (north < 100) & (east > 0) & (east < 100)
+    assert not inside.any()
+    assert north.min() == pytest.approx(-30.0) and north.max() == pytest.approx(130.0)
+    assert len(north) == 9 * 9 - 5 * 5
+
+
+def test_radius90_matches_a_loop_over_sub_points(rng):
+    for _ in range(5):
+        k = int(rng.integers(1, 30))
+        north, east = rng.uniform(-50, 150, k), rng.uniform(-50, 150, k)
+        size = rng.uniform(1, 20, k)
+        mass = rng.dirichlet(np.ones(k)) * rng.uniform(0.9, 1.0)
+        centre = (float(rng.uniform(0, 100)), float(rng.uniform(0, 100)))
+        subs = []
+        for n, e, c, m in zip(north, east, size, mass, strict=True):
+            for a in range(4):
+                for b in range(4):
+                    sn, se = n + c * ((a + 0.5) / 4 - 0.5), e + c * ((b + 0.5) / 4 - 0.5)
+                    subs.append((math.hypot(sn - centre[0], se - centre[1]), m / 16))
+        subs.sort()
+        acc, want = 0.0, None
+        for d, m in subs:
+            acc += m
+            if acc >= 0.9 - 1e-12:
+                want = d
+                break
+        assert radius90(north, east, size, mass, centre) == pytest.approx(want, rel=1e-12)
+    assert radius90([0.0], [0.0], 1.0, [0.85], (0.0, 0.0)) is None  # 15 % is elsewhere
+
+
+def test_radius90_is_within_an_eighth_of_a_cell_of_the_continuous_one(rng):
+    """Against each square's mass spread finely (64 x 64 sub-points)."""
+    for _ in range(5):
+        k = int(rng.integers(1, 6))
+        north, east = rng.uniform(0, 30, k), rng.uniform(0, 30, k)
+        mass = rng.dirichlet(np.ones(k))
+        centre = (float((mass * north).sum()), float((mass * east).sum()))
+        g = (np.arange(64) + 0.5) / 64 - 0.5
+        sn = (north[:, None, None] + 10 * g[None, :, None]) * np.ones((1, 1, 64))
+        se = (east[:, None, None] + 10 * g[None, None, :]) * np.ones((1, 64, 1))
+        d = np.hypot(sn - centre[0], se - centre[1]).ravel()
+        m = np.repeat(mass / 4096, 4096)
+        order = np.argsort(d)
+        fine = d[order][np.searchsorted(np.cumsum(m[order]), 0.9)]
+        assert abs(radius90(north, east, 10.0, mass, centre) - fine) <= 10.0 / 8
+
+
+def test_an_emitter_beyond_the_edge_is_found_outside(rng):
+    grid = Grid()
+    sensor = BearingSensor()
+    f = HistogramFilter(grid, sensor, outside_prior=0.1, absent_prior=0.1, outlier_weight=0.05)
+    target = (100.0, 260.0)  # 60 m east of the field
+    for k in range(40):
+        pose = Pose(20.0 + 4.0 * k, 150.0)
+        f.update(sensor.sample(pose, target, rng), pose)
+    e = f.estimate()
+    assert e.status == "outside" and e.p_outside > 0.9
+    assert e.mean_east_m > 200.0
+
+
+def test_uniform_readings_are_found_absent(rng):
+    grid = Grid()
+    for sensor in SENSORS:
+        f = HistogramFilter(grid, sensor, outside_prior=0.1, absent_prior=0.1,
+                            outlier_weight=0.05, noise_levels=None)
+        for _ in range(80):
+            pose = Pose(*rng.uniform(0, 200, 2), rng.uniform(0, 360))
+            z = rng.uniform(0, 360) if sensor.modality == "bearing" else int(rng.integers(2))
+            f.update(z, pose)
+        e = f.estimate()
+        assert e.status == "absent" and e.p_absent > 0.9, (sensor.modality, e)
+
+
+def test_a_noisier_sensor_is_learnt(rng):
+    grid = Grid()
+    f = HistogramFilter(grid, BearingSensor(), noise_levels=(1.0, 2.0, 3.0))
+    truth = BearingSensor(sigma_deg=20.0)
+    target = (80.0, 120.0)
+    for _ in range(80):
+        pose = Pose(*rng.uniform(0, 200, 2))
+        f.update(truth.sample(pose, target, rng), pose)
+    assert int(np.argmax(f.noise_posterior())) == 1
+
+
+def test_state_round_trip_and_checks(rng):
+    grid = Grid(n=8)
+    f = HistogramFilter(grid, BearingSensor(), **OPEN)
+    f.update(30.0, Pose(10.0, 10.0))
+    g = HistogramFilter(grid, BearingSensor(), **OPEN)
+    g.set_state(f.log_joint, f.log_absent)
+    assert np.array_equal(g.log_joint, f.log_joint) and g.log_absent == f.log_absent
+    with pytest.raises(ValueError, match="shape"):
+        g.set_state(f.log_joint[:, :-1], f.log_absent)
+    with pytest.raises(ValueError, match="normalised"):
+        g.set_state(f.log_joint + 1.0, f.log_absent)
+
+
+@pytest.mark.parametrize("bad,msg", [
+    (dict(outside_prior=0.6, absent_prior=0.5), "sum below 1"),
+    (dict(outlier_weight=1.0), "outlier_weight"),
+    (dict(noise_levels=(0.5,)), "noise_levels"),
+    (dict(noise_levels=()), "noise_levels"),
+    (dict(outside_prior=0.1, outside_band_m=-1.0), "outside_band_m"),
+    (dict(warn_p=0.0), "warn_p"),
+])
+def test_bad_parameters_are_named(bad, msg):
+    with pytest.raises(ValueError, match=msg):
+        HistogramFilter(Grid(), BearingSensor(), **bad)

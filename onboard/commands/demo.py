@@ -176,6 +176,9 @@ def run(args) -> int:
         "estimate_ned": est,
         "error_m": math.hypot(est[0] - target[0], est[1] - target[1]),
         "radius90_m": s["radius90_m"],
+        "p_outside": s["p_outside"],
+        "p_absent": s["p_absent"],
+        "status": s["status"],
         "flight_s": (now_ms - engaged_ms) / 1000.0,
         "measurements": s["measurements"],
         "targets_sent": s["targets_sent"],
@@ -203,8 +206,13 @@ def run(args) -> int:
         print(
             f"emitter ({target[0]:.1f}, {target[1]:.1f}) m, "
             f"estimate ({est[0]:.1f}, {est[1]:.1f}) m: error {result['error_m']:.1f} m, "
-            f"90% radius {result['radius90_m']:.1f} m after {result['flight_s']:.0f} s, "
+            f"90% radius {_metres(result['radius90_m'])} after {result['flight_s']:.0f} s "
+            f"(p outside {result['p_outside']:.2f}, absent {result['p_absent']:.2f}), "
             f"{result['measurements']} readings, {result['targets_sent']} targets sent; "
             f"picture {args.png}; {kept}"
         )
     return 0
+
+
+def _metres(v: float | None) -> str:
+    return "none" if v is None else f"{v:.1f} m"

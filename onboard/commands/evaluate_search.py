@@ -7,10 +7,27 @@ median and 90th-percentile localisation error (belief mean to emitter) at the en
 until the 90 % radius first falls below 10 m (the budget when it never does), and the median
 planning time per replan (map coefficients included).
 
-``--json`` prints one object per modality, one per line:
-``{"modality": ..., "rows": [{"planner", "maps", "error_m_median", "error_m_p90",
-"time_to_10m_s_median", "plan_ms_median"}, ...]}``. A row whose maps are unavailable (no
-network checkpoint) has null values; the reason goes to stderr and into the report.
+``--scenario S`` flies a world that differs from the filter's model (docs/belief.md):
+
+- ``nominal``: the model's own sensor, an emitter in the field;
+- ``sigma20``: bearing noise 20 degrees where 10 is modelled (bearing only);
+- ``outliers10``: one reading in ten replaced by a uniform one;
+- ``fov-mismatch``: FOV sectors 0.8 / 0.5 / 0.2 where 0.9 / 0.5 / 0.1 are modelled (FOV only);
+- ``outside``: the emitter 30 to 80 m beyond a random edge of the field;
+- ``absent``: no emitter, every reading uniform.
+
+Each row then adds ``coverage90`` (the fraction of readings after the first 10 s at which the
+truth lies inside the reported 90 % disc; a reading with no disc counts as a miss; null for
+``absent``), ``p_outside_final_median``, ``p_absent_final_median``, ``outside_by_60s`` and
+``absent_by_60s`` (searches in which that probability reached 0.9 within 60 s) and
+``false_fixes`` (searches that ever reported a located estimate in the field with a 90 % radius
+under 20 m while the emitter was outside or absent; null otherwise).
+
+``--json`` prints one object per modality (and scenario), one per line:
+``{"modality": ..., "scenario": ..., "rows": [{"planner", "maps", "error_m_median",
+"error_m_p90", "time_to_10m_s_median", "plan_ms_median", ...}, ...]}``. A row whose maps are
+unavailable (no network checkpoint) has null values; the reason goes to stderr and into the
+report. Error and time figures are null for ``absent``.
 """
 
 from __future__ import annotations
@@ -23,6 +40,10 @@ HELP = "benchmark planners (lawnmower, greedy, ergodic x exact/network maps) by 
 log = logging.getLogger(__name__)
 
 RADIUS_TARGET_M = 10.0
+FALSE_FIX_RADIUS_M = 20.0
+SCENARIOS = ("nominal", "sigma20", "outliers10", "fov-mismatch", "outside", "absent")
+# Scenarios that only one modality has.
+ONLY_FOR = {"sigma20": "bearing", "fov-mismatch": "fov"}
 
 # (planner, maps) rows in the order they are reported.
 ROWS = (("lawnmower", "none"), ("greedy", "exact"), ("ergodic", "exact"), ("ergodic", "network"))
@@ -42,6 +63,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--processes", type=int, default=2, help="worker processes (2)")
     p.add_argument("--config", help="YAML configuration (field, grid, sensors, maps.symmetry)")
     p.add_argument("--json", action="store_true", help="print JSON, one object per modality")
+    p.add_argument("--scenario", action="append", choices=SCENARIOS, metavar="S",
+                   help="a world unlike the model: " + ", ".join(SCENARIOS)
+                   + " (repeatable; default nominal)")
+    p.add_argument("--rows", action="append", metavar="PLANNER/MAPS",
+                   help="only these rows, e.g. ergodic/exact (repeatable; default all)")
     p.add_argument("--report", metavar="DIR", help="write Markdown tables and trajectory PNGs")
     p.add_argument(
         "--planner-option",
@@ -123,6 +149,7 @@ def _setup(key):
         mapper = build_mapper(maps, grid, sensor, metric, cfg.maps.symmetry)
         kw = dict(options) if planner == "ergodic" else {}
         _CACHE[key] = (grid, sensor, mapper, make_planner(planner, grid, sensor, mapper, **kw))
+        _CACHE[key + ("filter",)] = cfg.filter
     return _CACHE[key]
 
 
@@ -144,17 +171,87 @@ def scenario(grid, seed: int, index: int):
     return target, random_start(grid, rng)
 
 
+def world(name: str, grid, sensor, seed: int, index: int):
+    """``(target, start, measure)`` of search ``index`` in scenario ``name``; ``measure`` is
+    None when the model's sensor is the truth. Starts (and in-field emitters) are those of
+    ``scenario``, whatever the scenario."""
+    import math
+
+    import numpy as np
+
+    from onboard.sensors import BearingSensor, FovSensor
+
+    target, start = scenario(grid, seed, index)
+    uniform = ((lambda r: float(r.uniform(0.0, 360.0))) if sensor.modality == "bearing"
+               else (lambda r: int(r.integers(2))))  # fmt: skip
+    if name == "outside":
+        r = np.random.default_rng([seed, index, 2])
+        edge, along, beyond = int(r.integers(4)), r.uniform(0, grid.size_m), r.uniform(30, 80)
+        target = [(-beyond, along), (grid.size_m + beyond, along), (along, -beyond),
+                  (along, grid.size_m + beyond)][edge]
+    if name == "absent":
+        return (math.nan, math.nan), start, lambda pose, r: uniform(r)
+    truth = {"sigma20": BearingSensor(sigma_deg=20.0),
+             "fov-mismatch": FovSensor(p_front=0.8, p_side=0.5, p_back=0.2)}.get(name, sensor)
+    if name == "outliers10":
+        return target, start, lambda pose, r: (uniform(r) if r.random() < 0.1
+                                               else truth.sample(pose, target, r))
+    if truth is sensor:
+        return target, start, None
+    return target, start, lambda pose, r: truth.sample(pose, target, r)
+
+
+def search_metrics(res, name: str, grid, steps: int) -> dict:
+    """The scenario figures of one search (module docstring)."""
+    import math
+
+    import numpy as np
+
+    est = res.estimates
+    t = res.target_ne_m
+    absent = name == "absent"
+    outside_truth = not absent and not (0 <= t[0] <= grid.size_m and 0 <= t[1] <= grid.size_m)
+
+    def inside(e):
+        return e.radius90_m is not None and math.hypot(
+            e.mean_north_m - t[0], e.mean_east_m - t[1]) <= e.radius90_m
+
+    def first(cond):
+        k = next((k for k, e in enumerate(est) if cond(e)), None)
+        return None if k is None else float(k + 1)
+
+    ttt = first(lambda e: e.located and e.radius90_m < RADIUS_TARGET_M)
+    after = est[10:]
+    in_field = lambda e: 0 <= e.mean_north_m <= grid.size_m and 0 <= e.mean_east_m <= grid.size_m  # noqa: E731
+    false_fix = None
+    if absent or outside_truth:
+        false_fix = any(e.located and e.radius90_m < FALSE_FIX_RADIUS_M and in_field(e)
+                        for e in est)  # fmt: skip
+    t_out = first(lambda e: e.p_outside >= 0.9)
+    t_abs = first(lambda e: e.p_absent >= 0.9)
+    return {
+        "error_m": None if absent else float(res.errors_m()[-1]),
+        "time_to_10m_s": None if absent else (ttt if ttt is not None else float(steps)),
+        "coverage90": None if absent or not after else float(np.mean([inside(e) for e in after])),
+        "p_outside_final": est[-1].p_outside,
+        "p_absent_final": est[-1].p_absent,
+        "outside_by_60s": t_out is not None and t_out <= 60.0,
+        "absent_by_60s": t_abs is not None and t_abs <= 60.0,
+        "false_fix": false_fix,
+    }
+
+
 def run_one(task):
     """Fly one search; returns summary numbers (and the trajectory when asked)."""
     import numpy as np
 
     from onboard.simulate import simulate_search
 
-    key, seed, index, steps, keep = task
+    key, name, seed, index, steps, keep = task
     grid, sensor, mapper, planner = _setup(key)
     if hasattr(planner, "reset"):
         planner.reset()
-    target, start = scenario(grid, seed, index)
+    target, start, measure = world(name, grid, sensor, seed, index)
     noise = np.random.default_rng([seed, index, 1])
     res = simulate_search(
         grid,
@@ -165,15 +262,11 @@ def run_one(task):
         steps,
         noise,
         replan_every=getattr(planner, "replan_every", 1),
+        filter_config=_CACHE[key + ("filter",)],
+        measure=measure,
         record_beliefs=keep,
     )
-    radius = np.array([e.radius90_m for e in res.estimates])
-    below = np.flatnonzero(radius < RADIUS_TARGET_M)
-    out = {
-        "error_m": float(res.errors_m()[-1]),
-        "time_to_10m_s": float(below[0] + 1) if below.size else float(steps),
-        "plan_ms": [float(v) for v in res.plan_ms],
-    }
+    out = {**search_metrics(res, name, grid, steps), "plan_ms": [float(v) for v in res.plan_ms]}
     if keep:
         belief = res.beliefs[-1]
         info = mapper.map(belief) if mapper is not None else None
@@ -194,24 +287,54 @@ def run_one(task):
 def summarise(results: list[dict]) -> dict:
     import numpy as np
 
-    err = np.array([r["error_m"] for r in results])
-    ttt = np.array([r["time_to_10m_s"] for r in results])
+    def median(key, digits=3):
+        v = [r[key] for r in results if r[key] is not None]
+        return round(float(np.median(v)), digits) if v else None
+
+    err = [r["error_m"] for r in results if r["error_m"] is not None]
     plan = np.concatenate([r["plan_ms"] for r in results]) if results else np.array([])
+    coverage = [r["coverage90"] for r in results if r["coverage90"] is not None]
+    false = [r["false_fix"] for r in results if r["false_fix"] is not None]
     return {
-        "error_m_median": round(float(np.median(err)), 3),
-        "error_m_p90": round(float(np.percentile(err, 90)), 3),
-        "time_to_10m_s_median": round(float(np.median(ttt)), 3),
-        "plan_ms_median": round(float(np.median(plan)), 3),
+        "error_m_median": median("error_m"),
+        "error_m_p90": round(float(np.percentile(err, 90)), 3) if err else None,
+        "time_to_10m_s_median": median("time_to_10m_s"),
+        "plan_ms_median": round(float(np.median(plan)), 3) if plan.size else None,
+        "coverage90": round(float(np.mean(coverage)), 3) if coverage else None,
+        "p_outside_final_median": median("p_outside_final", 4),
+        "p_absent_final_median": median("p_absent_final", 4),
+        "outside_by_60s": sum(r["outside_by_60s"] for r in results),
+        "absent_by_60s": sum(r["absent_by_60s"] for r in results),
+        "false_fixes": sum(false) if false else None,
     }
 
 
-def evaluate_modality(args, modality: str, options: dict, pool) -> tuple[dict, dict]:
+ROW_FIELDS = ("error_m_median", "error_m_p90", "time_to_10m_s_median", "plan_ms_median",
+              "coverage90", "p_outside_final_median", "p_absent_final_median", "outside_by_60s",
+              "absent_by_60s", "false_fixes")
+
+
+def selected_rows(items: list[str] | None) -> tuple[tuple[str, str], ...]:
+    if not items:
+        return ROWS
+    rows = []
+    for item in items:
+        row = tuple(item.split("/", 1))
+        if row not in ROWS:
+            raise SystemExit(f"--rows {item!r}: not one of "
+                             + ", ".join(f"{a}/{b}" for a, b in ROWS))  # fmt: skip
+        rows.append(row)
+    return tuple(rows)
+
+
+def evaluate_modality(args, modality: str, options: dict, pool,
+                      name: str = "nominal") -> tuple[dict, dict]:
     from tqdm import tqdm
 
     metric = args.metric if modality == "bearing" else "mutual"
     rows, traces, notes = [], {}, {}
     keep_n = 3 if args.report else 0
-    for planner, maps in ROWS:
+    for planner, maps in selected_rows(getattr(args, "rows", None)):
         key = (
             modality,
             planner,
@@ -225,45 +348,38 @@ def evaluate_modality(args, modality: str, options: dict, pool) -> tuple[dict, d
         except RuntimeError as e:
             log.warning("%s %s/%s: %s", modality, planner, maps, e)
             notes[(planner, maps)] = str(e)
-            rows.append(
-                {
-                    "planner": planner,
-                    "maps": maps,
-                    "error_m_median": None,
-                    "error_m_p90": None,
-                    "time_to_10m_s_median": None,
-                    "plan_ms_median": None,
-                }
-            )
+            rows.append({"planner": planner, "maps": maps, **dict.fromkeys(ROW_FIELDS)})
             continue
-        tasks = [(key, args.seed, i, args.steps, i < keep_n) for i in range(args.searches)]
+        tasks = [(key, name, args.seed, i, args.steps, i < keep_n) for i in range(args.searches)]
         it = pool.imap(run_one, tasks) if pool is not None else map(run_one, tasks)
         results = list(
             tqdm(
-                it, total=len(tasks), desc=f"{modality} {planner}/{maps}", disable=None, leave=False
+                it, total=len(tasks), desc=f"{modality} {name} {planner}/{maps}", disable=None,
+                leave=False,
             )
         )
         rows.append({"planner": planner, "maps": maps, **summarise(results)})
         traces[(planner, maps)] = [r["trace"] for r in results if "trace" in r]
-    return {"modality": modality, "rows": rows}, {"traces": traces, "notes": notes}
+    table = {"modality": modality, "scenario": name, "rows": rows}
+    return table, {"traces": traces, "notes": notes}
 
 
 def markdown_table(table: dict, notes: dict) -> str:
     def fmt(v):
         return "n/a" if v is None else f"{v:g}"
 
+    name = table.get("scenario", "nominal")
     lines = [
-        f"### {table['modality']}",
+        f"### {table['modality']}" + ("" if name == "nominal" else f", {name}"),
         "",
         "| planner | maps | error median (m) | error p90 (m) | time to 10 m median (s) "
-        "| plan ms median |",
-        "|---|---|---|---|---|---|",
+        "| plan ms median | coverage90 | p outside final | p absent final | outside by 60 s "
+        "| absent by 60 s | false fixes |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in table["rows"]:
-        lines.append(
-            f"| {r['planner']} | {r['maps']} | {fmt(r['error_m_median'])} | {fmt(r['error_m_p90'])}"
-            f" | {fmt(r['time_to_10m_s_median'])} | {fmt(r['plan_ms_median'])} |"
-        )
+        lines.append(f"| {r['planner']} | {r['maps']} | "
+                     + " | ".join(fmt(r[k]) for k in ROW_FIELDS) + " |")  # fmt: skip
     for (planner, maps), why in notes.items():
         lines.append(f"\n{planner}/{maps}: {why}")
     return "\n".join(lines) + "\n"
@@ -327,16 +443,21 @@ def run(args) -> int:
     pool = None
     if args.processes > 1:
         pool = multiprocessing.get_context("spawn").Pool(args.processes, initializer=_worker_init)
+    scenarios = args.scenario or ["nominal"]
     tables = []
     try:
         with threadpool_limits(1):
-            for modality in modalities:
-                table, extra = evaluate_modality(args, modality, options, pool)
-                tables.append((table, extra))
-                if args.json:
-                    print(json.dumps(table), flush=True)
-                else:
-                    print(markdown_table(table, extra["notes"]), flush=True)
+            for name in scenarios:
+                for modality in modalities:
+                    if ONLY_FOR.get(name, modality) != modality:
+                        log.info("scenario %s is for the %s sensor only", name, ONLY_FOR[name])
+                        continue
+                    table, extra = evaluate_modality(args, modality, options, pool, name)
+                    tables.append((table, extra))
+                    if args.json:
+                        print(json.dumps(table), flush=True)
+                    else:
+                        print(markdown_table(table, extra["notes"]), flush=True)
     finally:
         if pool is not None:
             pool.close()
@@ -357,8 +478,10 @@ def run(args) -> int:
         for table, extra in tables:
             text.append(markdown_table(table, extra["notes"]))
             grid, _ = _geometry(args.config, table["modality"])
-            png = f"trajectories_{table['modality']}.png"
-            plot_traces(out / png, table["modality"], extra["traces"], grid)
+            suffix = "" if table["scenario"] == "nominal" else f"_{table['scenario']}"
+            png = f"trajectories_{table['modality']}{suffix}.png"
+            plot_traces(out / png, f"{table['modality']} {table['scenario']}", extra["traces"],
+                        grid)  # fmt: skip
             text.append(f"![{table['modality']} trajectories]({png})\n")
         (out / "search.md").write_text("\n".join(text))
     return 0

@@ -62,11 +62,10 @@ def run(args) -> int:
     if args.json:
         print(json.dumps(summary))
     else:
-        est = summary["estimate_ned"]
         flight = summary["flight_s"]
         print(
             f"{summary['messages']} messages, {summary['measurements']} readings: estimate "
-            f"({est[0]:.1f}, {est[1]:.1f}) m, 90% radius {summary['radius90_m']:.1f} m"
+            f"{result.pipeline.estimate().describe()}"
             + (f", error {summary['error_m']:.1f} m" if "error_m" in summary else "")
             + (f", {flight:.0f} s after engagement" if flight is not None else "")
             + f"; rejects {summary['rejects'] or 'none'}"

@@ -1,6 +1,9 @@
-"""Progress for the ground station and the log: NAMED_VALUE_FLOAT ``EST_N``, ``EST_E``, ``R90``,
-``ENTROPY`` at ``rates.feedback_hz`` and the estimate as STATUSTEXT every
-``rates.statustext_period_s``, both in vehicle time."""
+"""Progress for the ground station and the log: NAMED_VALUE_FLOAT ``EST_N``, ``EST_E``, ``R90``
+(-1 when no disc holds 90 %), ``ENTROPY``, ``P_OUT`` and ``P_ABS`` at ``rates.feedback_hz``, and
+the estimate (or why there is none) as STATUSTEXT every ``rates.statustext_period_s``, both in
+vehicle time. When ``p_outside`` or ``p_absent`` rises past ``filter.warn_p`` a WARNING
+STATUSTEXT says so at once; it is said again only after the probability has fallen below half
+of that."""
 
 from __future__ import annotations
 
@@ -22,6 +25,7 @@ class Feedback:
         self.out = out
         self._next_values_ms = 0
         self._next_text_ms = 0
+        self._warned: set[str] = set()
 
     def tick(self, now: int, estimate: Callable[[], Estimate], readings: int,
              rejects: Counter) -> None:
@@ -31,15 +35,25 @@ class Feedback:
         e = estimate()
         if now >= self._next_values_ms:
             self._next_values_ms = now + int(1000 / rates.feedback_hz)
+            radius = -1.0 if e.radius90_m is None else e.radius90_m
             for name, value in (("EST_N", e.mean_north_m), ("EST_E", e.mean_east_m),
-                                ("R90", e.radius90_m), ("ENTROPY", e.entropy_nats)):  # fmt: skip
+                                ("R90", radius), ("ENTROPY", e.entropy_nats),
+                                ("P_OUT", e.p_outside), ("P_ABS", e.p_absent)):  # fmt: skip
                 self.out.emit(codec.encode_named_float(self.out.mav, now, name, value))
+            self._warn(e)
         if now >= self._next_text_ms:
             self._next_text_ms = now + int(rates.statustext_period_s * 1000)
-            self.out.statustext(
-                f"est N{e.mean_north_m:.0f} E{e.mean_east_m:.0f} r90 {e.radius90_m:.0f}m")
-            log.info(
-                "estimate north %.1f m east %.1f m, 90%% radius %.1f m, entropy %.2f nats, "
-                "%d readings, rejects %s", e.mean_north_m, e.mean_east_m, e.radius90_m,
-                e.entropy_nats, readings, dict(rejects) or "none",
-            )  # fmt: skip
+            self.out.statustext(e.short())
+            log.info("estimate %s, entropy %.2f nats, %d readings, rejects %s", e.describe(),
+                     e.entropy_nats, readings, dict(rejects) or "none")  # fmt: skip
+
+    def _warn(self, e: Estimate) -> None:
+        level = self.config.filter.warn_p
+        for what, p, text in (("outside", e.p_outside, "emitter outside the field?"),
+                              ("absent", e.p_absent, "no emitter as modelled?")):  # fmt: skip
+            if p >= level and what not in self._warned:
+                self._warned.add(what)
+                self.out.statustext(f"{text} p {p:.2f}", codec.mavlink.MAV_SEVERITY_WARNING)
+                log.warning("%s (p %.2f): %s", text, p, e.describe())
+            elif p < level / 2:
+                self._warned.discard(what)

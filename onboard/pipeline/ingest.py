@@ -46,9 +46,8 @@ class Ingest:
     def __init__(self, config: Config, vehicle: VehicleTracker, encoder, rejects: Counter):
         self.config = config
         self.sensor = config.sensor_for()
-        self.filter = HistogramFilter(config.grid_geometry, self.sensor,
-                                      floor=config.filter.floor,
-                                      diffusion=config.filter.diffusion)  # fmt: skip
+        self.filter = HistogramFilter.from_config(config.filter, config.grid_geometry,
+                                                  self.sensor)  # fmt: skip
         self.vehicle = vehicle
         self.rejects = rejects
         self._encoder = encoder

@@ -41,7 +41,8 @@ def test_round_trip_is_exact(tmp_path, config, rng):
     assert not list(tmp_path.glob("*.tmp"))  # renamed into place
     q = Pipeline(config, planner=None)
     assert checkpoint.resume(q, config, tmp_path)
-    assert np.array_equal(q.filter.log_belief, p.filter.log_belief)
+    assert np.array_equal(q.filter.log_joint, p.filter.log_joint)
+    assert q.filter.log_absent == p.filter.log_absent
     assert q.measurements == p.measurements and q.rejects == p.rejects
     assert q.targets_sent == 17 and q.ever_engaged
     # Latched disengaged stays latched: the operator must select the guided mode again.
@@ -120,7 +121,7 @@ def test_corrupt_is_set_aside_with_a_message(tmp_path, config, rng, damage, capl
 def test_non_normalised_belief_is_corrupt(tmp_path, config, rng):
     p = _pipeline(config, rng)
     ck = checkpoint.capture(p, config)
-    ck.log_belief = ck.log_belief + 1.0
+    ck.log_joint = ck.log_joint + 1.0
     checkpoint.save(tmp_path / checkpoint.NAME, ck)
     with pytest.raises(checkpoint.CheckpointError, match="corrupt"):
         checkpoint.load(tmp_path / checkpoint.NAME)

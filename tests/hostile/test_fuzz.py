@@ -87,7 +87,7 @@ def flying_pipeline(modality="bearing", seconds=5) -> tuple[Pipeline, Vehicle, i
 
 
 def assert_valid(p: Pipeline) -> None:
-    assert np.all(np.isfinite(p.filter.log_belief))
+    assert np.all(np.isfinite(p.filter.log_joint))
     validate_belief(p.filter.belief, p.grid.n)
     assert abs(p.filter.belief.sum() - 1.0) < 1e-9
     assert len(p.pending) <= p.config.radio.pending_max

@@ -111,7 +111,8 @@ def test_kill_9_mid_search_then_resume_and_converge(tmp_path):
         assert wait_until(lambda: pat.search(log2.read_text()), 30.0, 0.1), log2.read_text()
         m = pat.search(log2.read_text())
         assert int(m.group(1)) == len(last.meas_t_ms)
-        assert m.group(2) == checkpoint.belief_digest(last.log_belief)  # resumed == last, exactly
+        # The state resumed is the last one saved, exactly.
+        assert m.group(2) == checkpoint.belief_digest(last.log_joint, last.log_absent)
         n0 = len(last.meas_t_ms)
         assert wait_until(lambda: (c := _latest(ck_path)) is not None
                           and len(c.meas_t_ms) >= n0 + 20, 60.0, 0.2), "readings did not go on"

@@ -7,14 +7,8 @@ import pytest
 from onboard.cli import main
 from onboard.commands import evaluate_search as es
 
-KEYS = {
-    "planner",
-    "maps",
-    "error_m_median",
-    "error_m_p90",
-    "time_to_10m_s_median",
-    "plan_ms_median",
-}
+KEYS = {"planner", "maps", *es.ROW_FIELDS}
+NUMBERS = {"error_m_median", "error_m_p90", "time_to_10m_s_median", "plan_ms_median"}
 
 
 def run_json(capsys, *extra):
@@ -42,13 +36,52 @@ def test_json_shape_both_modalities(capsys):
     tables = run_json(capsys, "--seed", "3", "--steps", "4")
     assert [t["modality"] for t in tables] == ["bearing", "fov"]
     for t in tables:
-        assert set(t) == {"modality", "rows"}
+        assert set(t) == {"modality", "scenario", "rows"} and t["scenario"] == "nominal"
         assert [(r["planner"], r["maps"]) for r in t["rows"]] == list(es.ROWS)
         for r in t["rows"]:
             assert set(r) == KEYS
             if r["maps"] != "network":  # network rows are null until checkpoints exist
-                assert all(isinstance(r[k], float) for k in KEYS - {"planner", "maps"})
+                assert all(isinstance(r[k], float) for k in NUMBERS), r
                 assert 0.0 < r["time_to_10m_s_median"] <= 4.0
+                assert r["false_fixes"] is None  # the emitter is in the field
+                assert r["coverage90"] is None  # 4 s of readings, none after the first 10 s
+
+
+def test_scenarios_rows_and_their_figures(capsys):
+    tables = run_json(capsys, "--modality", "fov", "--rows", "lawnmower/none", "--scenario",
+                      "sigma20", "--scenario", "outside", "--scenario", "absent")
+    # sigma20 is a bearing scenario: the FOV run skips it.
+    assert [(t["scenario"], len(t["rows"])) for t in tables] == [("outside", 1), ("absent", 1)]
+    outside, absent = (t["rows"][0] for t in tables)
+    assert isinstance(outside["error_m_median"], float) and outside["false_fixes"] in (0, 1, 2)
+    assert absent["error_m_median"] is None and absent["coverage90"] is None
+    assert absent["false_fixes"] in (0, 1, 2)
+    assert 0.0 <= absent["p_absent_final_median"] <= 1.0
+
+
+def test_worlds_unlike_the_model():
+    import math
+
+    import numpy as np
+
+    from onboard.geometry import Grid
+    from onboard.sensors import BearingSensor, Pose
+
+    g = Grid()
+    sensor = BearingSensor()
+    for i in range(20):
+        (n, e), start, measure = es.world("outside", g, sensor, 0, i)
+        beyond = max(-n, n - g.size_m, -e, e - g.size_m)
+        assert 30.0 <= beyond <= 80.0 and measure is None
+        assert start == es.scenario(g, 0, i)[1]  # the same start as every other scenario
+        target, _, measure = es.world("absent", g, sensor, 0, i)
+        assert math.isnan(target[0]) and 0.0 <= measure(start, np.random.default_rng(i)) < 360
+    # sigma20: the readings' spread is 20 degrees where the model says 10.
+    target, _, measure = es.world("sigma20", g, sensor, 0, 0)
+    rng = np.random.default_rng(7)
+    pose = Pose(target[0] - 50.0, target[1])  # the emitter due north
+    z = np.array([measure(pose, rng) for _ in range(2000)])
+    assert np.std((z + 180) % 360 - 180) == pytest.approx(20.0, rel=0.1)
 
 
 def test_deterministic_from_seed(capsys):
