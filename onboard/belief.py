@@ -13,6 +13,11 @@ normalised. A real search leaves that closed world, so the filter can carry more
 - **outliers**: each reading is, with probability ``outlier_weight``, uniform whatever the
   emitter's position: ``P(z | x) = (1 - w) P_model(z | x) + w u(z)``.
 
+The field's hypotheses are ``subdivision`` x ``subdivision`` squares per cell: a search flies
+within a cell's width of the emitter, where readings resolve far less than a cell, and a
+belief held at the cells' centres then puts all of its probability on one cell, sometimes the
+wrong one beside the emitter. The maps and planners see the sub-cells summed to cells.
+
 With all of these off (the defaults of the class) it is the paper's filter. Each update's
 likelihood is also floored at ``floor`` times its largest value over the located hypotheses, so
 one wild reading cannot lock a hypothesis at zero. The information maps and planners see
@@ -36,9 +41,13 @@ LOG_RANGE = 700.0
 # readings from a sensor with little contrast look like readings with no emitter at all, so it
 # gets a narrower range than the bearing sensor (1.33 takes 0.9 / 0.1 to 0.8 / 0.2).
 DEFAULT_NOISE_LEVELS = {"bearing": (1.0, 1.5, 2.0, 3.0), "fov": (1.0, 1.33)}
-# Sub-points per side of each cell (and outside point) when the 90 % radius is measured: each
-# hypothesis's probability is spread evenly over its square.
+# Points per side of each square when the 90 % radius is measured (each hypothesis's probability
+# spread evenly over its square): at least 4, more while the squares that carry the
+# probability are few, up to RADIUS_POINTS points in all.
 RADIUS_SUBDIVISION = 4
+RADIUS_SUBDIVISION_MAX = 16
+RADIUS_POINTS = 20_000
+MERGE_ABOVE = 1000
 
 
 @dataclass(frozen=True)
@@ -119,14 +128,18 @@ def entropy_nats(belief: np.ndarray) -> float:
     return float(-(p * np.log(p)).sum())
 
 
-def radius90(north, east, size_m, mass, centre, level: float = 0.9) -> float | None:
+def radius90(north, east, size_m, mass, centre, level: float = 0.9,
+             merge=None) -> float | None:
     """Radius of the disc around ``centre`` that holds ``level`` of the probability, each
-    point's ``mass`` spread evenly over its square of side ``size_m`` (``RADIUS_SUBDIVISION``
-    sub-points a side, so exact to within ``size_m / (2 RADIUS_SUBDIVISION)``); None when all
-    the points together hold less than ``level``.
+    point's ``mass`` spread evenly over its square of side ``size_m`` (``radius_subdivision``
+    sub-points a side, so exact to within ``size_m / 8``, and to ``size_m / 32`` for a belief on
+    a few squares); None when all the points together hold less than ``level``.
 
     Points are taken heaviest first until what is left is below 1e-12, so that a converged
-    belief costs a few points, not the whole grid.
+    belief costs a few points, not the whole grid. ``merge`` (optional): a function that
+    returns ``(north, east, size, mass)`` coarser, used when more than ``MERGE_ABOVE`` points
+    carry the probability; a diffuse belief's radius is then measured on its cells, which
+    moves it by less than a cell.
     """
     mass = np.asarray(mass, dtype=float).ravel()
     if mass.sum() < level - 1e-12:
@@ -134,9 +147,11 @@ def radius90(north, east, size_m, mass, centre, level: float = 0.9) -> float | N
     order = np.argsort(mass)[::-1]
     left = mass.sum() - np.cumsum(mass[order])
     keep = order[: int(np.searchsorted(-left, -1e-12)) + 1]
+    if merge is not None and keep.size > MERGE_ABOVE:
+        return radius90(*merge(), centre, level)
     north, east = np.ravel(north)[keep], np.ravel(east)[keep]
     size = np.broadcast_to(np.asarray(size_m, dtype=float), mass.shape)[keep]
-    k = RADIUS_SUBDIVISION
+    k = radius_subdivision(keep.size)
     offsets = (np.arange(k) + 0.5) / k - 0.5  # fractions of a side
     sub_n, sub_e, sub_mass = np.broadcast_arrays(
         north[:, None, None] + size[:, None, None] * offsets[None, :, None],
@@ -148,6 +163,12 @@ def radius90(north, east, size_m, mass, centre, level: float = 0.9) -> float | N
     cum = np.cumsum(sub_mass[by])
     i = min(int(np.searchsorted(cum, level - 1e-12)), dist.size - 1)
     return float(dist[by[i]])
+
+
+def radius_subdivision(squares: int) -> int:
+    """Points per side of each of ``squares`` squares when the 90 % radius is measured."""
+    k = int(math.sqrt(RADIUS_POINTS / max(squares, 1)))
+    return max(RADIUS_SUBDIVISION, min(RADIUS_SUBDIVISION_MAX, k))
 
 
 def estimate(belief: np.ndarray, grid: Grid) -> Estimate:
@@ -187,7 +208,8 @@ def outside_points(grid: Grid, band_m: float) -> tuple[np.ndarray, np.ndarray, f
 
 
 def check_parameters(*, floor, diffusion, outside_prior, absent_prior, outlier_weight,
-                     noise_levels, outside_band_m, warn_p) -> None:
+                     noise_levels, outside_band_m, warn_p, subdivision,
+                     squares=False) -> None:
     """Raise ValueError naming the first filter parameter out of its range."""
     if not 0.0 <= floor < 1.0:
         raise ValueError(f"floor must be in [0, 1), got {floor!r}")
@@ -205,6 +227,9 @@ def check_parameters(*, floor, diffusion, outside_prior, absent_prior, outlier_w
         raise ValueError(f"outside_band_m must be > 0, got {outside_band_m!r}")
     if not 0.0 < warn_p <= 1.0:
         raise ValueError(f"warn_p must be in (0, 1], got {warn_p!r}")
+    if isinstance(subdivision, bool) or not isinstance(subdivision, int) or not (
+            1 <= subdivision <= 8):
+        raise ValueError(f"subdivision must be an integer in [1, 8], got {subdivision!r}")
 
 
 class HistogramFilter:
@@ -226,11 +251,13 @@ class HistogramFilter:
         noise_levels: tuple[float, ...] | None = (1.0,),
         outside_band_m: float | None = None,
         warn_p: float = 0.5,
+        subdivision: int = 1,
+        squares: bool = False,
     ):
         check_parameters(floor=floor, diffusion=diffusion, outside_prior=outside_prior,
                          absent_prior=absent_prior, outlier_weight=outlier_weight,
                          noise_levels=noise_levels, outside_band_m=outside_band_m,
-                         warn_p=warn_p)  # fmt: skip
+                         warn_p=warn_p, subdivision=subdivision)  # fmt: skip
         self.grid = grid
         self.sensor = sensor
         self._log_floor = math.log(floor) if floor > 0 else -math.inf
@@ -241,14 +268,17 @@ class HistogramFilter:
             noise_levels = DEFAULT_NOISE_LEVELS[sensor.modality]
         self.levels = tuple(float(v) for v in noise_levels)
         self.variants = tuple(sensor if v == 1.0 else sensor.noisier(v) for v in self.levels)
-        north, east = (a.ravel() for a in grid.centres_ne_m)
-        sizes = np.full(north.size, grid.cell_m)
+        self.subdivision = subdivision
+        self.squares = squares
+        fine = Grid(size_m=grid.size_m, n=grid.n * subdivision, headings=grid.headings)
+        north, east = (a.ravel() for a in fine.centres_ne_m)
+        sizes = np.full(north.size, fine.cell_m)
+        self.cells = north.size  # the field's hypotheses: sub-cells, row-major over the field
         if outside_prior > 0:
             band = grid.size_m / 2 if outside_band_m is None else outside_band_m
             on, oe, spacing = outside_points(grid, band)
             north, east = np.concatenate([north, on]), np.concatenate([east, oe])
             sizes = np.concatenate([sizes, np.full(on.size, spacing)])
-        self.cells = grid.n * grid.n
         self.points_north_m, self.points_east_m, self.point_size_m = north, east, sizes
         # The prior: field, outside and absent as configured, uniform within each, levels alike.
         field_p = 1.0 - outside_prior - absent_prior
@@ -268,7 +298,8 @@ class HistogramFilter:
         return cls(grid, sensor, floor=config.floor, diffusion=config.diffusion,
                    outside_prior=config.outside_prior, absent_prior=config.absent_prior,
                    outlier_weight=config.outlier_weight, noise_levels=config.noise_levels,
-                   outside_band_m=config.outside_band_m, warn_p=config.warn_p)  # fmt: skip
+                   outside_band_m=config.outside_band_m, warn_p=config.warn_p,
+                   subdivision=config.subdivision, squares=config.squares)  # fmt: skip
 
     # -- state ----------------------------------------------------------------------------------
 
@@ -298,6 +329,8 @@ class HistogramFilter:
         """Put a field belief (n, n) in place: all of the probability in the field, spread over
         the noise levels as the prior spreads it."""
         b = validate_belief(belief, self.grid.n)
+        q = self.subdivision
+        b = np.repeat(np.repeat(b, q, axis=0), q, axis=1) / (q * q)  # even over each cell
         with np.errstate(divide="ignore"):
             log_b = np.log(b).ravel()
         log_b = log_normalise(np.maximum(log_b, log_b.max() - LOG_RANGE))
@@ -317,9 +350,10 @@ class HistogramFilter:
     @property
     def belief(self) -> np.ndarray:
         """The field's cells given that the emitter is in the field, shape (n, n), sums to 1."""
-        log_cells = self._point_log_mass()[: self.cells]
-        b = np.exp(log_normalise(log_cells))
-        return (b / b.sum()).reshape(self.grid.n, self.grid.n)
+        n, q = self.grid.n, self.subdivision
+        log_fine = self._point_log_mass()[: self.cells].reshape(n, q, n, q)
+        b = np.exp(log_normalise(logsumexp(log_fine, axis=(1, 3))))
+        return b / b.sum()
 
     @property
     def p_absent(self) -> float:
@@ -349,8 +383,11 @@ class HistogramFilter:
             raise ValueError(f"pose must be finite, got {pose}")
         if self.sensor.modality == "fov" and not math.isfinite(pose.yaw_deg):
             raise ValueError(f"pose yaw must be finite for the fov sensor, got {pose}")
-        n, e = self.points_north_m, self.points_east_m
-        ll = np.stack([s.log_likelihood_at(z, pose, n, e) for s in self.variants])
+        n, e, size = self.points_north_m, self.points_east_m, self.point_size_m
+        if self.squares:
+            ll = np.stack([s.log_likelihood_square(z, pose, n, e, size) for s in self.variants])
+        else:
+            ll = np.stack([s.log_likelihood_at(z, pose, n, e) for s in self.variants])
         log_u = self.sensor.log_uniform()
         w = self.outlier_weight
         if w > 0:
@@ -386,11 +423,21 @@ class HistogramFilter:
         located = mass.sum()
         n, e = self.points_north_m, self.points_east_m
         mn, me = float((mass * n).sum() / located), float((mass * e).sum() / located)
-        cells = mass[: self.cells]
-        ij = int(np.argmax(cells))
-        i, j = divmod(ij, self.grid.n)
+        n_, q = self.grid.n, self.subdivision
+        cells = mass[: self.cells].reshape(n_, q, n_, q).sum(axis=(1, 3))
+        i, j = divmod(int(np.argmax(cells)), n_)
+        north_c, east_c = self.grid.centres_ne_m
         p_outside = float(mass[self.cells:].sum())
-        radius = radius90(n, e, self.point_size_m, mass, (mn, me))
+
+        def merged():  # the field's sub-cells summed to cells, the outside points as they are
+            return (np.concatenate([north_c.ravel(), n[self.cells:]]),
+                    np.concatenate([east_c.ravel(), e[self.cells:]]),
+                    np.concatenate([np.full(cells.size, self.grid.cell_m),
+                                    self.point_size_m[self.cells:]]),
+                    np.concatenate([cells.ravel(), mass[self.cells:]]))  # fmt: skip
+
+        merge = merged if self.subdivision > 1 else None
+        radius = radius90(n, e, self.point_size_m, mass, (mn, me), merge=merge)
         everything = np.append(mass, p_absent)
         if p_outside >= self.warn_p:
             status = "outside"
@@ -404,8 +451,8 @@ class HistogramFilter:
             mean_north_m=mn,
             mean_east_m=me,
             map_cell=(i, j),
-            map_north_m=float(n[ij]),
-            map_east_m=float(e[ij]),
+            map_north_m=float(north_c[i, j]),
+            map_east_m=float(east_c[i, j]),
             radius90_m=radius,
             entropy_nats=entropy_nats(everything / everything.sum()),
             p_outside=p_outside,

@@ -64,6 +64,8 @@ class FilterConfig:
     noise_levels: tuple[float, ...] | None = None  # None: the modality's default
     outside_band_m: float | None = None  # how far past the field outside reaches; half of it
     warn_p: float = 0.5  # p_outside or p_absent at which there is no estimate and a warning
+    subdivision: int = 3  # the belief's squares per cell side
+    squares: bool = True  # each hypothesis's readings as from its whole square, not its centre
 
     def __post_init__(self):
         check_filter_parameters(**dataclasses.asdict(self))

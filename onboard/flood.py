@@ -3,9 +3,10 @@
 A synthetic engaged vehicle (positions and attitude at 10 Hz, heartbeat at 4 Hz, health at
 2 Hz, stamped with the wall clock as a real autopilot's would be) and a flood of valid-looking
 bearings at ``rate_hz`` are queued as the link and radio threads queue them, and drained as the
-service drains them (at most ``MAX_EVENTS_PER_TICK`` events between two ticks). What matters is
-whether the target stream keeps its 10 Hz: ``max_target_gap_ms``, the longest wall-clock gap
-between two targets while the flood lasts (the target at 10 Hz is 100 ms).
+service drains them (at most ``MAX_EVENTS_PER_TICK`` events, or ``TICK_BUDGET_S`` of work,
+between two ticks). What matters is whether the target stream keeps its 10 Hz:
+``max_target_gap_ms``, the longest wall-clock gap between two targets while the flood lasts
+(the target at 10 Hz is 100 ms).
 """
 
 from __future__ import annotations
@@ -40,7 +41,7 @@ def run_flood(config: Config, rate_hz: float = 5000.0, seconds: float = 3.0,
 
 def _run(config: Config, rate_hz: float, seconds: float, warmup_s: float) -> dict:
     from onboard.pipeline import Pipeline
-    from onboard.service import MAX_EVENTS_PER_TICK
+    from onboard.service import MAX_EVENTS_PER_TICK, TICK_BUDGET_S
 
     cfg = dataclasses.replace(config, sensor=dataclasses.replace(config.sensor,
                                                                  modality="bearing"))
@@ -88,7 +89,10 @@ def _run(config: Config, rate_hz: float, seconds: float, warmup_s: float) -> dic
                        f'{float(rng.uniform(0.0, 360.0)):.2f}}}'
                 queue.append(("udp", body.encode(), time.time()))
             offered += due
+        budget_end = time.monotonic() + TICK_BUDGET_S
         for _ in range(min(len(queue), MAX_EVENTS_PER_TICK)):
+            if time.monotonic() > budget_end:
+                break
             kind, payload, t = queue.popleft()
             if kind == "mav":
                 p.on_mavlink(payload, t)

@@ -77,16 +77,25 @@ class BearingSensor:
 
     # -- continuous likelihood (filter) -------------------------------------------------------
 
-    def density(self, z_deg: float, beta_deg, colocated=None) -> np.ndarray:
+    def density(self, z_deg: float, beta_deg, colocated=None, sigma_deg=None) -> np.ndarray:
         """Wrapped-Gaussian density of ``z`` given true bearing(s) ``beta``, per degree.
 
-        The wrap sum runs over enough periods to be exact to double precision for sigma <= 90.
-        Co-located entries get the uniform density ``1 / 360``.
+        ``sigma_deg`` (broadcast with ``beta``) replaces the sensor's own. The wrap sum runs
+        over enough periods to be exact to double precision for sigma <= 120. Co-located
+        entries get the uniform density ``1 / 360``.
         """
         d = wrap_deg(np.asarray(z_deg, dtype=float) - np.asarray(beta_deg, dtype=float))
-        periods = np.arange(-3, 4)[(slice(None),) + (None,) * np.ndim(d)] * 360.0
-        s = self.sigma_deg
-        dens = np.exp(-0.5 * ((d + periods) / s) ** 2).sum(axis=0) / (s * math.sqrt(2 * math.pi))
+        s = self.sigma_deg if sigma_deg is None else np.asarray(sigma_deg, dtype=float)
+        d, s = np.broadcast_arrays(d, s)
+        # |d| <= 180: the periods -1..1 hold all but e^-81 of the smallest term for sigma <= 40;
+        # wider ones take -3..3.
+        total = sum(np.exp(-0.5 * ((d + 360.0 * k) / s) ** 2) for k in (-1, 0, 1))
+        wide = s > 40.0
+        if np.any(wide):
+            dw, sw = d[wide], s[wide]
+            total = np.array(total, dtype=float)
+            total[wide] += sum(np.exp(-0.5 * ((dw + 360.0 * k) / sw) ** 2) for k in (-3, -2, 2, 3))
+        dens = total / (s * math.sqrt(2 * math.pi))
         if colocated is not None:
             dens = np.where(colocated, 1.0 / 360.0, dens)
         return dens
@@ -100,6 +109,19 @@ class BearingSensor:
         z = self.validate(z_deg)
         beta, colocated = _bearings_to(pose, north, east)
         return np.log(self.density(z, beta, colocated))
+
+    def log_likelihood_square(self, z_deg: float, pose: Pose, north, east, size_m) -> np.ndarray:
+        """``log p(z | pose, target spread evenly over the square of side size_m centred at
+        (north, east))``, approximately: the square's own angular spread, ``size / (sqrt(12)
+        d)`` radians at distance ``d``, is added in quadrature to the noise (sigma at most 120
+        degrees; a pose inside a square reads it as uniform)."""
+        z = self.validate(z_deg)
+        beta, colocated = _bearings_to(pose, north, east)
+        d = np.hypot(np.asarray(north) - pose.north_m, np.asarray(east) - pose.east_m)
+        inside = d < 0.5 * np.asarray(size_m)
+        spread = np.degrees(np.asarray(size_m) / (math.sqrt(12.0) * np.maximum(d, 1e-9)))
+        sigma = np.minimum(np.hypot(self.sigma_deg, spread), 120.0)
+        return np.log(self.density(z, beta, colocated | inside, sigma))
 
     def log_uniform(self) -> float:
         """Log-density of a reading that carries no information: uniform over 360 degrees."""
@@ -207,6 +229,20 @@ class FovSensor:
         z = self.validate(z)
         beta, colocated = _bearings_to(pose, north, east)
         p1 = self.p_one(beta, pose.yaw_deg, colocated)
+        return np.log(p1 if z == 1 else 1.0 - p1)
+
+    def log_likelihood_square(self, z: int, pose: Pose, north, east, size_m,
+                              points: int = 2) -> np.ndarray:
+        """``log P(z | pose, target spread evenly over the square of side size_m centred at
+        (north, east))``: the mean of ``P`` over ``points`` x ``points`` points of the
+        square."""
+        z = self.validate(z)
+        f = (np.arange(points) + 0.5) / points - 0.5
+        fn, fe = (a.ravel()[:, None] for a in np.meshgrid(f, f, indexing="ij"))
+        size = np.asarray(size_m, dtype=float)
+        beta, colocated = _bearings_to(pose, np.asarray(north) + fn * size,
+                                       np.asarray(east) + fe * size)  # fmt: skip
+        p1 = self.p_one(beta, pose.yaw_deg, colocated).mean(axis=0)
         return np.log(p1 if z == 1 else 1.0 - p1)
 
     def log_uniform(self) -> float:

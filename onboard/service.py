@@ -37,8 +37,11 @@ from onboard.radio.udp import UdpRadioSource
 
 log = logging.getLogger("onboard.service")
 
-# Queued events handled between two ticks of the pipeline, at most.
+# Queued events handled between two ticks of the pipeline, at most, and the work (s) after
+# which the next tick comes first whatever is queued: a reading costs milliseconds of belief
+# update on a small computer, and the targets and safety checks must keep their rate.
 MAX_EVENTS_PER_TICK = 200
+TICK_BUDGET_S = 0.03
 
 
 def build_mapper(config: Config):
@@ -226,7 +229,10 @@ class Service:
                 yield self._events_queue.get(timeout=0.002)
                 # Bounded work between ticks: under a flood, targets and safety checks keep
                 # their rate (the rest of the queue waits for the next pass).
+                budget_end = time.monotonic() + TICK_BUDGET_S
                 for _ in range(MAX_EVENTS_PER_TICK):
+                    if time.monotonic() > budget_end:
+                        break
                     yield self._events_queue.get_nowait()
             except queue.Empty:
                 pass

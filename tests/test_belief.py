@@ -9,6 +9,7 @@ from onboard.belief import (
     estimate,
     outside_points,
     radius90,
+    radius_subdivision,
     validate_belief,
 )
 from onboard.geometry import Grid
@@ -127,9 +128,9 @@ def test_estimate_on_known_beliefs():
     e = estimate(b, grid)
     assert (e.mean_north_m, e.mean_east_m) == (25.0, 75.0)
     assert e.map_cell == (2, 7) and e.entropy_nats == 0.0
-    # One cell holding everything: its mass spread over the 10 m square, 4 x 4 sub-points; 90 %
-    # of it needs the corner sub-points, 3/8 of a side from the centre on both axes.
-    assert e.radius90_m == pytest.approx(math.hypot(3.75, 3.75))
+    # One cell holding everything: its mass spread over the 10 m square (16 x 16 points); the
+    # disc that holds 90 % of a square's area has a radius of 0.5575 of its side.
+    assert e.radius90_m == pytest.approx(5.575, abs=10.0 / 32)
     u = np.full((10, 10), 0.01)
     e = estimate(u, grid)
     assert e.entropy_nats == pytest.approx(math.log(100))
@@ -165,7 +166,7 @@ def test_set_belief_and_diffusion():
 # -- the open world: outside, absent, noise levels, outliers -----------------------------------
 
 OPEN = dict(outside_prior=0.15, absent_prior=0.1, outlier_weight=0.07, noise_levels=(1.0, 2.0),
-            outside_band_m=40.0)
+            outside_band_m=40.0, subdivision=2, squares=True)
 
 
 def scalar_likelihood(sensor, z, pose, north, east):
@@ -178,11 +179,29 @@ def scalar_likelihood(sensor, z, pose, north, east):
     return p1 if z == 1 else 1 - p1
 
 
+def scalar_square_likelihood(sensor, z, pose, north, east, size):
+    """The reading's probability from a square's emitter, as ``log_likelihood_square`` has it
+    (docs/belief.md): FOV averaged over 2 x 2 points, bearing with the square's spread."""
+    if sensor.modality == "fov":
+        return sum(scalar_likelihood(sensor, z, pose, north + a * size, east + b * size)
+                   for a in (-0.25, 0.25) for b in (-0.25, 0.25)) / 4
+    d = math.hypot(north - pose.north_m, east - pose.east_m)
+    if d < size / 2:
+        return 1 / 360
+    sigma = min(math.hypot(sensor.sigma_deg, math.degrees(size / (math.sqrt(12) * d))), 120.0)
+    beta = math.degrees(math.atan2(east - pose.east_m, north - pose.north_m))
+    w = (z - beta + 180) % 360 - 180
+    return sum(math.exp(-0.5 * ((w + 360 * j) / sigma) ** 2)
+               for j in range(-3, 4)) / (sigma * math.sqrt(2 * math.pi))
+
+
 def reference_open_posterior(f, sensor, readings):
     """Every hypothesis by hand: prior, then the product of its likelihoods, normalised."""
     grid = f.grid
-    c = grid.centres_m
-    points = [(c[i], c[j], grid.cell_m) for i in range(grid.n) for j in range(grid.n)]
+    q = OPEN["subdivision"]
+    fine = grid.cell_m / q
+    c = [(i + 0.5) * fine for i in range(grid.n * q)]
+    points = [(a, b, fine) for a in c for b in c]
     band = OPEN["outside_band_m"]
     spacing = 2 * grid.cell_m
     rings = math.ceil(band / spacing)
@@ -197,25 +216,27 @@ def reference_open_posterior(f, sensor, readings):
     post = {}
     for lev in levels:
         s = sensor.noisier(lev)
-        for idx, (n, e, _) in enumerate(points + outside):
+        for idx, (n, e, size) in enumerate(points + outside):
             prior = (field_p / (len(levels) * len(points)) if idx < len(points)
                      else OPEN["outside_prior"] / (len(levels) * len(outside)))
             lp = math.log(prior)
             for z, pose in readings:
-                lp += math.log((1 - w) * scalar_likelihood(s, z, pose, n, e) + w * u)
+                lik = scalar_square_likelihood(s, z, pose, n, e, size)
+                lp += math.log((1 - w) * lik + w * u)
             post[(lev, idx)] = lp
     post["absent"] = math.log(OPEN["absent_prior"]) + len(readings) * math.log(u)
     top = max(post.values())
     total = sum(math.exp(v - top) for v in post.values())
     post = {key: math.exp(v - top) / total for key, v in post.items()}
-    cells = np.zeros(grid.n * grid.n)
+    cells = np.zeros((grid.n, grid.n))
     for (_, idx), v in ((key, v) for key, v in post.items() if key != "absent"):
-        if idx < len(points):
-            cells[idx] += v
+        if idx < len(points):  # a sub-cell: its cell holds it
+            i, j = divmod(idx, grid.n * q)
+            cells[i // q, j // q] += v
     p_out = sum(v for key, v in post.items() if key != "absent" and key[1] >= len(points))
     by_level = [sum(v for key, v in post.items() if key != "absent" and key[0] == lev)
                 for lev in levels]
-    return (cells.reshape(grid.n, grid.n) / cells.sum(), p_out, post["absent"],
+    return (cells / cells.sum(), p_out, post["absent"],
             np.array(by_level) / sum(by_level), len(outside))
 
 
@@ -231,7 +252,7 @@ def test_open_world_update_matches_reference_loop(rng, sensor):
         readings.append((z, pose))
         f.update(z, pose)
     cells, p_out, p_abs, levels, n_outside = reference_open_posterior(f, sensor, readings)
-    assert f.shape == (2, 36 + n_outside)
+    assert f.shape == (2, 36 * 4 + n_outside)
     assert np.allclose(f.belief, cells, rtol=1e-9, atol=1e-300)
     assert f.p_outside == pytest.approx(p_out, rel=1e-9, abs=1e-300)
     assert f.p_absent == pytest.approx(p_abs, rel=1e-9, abs=1e-300)
@@ -257,11 +278,12 @@ def test_radius90_matches_a_loop_over_sub_points(rng):
         mass = rng.dirichlet(np.ones(k)) * rng.uniform(0.9, 1.0)
         centre = (float(rng.uniform(0, 100)), float(rng.uniform(0, 100)))
         subs = []
+        q = radius_subdivision(k)  # 16 a side for so few squares
         for n, e, c, m in zip(north, east, size, mass, strict=True):
-            for a in range(4):
-                for b in range(4):
-                    sn, se = n + c * ((a + 0.5) / 4 - 0.5), e + c * ((b + 0.5) / 4 - 0.5)
-                    subs.append((math.hypot(sn - centre[0], se - centre[1]), m / 16))
+            for a in range(q):
+                for b in range(q):
+                    sn, se = n + c * ((a + 0.5) / q - 0.5), e + c * ((b + 0.5) / q - 0.5)
+                    subs.append((math.hypot(sn - centre[0], se - centre[1]), m / q**2))
         subs.sort()
         acc, want = 0.0, None
         for d, m in subs:
@@ -273,7 +295,7 @@ def test_radius90_matches_a_loop_over_sub_points(rng):
     assert radius90([0.0], [0.0], 1.0, [0.85], (0.0, 0.0)) is None  # 15 % is elsewhere
 
 
-def test_radius90_is_within_an_eighth_of_a_cell_of_the_continuous_one(rng):
+def test_radius90_is_within_a_32nd_of_a_square_of_the_continuous_one(rng):
     """Against each square's mass spread finely (64 x 64 sub-points)."""
     for _ in range(5):
         k = int(rng.integers(1, 6))
@@ -287,7 +309,7 @@ def test_radius90_is_within_an_eighth_of_a_cell_of_the_continuous_one(rng):
         m = np.repeat(mass / 4096, 4096)
         order = np.argsort(d)
         fine = d[order][np.searchsorted(np.cumsum(m[order]), 0.9)]
-        assert abs(radius90(north, east, 10.0, mass, centre) - fine) <= 10.0 / 8
+        assert abs(radius90(north, east, 10.0, mass, centre) - fine) <= 10.0 / 32
 
 
 def test_an_emitter_beyond_the_edge_is_found_outside(rng):
@@ -351,3 +373,34 @@ def test_state_round_trip_and_checks(rng):
 def test_bad_parameters_are_named(bad, msg):
     with pytest.raises(ValueError, match=msg):
         HistogramFilter(Grid(), BearingSensor(), **bad)
+
+
+def test_bearing_density_matches_the_full_wrap_sum(rng):
+    """Three periods for sigma up to 40 degrees, seven beyond: the same as seven everywhere."""
+    s = BearingSensor()
+    z = float(rng.uniform(0, 360))
+    beta = rng.uniform(0, 360, 500)
+    sigma = rng.uniform(1, 120, 500)
+    d = (z - beta + 180) % 360 - 180
+    want = sum(np.exp(-0.5 * ((d + 360 * k) / sigma) ** 2) for k in range(-3, 4))
+    want /= sigma * math.sqrt(2 * math.pi)
+    assert np.allclose(s.density(z, beta, sigma_deg=sigma), want, rtol=1e-14, atol=0)
+
+
+def test_square_likelihoods_against_loops_over_the_square(rng):
+    """FOV: the mean over 2 x 2 points of each square; bearing: the square's angular spread
+    added to the noise."""
+    fov, bearing = FovSensor(), BearingSensor()
+    north, east = rng.uniform(0, 50, 40), rng.uniform(0, 50, 40)
+    size = rng.uniform(0.5, 5, 40)
+    pose = Pose(*rng.uniform(0, 50, 2), rng.uniform(0, 360))
+    for z in (0, 1):
+        got = fov.log_likelihood_square(z, pose, north, east, size)
+        for k in range(40):
+            want = scalar_square_likelihood(fov, z, pose, north[k], east[k], size[k])
+            assert got[k] == pytest.approx(math.log(want), rel=1e-12)
+    z = float(rng.uniform(0, 360))
+    got = bearing.log_likelihood_square(z, pose, north, east, size)
+    for k in range(40):
+        want = scalar_square_likelihood(bearing, z, pose, north[k], east[k], size[k])
+        assert got[k] == pytest.approx(math.log(want), rel=1e-12)
