@@ -19,9 +19,18 @@ sensor:
   bearing: {sigma_deg: 10.0, bins: 36}
   fov: {p_front: 0.9, p_side: 0.5, p_back: 0.1, front_deg: 60.0, back_deg: 120.0}
 
-filter:
+filter:                        # docs/belief.md
   floor: 1.0e-6                # a reading's likelihood is floored at this times its maximum
-  diffusion: 0.0               # uniform mass mixed back in per reading (moving emitter)
+  diffusion: 0.0               # prior mixed back in per reading (moving emitter)
+  outside_prior: 0.2           # the emitter beyond the field (a ring of positions)
+  absent_prior: 0.2            # no emitter the sensor model describes (uniform readings)
+  outlier_weight: 0.05         # a reading is anything with this probability
+  noise_levels: null           # the sensor may be this many times noisier (null: bearing
+                               # [1, 1.5, 2, 3], FOV [1, 1.33])
+  outside_band_m: null         # how far the outside ring reaches (null: half the field)
+  warn_p: 0.5                  # p_outside or p_absent from which there is no estimate
+  subdivision: 3               # squares per cell side
+  squares: true                # readings as from each whole square, not its centre
 
 fourier: {r2_order: 5, se2_order: 17}
 

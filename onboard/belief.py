@@ -30,7 +30,6 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.special import logsumexp
 
 from onboard.geometry import Grid
 from onboard.sensors import Pose, Sensor
@@ -100,6 +99,15 @@ class Estimate:
         if self.radius90_m is None:
             return f"no est yet N{self.mean_north_m:.0f} E{self.mean_east_m:.0f}"
         return f"est N{self.mean_north_m:.0f} E{self.mean_east_m:.0f} r90 {self.radius90_m:.0f}m"
+
+
+def logsumexp(a: np.ndarray, axis=None):
+    """``log(sum(exp(a)))`` over ``axis``, without overflow (``a`` finite or -inf)."""
+    m = np.max(a, axis=axis, keepdims=True)
+    m = np.where(np.isfinite(m), m, 0.0)
+    with np.errstate(divide="ignore"):
+        out = np.log(np.sum(np.exp(a - m), axis=axis, keepdims=True)) + m
+    return out.item() if axis is None else np.squeeze(out, axis=axis)
 
 
 def validate_belief(belief: np.ndarray, n: int | None = None) -> np.ndarray:
@@ -385,7 +393,8 @@ class HistogramFilter:
             raise ValueError(f"pose yaw must be finite for the fov sensor, got {pose}")
         n, e, size = self.points_north_m, self.points_east_m, self.point_size_m
         if self.squares:
-            ll = np.stack([s.log_likelihood_square(z, pose, n, e, size) for s in self.variants])
+            view = self.sensor.square_view(pose, n, e, size)  # the geometry, once for all levels
+            ll = np.stack([s.log_likelihood_view(z, view) for s in self.variants])
         else:
             ll = np.stack([s.log_likelihood_at(z, pose, n, e) for s in self.variants])
         log_u = self.sensor.log_uniform()

@@ -58,8 +58,8 @@ class FilterConfig:
 
     floor: float = 1e-6
     diffusion: float = 0.0
-    outside_prior: float = 0.1
-    absent_prior: float = 0.1
+    outside_prior: float = 0.2
+    absent_prior: float = 0.2
     outlier_weight: float = 0.05
     noise_levels: tuple[float, ...] | None = None  # None: the modality's default
     outside_band_m: float | None = None  # how far past the field outside reaches; half of it

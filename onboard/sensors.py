@@ -115,13 +115,23 @@ class BearingSensor:
         (north, east))``, approximately: the square's own angular spread, ``size / (sqrt(12)
         d)`` radians at distance ``d``, is added in quadrature to the noise (sigma at most 120
         degrees; a pose inside a square reads it as uniform)."""
-        z = self.validate(z_deg)
+        return self.log_likelihood_view(z_deg, self.square_view(pose, north, east, size_m))
+
+    @staticmethod
+    def square_view(pose: Pose, north, east, size_m) -> tuple:
+        """What ``log_likelihood_view`` needs of the squares seen from a pose, shared by every
+        noise level: the bearings, the squares read as uniform, their angular spreads."""
         beta, colocated = _bearings_to(pose, north, east)
         d = np.hypot(np.asarray(north) - pose.north_m, np.asarray(east) - pose.east_m)
-        inside = d < 0.5 * np.asarray(size_m)
-        spread = np.degrees(np.asarray(size_m) / (math.sqrt(12.0) * np.maximum(d, 1e-9)))
+        size = np.asarray(size_m, dtype=float)
+        spread = np.degrees(size / (math.sqrt(12.0) * np.maximum(d, 1e-9)))
+        return beta, colocated | (d < 0.5 * size), spread
+
+    def log_likelihood_view(self, z_deg: float, view: tuple) -> np.ndarray:
+        z = self.validate(z_deg)
+        beta, uniform, spread = view
         sigma = np.minimum(np.hypot(self.sigma_deg, spread), 120.0)
-        return np.log(self.density(z, beta, colocated | inside, sigma))
+        return np.log(self.density(z, beta, uniform, sigma))
 
     def log_uniform(self) -> float:
         """Log-density of a reading that carries no information: uniform over 360 degrees."""
@@ -231,18 +241,29 @@ class FovSensor:
         p1 = self.p_one(beta, pose.yaw_deg, colocated)
         return np.log(p1 if z == 1 else 1.0 - p1)
 
-    def log_likelihood_square(self, z: int, pose: Pose, north, east, size_m,
-                              points: int = 2) -> np.ndarray:
+    def log_likelihood_square(self, z: int, pose: Pose, north, east, size_m) -> np.ndarray:
         """``log P(z | pose, target spread evenly over the square of side size_m centred at
-        (north, east))``: the mean of ``P`` over ``points`` x ``points`` points of the
-        square."""
-        z = self.validate(z)
+        (north, east))``: the mean of ``P`` over 2 x 2 points of the square."""
+        return self.log_likelihood_view(z, self.square_view(pose, north, east, size_m))
+
+    def square_view(self, pose: Pose, north, east, size_m, points: int = 2) -> tuple:
+        """What ``log_likelihood_view`` needs of the squares seen from a pose, shared by every
+        noise level: the fractions of each square's ``points`` x ``points`` points in the
+        front and in the back sector (co-located points are in neither)."""
         f = (np.arange(points) + 0.5) / points - 0.5
         fn, fe = (a.ravel()[:, None] for a in np.meshgrid(f, f, indexing="ij"))
         size = np.asarray(size_m, dtype=float)
         beta, colocated = _bearings_to(pose, np.asarray(north) + fn * size,
                                        np.asarray(east) + fe * size)  # fmt: skip
-        p1 = self.p_one(beta, pose.yaw_deg, colocated).mean(axis=0)
+        rel = np.abs(wrap_deg(beta - pose.yaw_deg))
+        front = ((rel <= self.front_deg) & ~colocated).mean(axis=0)
+        back = ((rel >= self.back_deg) & ~colocated).mean(axis=0)
+        return front, back
+
+    def log_likelihood_view(self, z: int, view: tuple) -> np.ndarray:
+        z = self.validate(z)
+        front, back = view
+        p1 = self.p_front * front + self.p_back * back + self.p_side * (1.0 - front - back)
         return np.log(p1 if z == 1 else 1.0 - p1)
 
     def log_uniform(self) -> float:

@@ -404,3 +404,15 @@ def test_square_likelihoods_against_loops_over_the_square(rng):
     for k in range(40):
         want = scalar_square_likelihood(bearing, z, pose, north[k], east[k], size[k])
         assert got[k] == pytest.approx(math.log(want), rel=1e-12)
+
+
+def test_logsumexp_matches_scipy(rng):
+    from scipy.special import logsumexp as reference
+
+    from onboard.belief import logsumexp
+
+    a = rng.normal(0, 300, (4, 50))
+    a[0, :3] = -np.inf
+    assert logsumexp(a) == pytest.approx(reference(a), rel=1e-14)
+    for axis in (0, 1, (0, 1)):
+        assert np.allclose(logsumexp(a, axis=axis), reference(a, axis=axis), rtol=1e-14)

@@ -65,14 +65,15 @@ def core_stages(config):
 
     def filter_setup(sensor, z):
         def setup():
-            f = HistogramFilter(grid, sensor, floor=config.filter.floor)
+            f = HistogramFilter.from_config(config.filter, grid, sensor)
             return f, z, Pose(0.3 * grid.size_m, 0.6 * grid.size_m, 40.0)
 
         return setup
 
-    def filter_step(inp):
+    def filter_step(inp):  # what a reading costs the service: the update and the estimate
         f, z, pose = inp
         f.update(z, pose)
+        f.estimate()
         if f.updates > 50:
             f.reset()
 
@@ -230,7 +231,7 @@ def cycle_stages(config):
             grid, sensor = cfg.grid_geometry, cfg.sensor_for()
             mapper = build_mapper(cfg)
             planner = build_planner(cfg, mapper)
-            f = HistogramFilter(grid, sensor)
+            f = HistogramFilter.from_config(cfg.filter, grid, sensor)
             rng = np.random.default_rng(0)
             target = (0.7 * grid.size_m, 0.4 * grid.size_m)
             pose = Pose(0.3 * grid.size_m, 0.3 * grid.size_m, 30.0)

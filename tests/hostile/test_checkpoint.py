@@ -125,3 +125,29 @@ def test_non_normalised_belief_is_corrupt(tmp_path, config, rng):
     checkpoint.save(tmp_path / checkpoint.NAME, ck)
     with pytest.raises(checkpoint.CheckpointError, match="corrupt"):
         checkpoint.load(tmp_path / checkpoint.NAME)
+
+
+def test_a_checkpoint_of_the_field_only_format_is_set_aside(tmp_path, config, caplog):
+    """Format 1 held a field-only belief; this version's belief has more hypotheses."""
+    n = config.grid_geometry.n
+    header = {"format": 1, "identity": checkpoint.identity(config)}
+    np.savez(tmp_path / checkpoint.NAME,
+             header=np.frombuffer(json.dumps(header).encode(), dtype=np.uint8),
+             log_belief=np.full((n, n), -2 * np.log(n)))  # fmt: skip
+    q = Pipeline(config, planner=None)
+    with caplog.at_level(logging.WARNING, logger="onboard.service"):
+        assert not checkpoint.resume(q, config, tmp_path)
+    assert "file format 1, this version reads 2" in caplog.text
+    assert len(list(tmp_path.glob(f"{checkpoint.NAME}.mismatch-*"))) == 1
+
+
+def test_the_open_world_state_round_trips(tmp_path, config, rng):
+    p = _pipeline(config, rng)
+    p.filter.update(float(rng.uniform(0, 360)), Pose(-5.0, 210.0))  # outside the field
+    assert p.filter.p_outside > 0 and p.filter.p_absent > 0
+    checkpoint.save(tmp_path / checkpoint.NAME, checkpoint.capture(p, config))
+    q = Pipeline(config, planner=None)
+    assert checkpoint.resume(q, config, tmp_path)
+    assert q.filter.p_outside == p.filter.p_outside and q.filter.p_absent == p.filter.p_absent
+    assert q.estimate() == p.estimate()
+    assert [m.estimate for m in q.measurements] == [m.estimate for m in p.measurements]

@@ -1,0 +1,58 @@
+"""What the ground station hears about the open world: P_OUT and P_ABS, no estimate while
+either is high, and one WARNING when either rises past ``filter.warn_p``."""
+
+from __future__ import annotations
+
+from collections import Counter
+
+from onboard.belief import Estimate
+from onboard.config import Config
+from onboard.mavlink.codec import mavlink
+from onboard.pipeline.feedback import Feedback
+from onboard.pipeline.output import Output
+
+
+def estimate(p_outside=0.0, p_absent=0.0, status="located", radius=3.2) -> Estimate:
+    return Estimate(120.0, 40.0, (16, 5), 117.9, 39.3, radius, 2.0, p_outside, p_absent, status)
+
+
+def run(estimates) -> list:
+    sent = []
+    fb = Feedback(Config(), Output(1, lambda m, **kw: sent.append(m)))
+    for k, e in enumerate(estimates):
+        fb.tick(1000 * k, lambda e=e: e, 10, Counter())
+    return sent
+
+
+def named(sent, name):
+    return [m.value for m in sent if m.get_type() == "NAMED_VALUE_FLOAT" and m.name == name]
+
+
+def warnings(sent):
+    return [m.text for m in sent if m.get_type() == "STATUSTEXT"
+            and m.severity == mavlink.MAV_SEVERITY_WARNING]  # fmt: skip
+
+
+def test_probabilities_and_no_radius_reach_the_ground_station():
+    sent = run([estimate(0.2, 0.05), estimate(0.3, 0.15, status="unresolved", radius=None)])
+    assert named(sent, "P_OUT") == [0.2, 0.3]
+    assert named(sent, "P_ABS") == [0.05, 0.15]
+    assert named(sent, "R90")[1] == -1.0  # no disc holds 90 %
+
+
+def test_outside_warns_once_until_it_falls_back():
+    highs = [estimate(0.93, 0.0, status="outside")] * 3
+    sent = run([estimate(0.1), *highs, estimate(0.2), *highs, estimate(0.4), *highs])
+    # Said at the first rise, not while it stays high; again after it fell below 0.25 (at 0.2),
+    # not after it dipped only to 0.4.
+    assert warnings(sent) == ["emitter outside the field? p 0.93"] * 2
+    # The periodic STATUSTEXT (every 10 s: ticks 0 and 10) says why there is no estimate.
+    texts = [m.text for m in sent if m.get_type() == "STATUSTEXT"
+             and m.severity == mavlink.MAV_SEVERITY_INFO]  # fmt: skip
+    assert texts == ["est N120 E40 r90 3m", "no est: outside p0.93"]
+
+
+def test_absent_says_there_is_no_estimate():
+    sent = run([estimate(0.0, 0.97, status="absent", radius=None)])
+    assert warnings(sent) == ["no emitter as modelled? p 0.97"]
+    assert "no est: no emitter p0.97" in [m.text for m in sent if m.get_type() == "STATUSTEXT"]
