@@ -238,13 +238,15 @@ def check_parameters(*, floor, diffusion, outside_prior, absent_prior, outlier_w
     if isinstance(subdivision, bool) or not isinstance(subdivision, int) or not (
             1 <= subdivision <= 8):
         raise ValueError(f"subdivision must be an integer in [1, 8], got {subdivision!r}")
+    if not isinstance(squares, bool):
+        raise ValueError(f"squares must be true or false, got {squares!r}")
 
 
 class HistogramFilter:
-    """Bayes filter for one sensor over the field's cells and the optional open-world
-    hypotheses (module docstring). ``log_joint`` has shape ``(levels, points)``: the field's
-    cells (row-major, as ``Grid``) then the outside points; ``log_absent`` is the absent
-    hypothesis. Together they log-sum-exp to zero."""
+    """Bayes filter for one sensor over the field and the optional open-world hypotheses
+    (module docstring). ``log_joint`` has shape ``(levels, points)``: the field's squares
+    (``subdivision`` a cell side, row-major over the field) then the outside points;
+    ``log_absent`` is the absent hypothesis. Together they log-sum-exp to zero."""
 
     def __init__(
         self,
@@ -265,7 +267,7 @@ class HistogramFilter:
         check_parameters(floor=floor, diffusion=diffusion, outside_prior=outside_prior,
                          absent_prior=absent_prior, outlier_weight=outlier_weight,
                          noise_levels=noise_levels, outside_band_m=outside_band_m,
-                         warn_p=warn_p, subdivision=subdivision)  # fmt: skip
+                         warn_p=warn_p, subdivision=subdivision, squares=squares)  # fmt: skip
         self.grid = grid
         self.sensor = sensor
         self._log_floor = math.log(floor) if floor > 0 else -math.inf
