@@ -472,6 +472,12 @@ def run(args) -> int:
                 ("seed", args.seed),
                 ("steps", args.steps),
                 ("metric", args.metric),
+                *(("modality", args.modality),) * bool(args.modality),
+                *(("config", args.config),) * bool(args.config),
+                *(("rows", r) for r in args.rows or ()),
+                *(("scenario", s) for s in args.scenario or ()),
+                *(("planner_option", o) for o in args.planner_option or ()),
+                ("report", args.report),
             )
         )
         text = [f"# Search benchmark\n\n`{command}`\n"]

@@ -118,7 +118,10 @@ def test_report_writes_markdown_and_png(tmp_path, capsys):
         )
         == 0
     )
-    assert "| planner | maps |" in (tmp_path / "search.md").read_text()
+    text = (tmp_path / "search.md").read_text()
+    assert "| planner | maps |" in text
+    # The report names the command that regenerates it, the options that shaped it included.
+    assert f"--modality fov --report {tmp_path}`" in text
     assert (tmp_path / "trajectories_fov.png").stat().st_size > 1000
 
 
