@@ -72,9 +72,10 @@ def test_a_flood_of_input_does_not_hold_back_the_outbox():
     enc = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
     frames = [enc.heartbeat_encode(2, 3, 0, 4, 4).pack(enc) for _ in range(5000)]
     try:
-        for frame in frames:
-            out.send(frame)
-        # The kernel's receive buffer may drop some of the burst on a loaded machine.
+        # 100 frames a datagram: the kernel's receive buffer holds the whole burst however
+        # slowly the link drains it, and all 5,000 wait to be parsed.
+        for k in range(0, len(frames), 100):
+            out.send(b"".join(frames[k:k + 100]))
         assert wait_until(lambda: link.received >= 4 * cap, 20.0), link.received
         assert seen["received_when_written"] is not None
         assert seen["received_when_written"] <= 2 * cap + 1, seen
