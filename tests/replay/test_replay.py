@@ -137,8 +137,11 @@ def test_replay_accepts_a_mavproxy_tlog(tmp_path):
     config = load_config(tmp_path / "proxied" / "config.yaml")
     r = replay([proxy_log], config)
     e = r.pipeline.estimate()
-    # MAVProxy saw the same stream from the bridge (in practice the estimates agree exactly);
-    # the readings around the moment the service stopped may differ.
-    assert abs(len(r.pipeline.measurements) - live["measurements"]) <= 3
+    # MAVProxy saw the same stream from the bridge (in practice the estimates agree exactly).
+    # It went on logging while the service stopped: readings after the service's last are left
+    # out of the count.
+    last_ms = service.pipeline.measurements[-1].time_boot_ms
+    replayed = [m for m in r.pipeline.measurements if m.time_boot_ms <= last_ms]
+    assert abs(len(replayed) - live["measurements"]) <= 3, (len(replayed), live["measurements"])
     assert np.hypot(e.mean_north_m - live["estimate_ned"][0],
                     e.mean_east_m - live["estimate_ned"][1]) < 3.0  # fmt: skip
