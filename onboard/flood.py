@@ -40,8 +40,8 @@ def run_flood(config: Config, rate_hz: float = 5000.0, seconds: float = 3.0,
 
 
 def _run(config: Config, rate_hz: float, seconds: float, warmup_s: float) -> dict:
+    from onboard.loop import MAX_EVENTS_PER_TICK, TICK_BUDGET_S
     from onboard.pipeline import Pipeline
-    from onboard.service import MAX_EVENTS_PER_TICK, TICK_BUDGET_S
 
     cfg = dataclasses.replace(config, sensor=dataclasses.replace(config.sensor,
                                                                  modality="bearing"))

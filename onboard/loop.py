@@ -2,14 +2,16 @@
 
 A source is an iterable of timestamped events: ``("mav", message, local_s)`` (a MAVLink
 message), ``("udp", datagram, local_s)`` (a radio datagram) and ``("tick", None, local_s)``
-(periodic work). The live service's source reads its link and radio threads' queue and ticks
-whenever it is empty (at least every few milliseconds); a log's source is the tlog read through
+(periodic work). The live service's source (``LiveEvents``) reads what its link and radio
+threads queued and ticks between bounded batches; a log's source is the tlog read through
 the same connection factory as a live link, with a tick after every message. The pipeline sees
 the same three calls either way.
 """
 
 from __future__ import annotations
 
+import queue
+import threading
 import time
 from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
@@ -17,6 +19,64 @@ from pathlib import Path
 from onboard.mavlink.link import open_connection
 
 Event = tuple[str, object, float]
+
+# Between two ticks the live loop takes at most this many events of each lane, or this much
+# time of work, whichever ends first: a reading costs milliseconds of belief update on a small
+# computer, and the targets and safety checks must keep their rate.
+MAX_EVENTS_PER_TICK = 200
+TICK_BUDGET_S = 0.03
+IDLE_WAIT_S = 0.002
+
+
+class LiveEvents:
+    """The live service's event source: two bounded lanes, the vehicle's MAVLink messages and
+    the radio's datagrams, and a tick after each batch (at least every ``IDLE_WAIT_S`` when idle).
+
+    The vehicle's lane is drained first: a flood of readings queued ahead of a position must
+    not make the position stale (it would disengage the vehicle) or hold back the safety
+    checks. Readings wait for a pose after their own time anyway, so taking poses first loses
+    none of them. A full lane drops the new event and counts it in ``dropped``.
+    """
+
+    def __init__(self, maxsize: int = 20000):
+        self._lanes = {"mav": queue.Queue(maxsize=maxsize), "udp": queue.Queue(maxsize=maxsize)}
+        self._ready = threading.Event()
+        self.dropped = 0
+        self.max_tick_gap_ms = 0.0  # longest local time between two ticks
+
+    def put(self, event: Event) -> None:
+        try:
+            self._lanes["mav" if event[0] == "mav" else "udp"].put_nowait(event)
+        except queue.Full:
+            self.dropped += 1
+        self._ready.set()
+
+    def qsize(self) -> int:
+        return sum(q.qsize() for q in self._lanes.values())
+
+    def events(self, stop: threading.Event, deadline: float | None = None) -> Iterator[Event]:
+        last_tick = None
+        while not stop.is_set() and (deadline is None or time.monotonic() < deadline):
+            self._ready.clear()
+            budget_end = time.monotonic() + TICK_BUDGET_S
+            taken = 0
+            for lane in self._lanes.values():  # the vehicle's first
+                for _ in range(MAX_EVENTS_PER_TICK):
+                    if time.monotonic() > budget_end:
+                        break
+                    try:
+                        event = lane.get_nowait()
+                    except queue.Empty:
+                        break
+                    taken += 1
+                    yield event
+            if not taken:
+                self._ready.wait(IDLE_WAIT_S)
+            t = time.time()
+            if last_tick is not None:
+                self.max_tick_gap_ms = max(self.max_tick_gap_ms, (t - last_tick) * 1e3)
+            last_tick = t
+            yield ("tick", None, t)
 
 
 def drive(pipeline, events: Iterable[Event],

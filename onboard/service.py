@@ -3,7 +3,8 @@
 - a ``MavlinkLink`` thread owns the autopilot connection (receive, send, heartbeat);
 - a ``UdpRadioSource`` thread receives local radio datagrams;
 - the main loop (``onboard.loop.drive``, the same loop a replay runs) takes their events from
-  one queue, feeds the ``Pipeline`` in arrival order, and ticks it; it alone touches the belief.
+  ``onboard.loop.LiveEvents`` (the vehicle's messages first, then the radio's, each in arrival
+  order), feeds the ``Pipeline`` and ticks it; it alone touches the belief.
 """
 
 from __future__ import annotations
@@ -13,7 +14,6 @@ import logging
 import multiprocessing
 import multiprocessing.connection
 import os
-import queue
 import signal
 import threading
 import time
@@ -27,7 +27,7 @@ import yaml
 
 from onboard import checkpoint
 from onboard.config import Config
-from onboard.loop import drive
+from onboard.loop import LiveEvents, drive
 from onboard.mavlink import signing
 from onboard.mavlink.codec import mavlink
 from onboard.mavlink.link import MavlinkLink
@@ -36,12 +36,6 @@ from onboard.pipeline import Pipeline, timed_plan
 from onboard.radio.udp import UdpRadioSource
 
 log = logging.getLogger("onboard.service")
-
-# Queued events handled between two ticks of the pipeline, at most, and the work (s) after
-# which the next tick comes first whatever is queued: a reading costs milliseconds of belief
-# update on a small computer, and the targets and safety checks must keep their rate.
-MAX_EVENTS_PER_TICK = 200
-TICK_BUDGET_S = 0.03
 
 
 def build_mapper(config: Config):
@@ -135,12 +129,10 @@ class Service:
         # The configuration flown, beside the tlog: ``onboard replay`` reads it by default.
         plain = json.loads(json.dumps(asdict(config)))  # tuples as lists, for safe_dump
         (self.log_dir / "config.yaml").write_text(yaml.safe_dump(plain, sort_keys=False))
-        self._events_queue: queue.Queue = queue.Queue(maxsize=20000)
+        self._queue = LiveEvents()
         self._stop = threading.Event()
-        self.dropped_events = 0
         self._disk_faults_said: set[str] = set()
         self._link_rejects_taken: Counter[str] = Counter()
-        self.max_tick_gap_ms = 0.0  # longest local time between two ticks of the loop
         self._planning = ProcessPoolExecutor(
             max_workers=1, mp_context=multiprocessing.get_context("spawn"),
             initializer=_init_planning_worker, initargs=(config,),
@@ -209,10 +201,16 @@ class Service:
         return int(self.link.conn.mav.signing.timestamp)
 
     def _put(self, event) -> None:
-        try:
-            self._events_queue.put_nowait(event)
-        except queue.Full:
-            self.dropped_events += 1
+        self._queue.put(event)
+
+    @property
+    def dropped_events(self) -> int:
+        """Events lost because a lane of the queue was full."""
+        return self._queue.dropped
+
+    @property
+    def max_tick_gap_ms(self) -> float:
+        return self._queue.max_tick_gap_ms
 
     def _send(self, msg, **kw) -> None:
         self.link.send(msg, **kw)
@@ -221,26 +219,8 @@ class Service:
         self._stop.set()
 
     def _events(self, deadline: float | None):
-        """The live source for ``onboard.loop.drive``: what the link and radio threads queued,
-        in arrival order, and a tick whenever the queue is empty (at least every 2 ms)."""
-        last_tick = None
-        while not self._stop.is_set() and (deadline is None or time.monotonic() < deadline):
-            try:
-                yield self._events_queue.get(timeout=0.002)
-                # Bounded work between ticks: under a flood, targets and safety checks keep
-                # their rate (the rest of the queue waits for the next pass).
-                budget_end = time.monotonic() + TICK_BUDGET_S
-                for _ in range(MAX_EVENTS_PER_TICK):
-                    if time.monotonic() > budget_end:
-                        break
-                    yield self._events_queue.get_nowait()
-            except queue.Empty:
-                pass
-            t = time.time()
-            if last_tick is not None:
-                self.max_tick_gap_ms = max(self.max_tick_gap_ms, (t - last_tick) * 1e3)
-            last_tick = t
-            yield ("tick", None, t)
+        """The live source for ``onboard.loop.drive`` (``LiveEvents``)."""
+        return self._queue.events(self._stop, deadline)
 
     def _after(self, kind: str, _payload, _t: float) -> None:
         if kind == "tick":

@@ -2,7 +2,7 @@
 flood, a wild vehicle timestamp injected on the link, a full disk, a forged and a replayed
 frame in the autopilot's name, and the autopilot's clock starting again (as after a reboot).
 The service must stay engaged after each (after the clock restart, once the pilot has selected
-GUIDED again), find the emitter, and keep its memory flat.
+GUIDED again if the gap disengaged it), find the emitter, and keep its memory flat.
 
 ``GAUNTLET_SIM_S`` simulated seconds (default 600, CI-sized; 1800 for the 30-minute soak) at
 ``GAUNTLET_SPEEDUP`` (default 20).
@@ -102,11 +102,13 @@ def test_gauntlet(tmp_path):
         fly_to(forge_s + 10.0)
         assert bridge.forged_sent == 2 and engaged(), "after the forged frames"
         forged = p.rejects["mavlink.bad_signature"] - forged_before
-        # The autopilot's clock starts again: the pose history goes, the service disengages
-        # and says so; the pilot selects GUIDED again and the search goes on.
+        # The autopilot's clock starts again: the pose history goes and the search goes on
+        # on the new clock. Should the gap have made the position stale, the service has
+        # disengaged and waits for the pilot to select GUIDED again.
         fly_to(restart_s + 5.0)
-        assert p.vehicle.clock.resets >= 1 and not engaged()
-        pilot_reselects_guided(tcp_url(bridge), signing_key=KEY)
+        assert p.vehicle.clock.resets >= 1
+        if not engaged():
+            pilot_reselects_guided(tcp_url(bridge), signing_key=KEY)
         assert wait_until(engaged, 30), p.engagement.state
         fly_to(SIM_S)
     finally:

@@ -74,7 +74,7 @@ def test_soak_with_loss_and_latency(tmp_path):
             while bridge.now_s < SIM_S and time.monotonic() - t_wall < wall_limit:
                 assert run.thread.is_alive(), "service loop died"
                 assert bridge.error is None, bridge.error
-                samples.append((bridge.now_s, rss_kb(), service._events_queue.qsize(),
+                samples.append((bridge.now_s, rss_kb(), service._queue.qsize(),
                                 len(p.pending)))
                 time.sleep(0.5)
             assert bridge.now_s >= SIM_S, f"simulation reached only {bridge.now_s:.0f} s"
