@@ -5,7 +5,8 @@ The service must stay engaged after each (after the clock restart, once the pilo
 GUIDED again if the gap disengaged it), find the emitter, and keep its memory flat.
 
 ``GAUNTLET_SIM_S`` simulated seconds (default 600, CI-sized; 1800 for the 30-minute soak) at
-``GAUNTLET_SPEEDUP`` (default 20).
+``GAUNTLET_SPEEDUP`` (default 10: at 20x, 50 ms of a loaded machine's scheduling is already the
+second of vehicle time after which a position is stale).
 """
 
 from __future__ import annotations
@@ -30,7 +31,7 @@ from tests.replay.flight import (
 )
 
 SIM_S = float(os.environ.get("GAUNTLET_SIM_S", "600"))
-SPEEDUP = float(os.environ.get("GAUNTLET_SPEEDUP", "20"))
+SPEEDUP = float(os.environ.get("GAUNTLET_SPEEDUP", "10"))
 
 
 KEY = bytes(range(32))
