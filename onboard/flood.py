@@ -2,9 +2,9 @@
 
 A synthetic engaged vehicle (positions and attitude at 10 Hz, heartbeat at 4 Hz, health at
 2 Hz, stamped with the wall clock as a real autopilot's would be) and a flood of valid-looking
-bearings at ``rate_hz`` are queued as the link and radio threads queue them, and drained as the
-service drains them (at most ``MAX_EVENTS_PER_TICK`` events, or ``TICK_BUDGET_S`` of work,
-between two ticks). What matters is whether the target stream keeps its 10 Hz:
+bearings at ``rate_hz`` are put into the service's own event source (``onboard.loop.LiveEvents``)
+as the link and radio threads put them, and drained batch by batch between ticks as the
+service drains them. What matters is whether the target stream keeps its 10 Hz:
 ``max_target_gap_ms``, the longest wall-clock gap between two targets while the flood lasts
 (the target at 10 Hz is 100 ms).
 """
@@ -12,8 +12,8 @@ between two ticks). What matters is whether the target stream keeps its 10 Hz:
 from __future__ import annotations
 
 import dataclasses
+import threading
 import time
-from collections import deque
 
 import numpy as np
 
@@ -40,7 +40,7 @@ def run_flood(config: Config, rate_hz: float = 5000.0, seconds: float = 3.0,
 
 
 def _run(config: Config, rate_hz: float, seconds: float, warmup_s: float) -> dict:
-    from onboard.loop import MAX_EVENTS_PER_TICK, TICK_BUDGET_S
+    from onboard.loop import LiveEvents
     from onboard.pipeline import Pipeline
 
     cfg = dataclasses.replace(config, sensor=dataclasses.replace(config.sensor,
@@ -56,11 +56,12 @@ def _run(config: Config, rate_hz: float, seconds: float, warmup_s: float) -> dic
     parse = mavlink.MAVLink(None)
     lat, lon, _ = cfg.field.origin.ned_to_geodetic(cfg.field.size_m / 2, cfg.field.size_m / 2)
     lat_i, lon_i = int(round(float(lat) * 1e7)), int(round(float(lon) * 1e7))
-    queue: deque = deque()
+    source = LiveEvents(maxsize=10**6)
+    batches = source.events(threading.Event())
 
     def vehicle(name: str, *fields):
         m = getattr(enc, f"{name.lower()}_encode")(*fields)
-        queue.append(("mav", parse.parse_char(bytearray(m.pack(enc))), time.time()))
+        source.put(("mav", parse.parse_char(bytearray(m.pack(enc))), time.time()))
 
     rng = np.random.default_rng(0)
     t0 = time.perf_counter()
@@ -87,18 +88,16 @@ def _run(config: Config, rate_hz: float, seconds: float, warmup_s: float) -> dic
             for _ in range(due):
                 body = f'{{"v": 1, "time_boot_ms": {boot_ms}, "bearing_deg": ' \
                        f'{float(rng.uniform(0.0, 360.0)):.2f}}}'
-                queue.append(("udp", body.encode(), time.time()))
+                source.put(("udp", body.encode(), time.time()))
             offered += due
-        budget_end = time.monotonic() + TICK_BUDGET_S
-        for _ in range(min(len(queue), MAX_EVENTS_PER_TICK)):
-            if time.monotonic() > budget_end:
-                break
-            kind, payload, t = queue.popleft()
+        for kind, payload, t in batches:  # one batch, up to its tick
             if kind == "mav":
                 p.on_mavlink(payload, t)
-            else:
+            elif kind == "udp":
                 p.on_datagram(payload, t)
-        p.tick(time.time())
+            else:
+                p.tick(t)
+                break
         ticks += 1
     during = [t for t in target_times if t >= flood_from]
     gaps = np.diff(during) * 1e3 if len(during) > 1 else np.array([np.inf])
@@ -110,6 +109,6 @@ def _run(config: Config, rate_hz: float, seconds: float, warmup_s: float) -> dic
         "targets": len(during),
         "max_target_gap_ms": float(gaps.max()),
         "median_target_gap_ms": float(np.median(gaps)),
-        "backlog_at_end": len(queue),
+        "backlog_at_end": source.qsize(),
         "ticks_per_s": ticks / (time.perf_counter() - t0),
     }

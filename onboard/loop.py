@@ -41,6 +41,7 @@ class LiveEvents:
     def __init__(self, maxsize: int = 20000):
         self._lanes = {"mav": queue.Queue(maxsize=maxsize), "udp": queue.Queue(maxsize=maxsize)}
         self._ready = threading.Event()
+        self._dropped_lock = threading.Lock()  # the link and radio threads both put
         self.dropped = 0
         self.max_tick_gap_ms = 0.0  # longest local time between two ticks
 
@@ -48,7 +49,8 @@ class LiveEvents:
         try:
             self._lanes["mav" if event[0] == "mav" else "udp"].put_nowait(event)
         except queue.Full:
-            self.dropped += 1
+            with self._dropped_lock:
+                self.dropped += 1
         self._ready.set()
 
     def qsize(self) -> int:
