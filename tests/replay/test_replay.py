@@ -138,10 +138,12 @@ def test_replay_accepts_a_mavproxy_tlog(tmp_path):
     r = replay([proxy_log], config)
     e = r.pipeline.estimate()
     # MAVProxy saw the same stream from the bridge (in practice the estimates agree exactly).
-    # It went on logging while the service stopped: readings after the service's last are left
-    # out of the count.
-    last_ms = service.pipeline.measurements[-1].time_boot_ms
-    replayed = [m for m in r.pipeline.measurements if m.time_boot_ms <= last_ms]
-    assert abs(len(replayed) - live["measurements"]) <= 3, (len(replayed), live["measurements"])
+    # It joined and left the link at other moments than the service: the readings are compared
+    # where both were listening.
+    live_ms = [m.time_boot_ms for m in service.pipeline.measurements]
+    replay_ms = [m.time_boot_ms for m in r.pipeline.measurements]
+    lo, hi = max(live_ms[0], replay_ms[0]), min(live_ms[-1], replay_ms[-1])
+    both = [sum(lo <= t <= hi for t in ms) for ms in (live_ms, replay_ms)]
+    assert hi - lo >= 15_000 and abs(both[0] - both[1]) <= 1, (lo, hi, both)
     assert np.hypot(e.mean_north_m - live["estimate_ned"][0],
                     e.mean_east_m - live["estimate_ned"][1]) < 3.0  # fmt: skip
