@@ -33,6 +33,7 @@ import numpy as np
 
 from onboard.geometry import Grid
 from onboard.sensors import Pose, Sensor
+from onboard.window import square_transfer
 
 # A hypothesis this many nats below the best is as good as gone but can still come back.
 LOG_RANGE = 700.0
@@ -203,12 +204,14 @@ def log_normalise(log_b: np.ndarray) -> np.ndarray:
 
 
 def outside_points(grid: Grid, band_m: float) -> tuple[np.ndarray, np.ndarray, float]:
-    """Centres (north, east) of the outside hypotheses and their spacing: a square lattice two
-    cells apart covering the band ``band_m`` wide (rounded up to whole spacings) around the
-    field, the field itself left out."""
-    spacing = 2.0 * grid.cell_m
+    """Centres (north, east) of the outside hypotheses and their spacing: a square lattice about
+    two cells apart (the field's side in whole spacings, so that no square reaches into the
+    field) covering the band ``band_m`` wide (rounded up to whole spacings) around the field,
+    the field itself left out."""
+    per_side = math.ceil(grid.n / 2)
+    spacing = grid.size_m / per_side
     rings = max(1, math.ceil(band_m / spacing - 1e-9))
-    k = 2 * rings + math.ceil(grid.size_m / spacing - 1e-9)
+    k = 2 * rings + per_side
     axis = -rings * spacing + (np.arange(k) + 0.5) * spacing
     north, east = np.meshgrid(axis, axis, indexing="ij")
     outside = ~((north > 0) & (north < grid.size_m) & (east > 0) & (east < grid.size_m))
@@ -242,6 +245,12 @@ def check_parameters(*, floor, diffusion, outside_prior, absent_prior, outlier_w
         raise ValueError(f"squares must be true or false, got {squares!r}")
 
 
+def _normalised(log_joint: np.ndarray, log_absent: float) -> tuple[np.ndarray, float]:
+    """Shift the located hypotheses and absent together so that they log-sum-exp to zero."""
+    total = np.logaddexp(logsumexp(log_joint), log_absent)
+    return log_joint - total, float(log_absent - total)
+
+
 class HistogramFilter:
     """Bayes filter for one sensor over the field and the optional open-world hypotheses
     (module docstring). ``log_joint`` has shape ``(levels, points)``: the field's squares
@@ -270,6 +279,10 @@ class HistogramFilter:
                          warn_p=warn_p, subdivision=subdivision, squares=squares)  # fmt: skip
         self.grid = grid
         self.sensor = sensor
+        self.settings = dict(floor=floor, diffusion=diffusion, outside_prior=outside_prior,
+                             absent_prior=absent_prior, outlier_weight=outlier_weight,
+                             noise_levels=noise_levels, outside_band_m=outside_band_m,
+                             warn_p=warn_p, subdivision=subdivision, squares=squares)
         self._log_floor = math.log(floor) if floor > 0 else -math.inf
         self.diffusion = diffusion
         self.outlier_weight = outlier_weight
@@ -350,6 +363,30 @@ class HistogramFilter:
         joint[:, : self.cells] = log_levels[:, None] + log_b[None, :]
         self.log_joint = joint - logsumexp(joint)
         self.log_absent = -math.inf
+
+    def regridded(self, grid: Grid, corner_ne_m: tuple[float, float]) -> HistogramFilter:
+        """This belief on another grid, whose south-west corner lies at ``corner_ne_m`` in this
+        filter's frame, with the same settings (an outside band given as None is again half the
+        new field's side). Each noise level's probability, and the prior's, moves by
+        ``onboard.window.square_transfer`` (nothing created or lost); absent keeps its own."""
+        new = HistogramFilter(grid, self.sensor, **self.settings)
+        old_squares = (self.points_north_m, self.points_east_m, self.point_size_m)
+        new_squares = (new.points_north_m + corner_ne_m[0], new.points_east_m + corner_ne_m[1],
+                       new.point_size_m)  # fmt: skip
+        t = square_transfer(old_squares, new_squares)
+
+        def carried(log_p):
+            m = log_p.max()
+            with np.errstate(divide="ignore"):
+                out = np.log(t @ np.exp(log_p - m).T).T + m
+            return np.maximum(out, log_p.max() - LOG_RANGE)
+
+        # The transfer keeps each total; renormalising only removes its rounding.
+        new.log_joint, new.log_absent = _normalised(carried(self.log_joint), self.log_absent)
+        new._log_prior, new._log_prior_absent = _normalised(carried(self._log_prior),
+                                                            self._log_prior_absent)
+        new.updates = self.updates
+        return new
 
     # -- what it believes -----------------------------------------------------------------------
 

@@ -1,0 +1,101 @@
+"""Moving the belief between windows: the sparse transfer against a loop over every pair of
+squares, and the filter's totals kept."""
+
+import math
+
+import numpy as np
+import pytest
+
+from onboard.belief import HistogramFilter
+from onboard.geometry import Grid
+from onboard.sensors import BearingSensor, FovSensor, Pose
+from onboard.window import Window, square_transfer
+
+
+def brute_transfer(old, new):
+    """``T[j, i]`` straight from the definition: overlap area over old area, and the uncovered
+    part to the new square whose centre is nearest (first of equals)."""
+    on, oe, os_ = old
+    nn, ne, ns = new
+    t = np.zeros((len(nn), len(on)))
+    for i in range(len(on)):
+        for j in range(len(nn)):
+            dn = min(on[i] + os_[i] / 2, nn[j] + ns[j] / 2) - max(on[i] - os_[i] / 2,
+                                                                  nn[j] - ns[j] / 2)
+            de = min(oe[i] + os_[i] / 2, ne[j] + ns[j] / 2) - max(oe[i] - os_[i] / 2,
+                                                                  ne[j] - ns[j] / 2)
+            if dn > 0 and de > 0:
+                t[j, i] = dn * de / os_[i] ** 2
+        dist = [math.hypot(on[i] - nn[j], oe[i] - ne[j]) for j in range(len(nn))]
+        t[int(np.argmin(dist)), i] += max(0.0, 1.0 - t[:, i].sum())
+    return t
+
+
+def filter_squares(f, corner=(0.0, 0.0)):
+    return (f.points_north_m + corner[0], f.points_east_m + corner[1], f.point_size_m)
+
+
+@pytest.mark.parametrize("case", range(4))
+def test_transfer_matches_the_pairwise_loop(case):
+    rng = np.random.default_rng()
+    seed = int(rng.integers(2**31))
+    rng = np.random.default_rng(seed)
+    size = rng.uniform(50, 400)
+    old = HistogramFilter(Grid(size_m=size, n=int(rng.integers(3, 7))), BearingSensor(),
+                          outside_prior=0.2, subdivision=int(rng.integers(1, 3)))  # fmt: skip
+    new_size = size * rng.uniform(0.3, 2.0)
+    corner = tuple(rng.uniform(-0.5, 1.0, 2) * size)
+    new = HistogramFilter(Grid(size_m=new_size, n=int(rng.integers(3, 7))), BearingSensor(),
+                          outside_prior=float(rng.choice([0.0, 0.2])),
+                          subdivision=int(rng.integers(1, 3)))  # fmt: skip
+    got = square_transfer(filter_squares(old), filter_squares(new, corner)).toarray()
+    want = brute_transfer(filter_squares(old), filter_squares(new, corner))
+    assert np.abs(got - want).max() < 1e-12, f"seed {seed}"
+    assert np.allclose(got.sum(axis=0), 1.0, atol=1e-14, rtol=0), f"seed {seed}"
+
+
+def test_transfer_onto_the_same_squares_is_the_identity():
+    f = HistogramFilter(Grid(size_m=200.0, n=6), FovSensor(), outside_prior=0.2, subdivision=2)
+    t = square_transfer(filter_squares(f), filter_squares(f)).toarray()
+    assert np.abs(t - np.eye(t.shape[0])).max() < 1e-12
+
+
+def trained(modality="bearing", steps=15, seed=1):
+    rng = np.random.default_rng(seed)
+    sensor = BearingSensor() if modality == "bearing" else FovSensor()
+    f = HistogramFilter(Grid(size_m=200.0, n=8), sensor, outside_prior=0.2, absent_prior=0.2,
+                        outlier_weight=0.05, noise_levels=None, subdivision=2, squares=True)
+    for _ in range(steps):
+        pose = Pose(*rng.uniform(0, 200, 2), float(rng.uniform(0, 360)))
+        f.update(sensor.sample(pose, (130.0, 70.0), rng), pose)
+    return f
+
+
+@pytest.mark.parametrize("modality", ["bearing", "fov"])
+def test_regridding_keeps_every_total(modality):
+    f = trained(modality)
+    for grid, corner in [(Grid(size_m=60.0, n=8), (100.0, 40.0)),
+                         (Grid(size_m=500.0, n=8), (-150.0, -150.0)),
+                         (Grid(size_m=200.0, n=8), (37.0, -12.0))]:
+        g = f.regridded(grid, corner)
+        assert g.p_absent == pytest.approx(f.p_absent, abs=1e-12)
+        # Each noise level's total is carried as it is.
+        assert np.allclose(g.noise_posterior(), f.noise_posterior(), atol=1e-12)
+        assert math.exp(np.logaddexp.reduce(g.log_joint.ravel())) + g.p_absent == (
+            pytest.approx(1.0, abs=1e-12))
+        assert g.grid == grid and g.settings == f.settings
+
+
+def test_zooming_in_keeps_the_mean_and_spreads_nothing_that_was_inside():
+    f = trained("bearing", steps=40)
+    est = f.estimate()
+    window = Window.centred(est.mean_north_m, est.mean_east_m, 100.0)
+    g = f.regridded(Grid(size_m=100.0, n=8), (window.north_m, window.east_m))
+    mass_f = np.exp(np.logaddexp.reduce(f.log_joint, axis=0))
+    mass_g = np.exp(np.logaddexp.reduce(g.log_joint, axis=0))
+    mean_f = (mass_f * f.points_north_m).sum(), (mass_f * f.points_east_m).sum()
+    mean_g = ((mass_g * (g.points_north_m + window.north_m)).sum(),
+              (mass_g * (g.points_east_m + window.east_m)).sum())
+    # Mass moves only within the squares it overlaps (and the few per cent the new ring does
+    # not reach, to its nearest point): the mean moves by less than an old square.
+    assert math.dist(mean_f, mean_g) < f.point_size_m[0]
