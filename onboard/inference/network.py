@@ -64,10 +64,15 @@ def grid_params(grid: Grid) -> dict:
 
 
 def mismatches(stored: dict, grid: Grid, sensor: Sensor, metric: str | None = None,
-               fourier_order: int | None = None) -> list[str]:
+               fourier_order: int | None = None, any_size: bool = False) -> list[str]:
     """Every grid / sensor / metric / order field where ``stored`` (a checkpoint's or a
-    package's description) differs from what is wanted, as readable lines."""
-    problems = _diff("grid", stored["grid"], grid_params(grid))
+    package's description) differs from what is wanted, as readable lines. ``any_size``: the
+    field's side in metres may differ (the maps are functions of the belief over cells, the
+    same at every scale; docs/conventions.md §4)."""
+    wanted = grid_params(grid)
+    if any_size:
+        wanted["size_m"] = stored["grid"].get("size_m")
+    problems = _diff("grid", stored["grid"], wanted)
     problems += _diff("sensor", stored["sensor"], sensor.params())
     if metric is not None and stored["metric"] != metric:
         problems.append(f"metric: network has {stored['metric']!r}, wanted {metric!r}")
@@ -143,7 +148,7 @@ class GraphNetwork:
         if meta.get("format") != PACKAGE_FORMAT:
             raise NetworkMismatch(f"{self.source}: package format {meta.get('format')!r}, "
                                   f"this service reads {PACKAGE_FORMAT}")  # fmt: skip
-        problems = mismatches(meta, grid, sensor, metric, fourier_order)
+        problems = mismatches(meta, grid, sensor, metric, fourier_order, any_size=True)
         if problems:
             raise NetworkMismatch(f"{self.source} does not match the configuration: "
                                   + "; ".join(problems))  # fmt: skip
@@ -157,6 +162,9 @@ class GraphNetwork:
         self.output = meta["output"]
         self.map_shape = tuple(meta["map_shape"])
         self.n = int(meta["grid"]["n"])
+        # The bases' functions carry 1 / L (docs/conventions.md §5): a map's coefficients on a
+        # field of side L are those on the network's field times L_network / L.
+        self.coefficient_scale = float(meta["grid"]["size_m"]) / float(grid.size_m)
         f = meta["features"]
         self._features = (float(f["log_clip"]), float(f["log_scale"]),
                           bool(f.get("residual", False)), bool(f.get("residual_linear", False)))
@@ -232,5 +240,7 @@ class GraphNetwork:
         y = self.raw(belief)
         if self.output == "se2_full":
             K = self.order
-            return y.view(np.complex128).reshape(2 * K + 1, 2 * K + 1, K)
-        return from_vector(y, self.modality, self.order, self.q_step)
+            coef = y.view(np.complex128).reshape(2 * K + 1, 2 * K + 1, K)
+        else:
+            coef = from_vector(y, self.modality, self.order, self.q_step)
+        return coef if self.coefficient_scale == 1.0 else coef * self.coefficient_scale
