@@ -12,7 +12,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -20,6 +20,7 @@ from onboard.belief import Estimate, HistogramFilter
 from onboard.geometry import Grid, wrap_deg
 from onboard.planning.base import Planner, Waypoint
 from onboard.sensors import Pose, Sensor
+from onboard.window import Window, WindowedFilter, Zoom
 
 
 @dataclass(frozen=True)
@@ -47,8 +48,9 @@ class SearchResult:
         )
 
 
-def move_toward(pose: Pose, wp: Waypoint, grid: Grid, kin: Kinematics) -> Pose:
-    """One step toward a waypoint within the speed and yaw-rate limits, clipped to the field."""
+def move_toward(pose: Pose, wp: Waypoint, grid: Grid | Window, kin: Kinematics) -> Pose:
+    """One step toward a waypoint within the speed and yaw-rate limits, clipped to the field
+    (a ``Grid``, from the origin) or to a ``Window`` of the search area."""
     dn, de = wp.north_m - pose.north_m, wp.east_m - pose.east_m
     dist = math.hypot(dn, de)
     reach = kin.speed_mps * kin.dt_s
@@ -57,8 +59,9 @@ def move_toward(pose: Pose, wp: Waypoint, grid: Grid, kin: Kinematics) -> Pose:
     dyaw = float(wrap_deg(wp.yaw_deg - pose.yaw_deg))
     max_turn = kin.yaw_rate_dps * kin.dt_s
     dyaw = max(-max_turn, min(max_turn, dyaw))
-    n = min(max(pose.north_m + dn, 0.0), grid.size_m)
-    e = min(max(pose.east_m + de, 0.0), grid.size_m)
+    lo_n, lo_e = (grid.north_m, grid.east_m) if isinstance(grid, Window) else (0.0, 0.0)
+    n = min(max(pose.north_m + dn, lo_n), lo_n + grid.size_m)
+    e = min(max(pose.east_m + de, lo_e), lo_e + grid.size_m)
     return Pose(n, e, float(np.mod(pose.yaw_deg + dyaw, 360.0)))
 
 
@@ -118,4 +121,66 @@ def simulate_search(
             result.beliefs.append(filt.belief)
         if on_step is not None:
             on_step(k, filt, pose)
+    return result
+
+
+@dataclass
+class AreaSearchResult(SearchResult):
+    """A search over an area: poses and estimates in the area's frame, and the window of each
+    step."""
+
+    windows: list[Window] = field(default_factory=list)
+    final_belief: np.ndarray | None = None  # the cells of the last window
+
+
+def simulate_area_search(
+    zoom: Zoom,
+    grid_n: int,
+    sensor: Sensor,
+    planner_for: Callable[[Grid], Planner],
+    target_ne_m: tuple[float, float],
+    start: Pose,
+    steps: int,
+    rng: np.random.Generator,
+    *,
+    kinematics: Kinematics = Kinematics(),
+    replan_every: int = 1,
+    filter_config=None,
+    measure: Callable[[Pose, np.random.Generator], object] | None = None,
+    headings: int = 36,
+    follow: bool = True,
+) -> AreaSearchResult:
+    """``simulate_search`` over ``zoom.area`` with a grid of ``grid_n`` cells that follows the
+    belief (``WindowedFilter``). ``planner_for(grid)`` gives the planner of a window's grid
+    (the caller caches them by side); it plans in the window's frame, the vehicle flies in the
+    area's, clipped to the area (the geofence), and replans at once when the window moves.
+    ``follow=False``: the planner keeps the area's grid and frame (a lawnmower over the area)
+    while the belief still follows."""
+    area = zoom.area
+    grid = Grid(size_m=area.size_m, n=grid_n, headings=headings)
+    filt = (HistogramFilter(grid, sensor) if filter_config is None
+            else HistogramFilter.from_config(filter_config, grid, sensor))  # fmt: skip
+    belief = WindowedFilter(filt, zoom)
+    result = AreaSearchResult(target_ne_m=(float(target_ne_m[0]), float(target_ne_m[1])))
+    pose, queue, since_plan = start, [], replan_every
+    for _ in range(steps):
+        window = belief.window if follow else area
+        if since_plan >= replan_every or not queue:
+            t0 = time.perf_counter()
+            planner = planner_for(belief.grid if follow else grid)
+            planned = planner.plan(belief.belief, window.to_grid(pose))
+            result.plan_ms.append((time.perf_counter() - t0) * 1e3)
+            queue = [replace(w, north_m=w.north_m + window.north_m,
+                             east_m=w.east_m + window.east_m) for w in planned]
+            since_plan = 0
+        pose = move_toward(pose, queue.pop(0), area, kinematics)
+        since_plan += 1
+        z = sensor.sample(pose, result.target_ne_m, rng) if measure is None else measure(pose, rng)
+        if belief.update(z, pose) and follow:
+            queue = []  # a new window: new maps, plan again
+        result.poses.append(pose)
+        result.measurements.append(z)
+        result.estimates.append(belief.estimate())
+        result.windows.append(belief.window)
+    result.final_belief = belief.belief
     return result

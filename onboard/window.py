@@ -94,3 +94,151 @@ def _overlap_1d(c1, s1, c2, s2):
     lo = np.maximum(c1 - s1 / 2, c2 - s2 / 2)
     hi = np.minimum(c1 + s1 / 2, c2 + s2 / 2)
     return np.clip(hi - lo, 0.0, None)
+
+
+# -- following the belief ------------------------------------------------------------------
+
+# Window sides are the smallest side times powers of this factor, so that a search meets only a
+# few grids (each with its own maps, bases and planner, built once).
+SIZE_STEP = math.sqrt(2.0)
+
+
+@dataclass(frozen=True)
+class Zoom:
+    """When and how the window follows the belief (docs/area.md).
+
+    ``area``: the operator's search area, the first window (the geofence is this area, never the
+    window); ``min_size_m``: the smallest window (its squares are ``min_size_m / (n
+    subdivision)`` wide); ``max_size_m``: the largest (default twice the area's side);
+    ``every``: readings between two looks; ``mass``: the probability (given an emitter in or
+    around the window) that the squares a zoomed window keeps must hold; ``grow_p``: the share
+    of that probability on the outside ring at which the window moves toward it and doubles.
+    """
+
+    area: Window
+    min_size_m: float = 40.0
+    max_size_m: float | None = None
+    every: int = 5
+    mass: float = 0.995
+    grow_p: float = 0.5
+
+    def __post_init__(self):
+        if not 0 < self.min_size_m <= self.area.size_m:
+            raise ValueError(f"zoom min_size_m must be in (0, {self.area.size_m}], got "
+                             f"{self.min_size_m!r}")  # fmt: skip
+        if self.max_size_m is not None and not self.max_size_m >= self.area.size_m:
+            raise ValueError(f"zoom max_size_m must be at least the area's side, got "
+                             f"{self.max_size_m!r}")  # fmt: skip
+        if int(self.every) != self.every or self.every < 1:
+            raise ValueError(f"zoom every must be an integer >= 1, got {self.every!r}")
+        if not 0.5 <= self.mass < 1.0:
+            raise ValueError(f"zoom mass must be in [0.5, 1), got {self.mass!r}")
+        if not 0.0 < self.grow_p < 1.0:
+            raise ValueError(f"zoom grow_p must be in (0, 1), got {self.grow_p!r}")
+
+    @property
+    def largest_m(self) -> float:
+        return self.max_size_m if self.max_size_m is not None else 2.0 * self.area.size_m
+
+    def snapped(self, size_m: float) -> float:
+        """The smallest allowed side at least ``size_m`` (within the limits)."""
+        if size_m >= self.largest_m:
+            return self.largest_m
+        k = max(0, math.ceil(math.log(max(size_m, 1e-9) / self.min_size_m, SIZE_STEP) - 1e-9))
+        return min(self.min_size_m * SIZE_STEP**k, self.largest_m)
+
+    def next_window(self, window: Window, north, east, size, mass, cells: int) -> Window | None:
+        """The window to move to, or None to stay.
+
+        ``north``, ``east``, ``size``: the filter's squares in the search frame (the first
+        ``cells`` the window's, the rest its outside ring); ``mass``: their probabilities given
+        an emitter. Grows (doubles, centred on the mean) when the ring holds ``grow_p`` or
+        more; zooms in when the heaviest squares holding ``mass`` fit in a window of at most
+        half the side (with a quarter of margin around them), centred on them.
+        """
+        mass = np.asarray(mass, dtype=float)
+        total = mass.sum()
+        if not total > 0:
+            return None
+        mass = mass / total
+        mn, me = float((mass * north).sum()), float((mass * east).sum())
+        if mass[cells:].sum() >= self.grow_p:
+            side = self.snapped(min(2.0 * window.size_m, self.largest_m))
+            if side <= window.size_m and math.hypot(*np.subtract(window.centre_ne_m, (mn, me))) \
+                    < window.size_m / 4:  # fmt: skip
+                return None  # as large as allowed and already on the mass
+            return Window.centred(mn, me, side)
+        order = np.argsort(mass)[::-1]
+        keep = order[: int(np.searchsorted(np.cumsum(mass[order]), self.mass)) + 1]
+        half = size[keep] / 2
+        lo_n, hi_n = (north[keep] - half).min(), (north[keep] + half).max()
+        lo_e, hi_e = (east[keep] - half).min(), (east[keep] + half).max()
+        side = self.snapped(1.5 * max(hi_n - lo_n, hi_e - lo_e))
+        if side > window.size_m / 2 + 1e-9:
+            return None
+        return Window.centred((lo_n + hi_n) / 2, (lo_e + hi_e) / 2, side)
+
+
+class WindowedFilter:
+    """A ``HistogramFilter`` on a grid that follows the belief over the search area.
+
+    Poses come in and estimates go out in the search's frame; the filter, the maps and the
+    planner work in the window's grid (``window.to_grid`` / ``from_grid``). Every
+    ``zoom.every`` readings ``update`` asks ``zoom.next_window`` and, when it names one,
+    carries the belief there (``HistogramFilter.regridded``); ``window_changes`` counts those.
+    """
+
+    def __init__(self, filt, zoom: Zoom):
+        self.zoom = zoom
+        self.window = zoom.area
+        if filt.grid.size_m != zoom.area.size_m:
+            raise ValueError(f"the filter's field ({filt.grid.size_m} m) is not the area's "
+                             f"({zoom.area.size_m} m)")  # fmt: skip
+        self.filter = filt
+        self.window_changes = 0
+        self._since_look = 0
+
+    @property
+    def grid(self):
+        return self.filter.grid
+
+    @property
+    def belief(self) -> np.ndarray:
+        return self.filter.belief
+
+    def update(self, z, pose: Pose) -> bool:
+        """Apply a reading taken at ``pose`` (search frame); True when the window then moved."""
+        self.filter.update(z, self.window.to_grid(pose))
+        self._since_look += 1
+        if self._since_look < self.zoom.every:
+            return False
+        self._since_look = 0
+        return self.look()
+
+    def look(self) -> bool:
+        """Move the window if the belief asks for it (``Zoom.next_window``)."""
+        from onboard.geometry import Grid
+
+        f = self.filter
+        mass = np.exp(f._point_log_mass())
+        north, east = self.window.from_grid(f.points_north_m, f.points_east_m)
+        new = self.zoom.next_window(self.window, north, east, f.point_size_m, mass, f.cells)
+        if new is None:
+            return False
+        grid = Grid(size_m=new.size_m, n=f.grid.n, headings=f.grid.headings)
+        shift = (new.north_m - self.window.north_m, new.east_m - self.window.east_m)
+        self.filter = f.regridded(grid, shift)
+        self.window = new
+        self.window_changes += 1
+        return True
+
+    def estimate(self):
+        """The filter's estimate with its positions in the search frame."""
+        from dataclasses import replace
+
+        e = self.filter.estimate()
+        w = self.window
+        return replace(e, mean_north_m=e.mean_north_m + w.north_m,
+                       mean_east_m=e.mean_east_m + w.east_m,
+                       map_north_m=e.map_north_m + w.north_m,
+                       map_east_m=e.map_east_m + w.east_m)  # fmt: skip

@@ -68,6 +68,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    + " (repeatable; default nominal)")
     p.add_argument("--rows", action="append", metavar="PLANNER/MAPS",
                    help="only these rows, e.g. ergodic/exact (repeatable; default all)")
+    p.add_argument("--area-m", type=float, metavar="A",
+                   help="search an area of side A metres with a grid that follows the belief "
+                   "(docs/area.md); default: the configured field, fixed")
+    p.add_argument("--start", choices=("random", "centre"), default="random",
+                   help="where each search starts: a random pose (default) or the area's "
+                   "centre, heading north")
     p.add_argument("--report", metavar="DIR", help="write Markdown tables and trajectory PNGs")
     p.add_argument(
         "--planner-option",
@@ -246,29 +252,35 @@ def run_one(task):
     import numpy as np
 
     from onboard.simulate import simulate_search
+    from onboard.window import Window
 
-    key, name, seed, index, steps, keep = task
+    key, name, seed, index, steps, keep, (area_m, start_at) = task
     grid, sensor, mapper, planner = _setup(key)
-    if hasattr(planner, "reset"):
-        planner.reset()
+    if area_m is not None:
+        grid = type(grid)(size_m=area_m, n=grid.n, headings=grid.headings)
     target, start, measure = world(name, grid, sensor, seed, index)
+    if start_at == "centre":
+        start = type(start)(grid.size_m / 2, grid.size_m / 2, 0.0)
     noise = np.random.default_rng([seed, index, 1])
-    res = simulate_search(
-        grid,
-        sensor,
-        planner,
-        target,
-        start,
-        steps,
-        noise,
-        replan_every=getattr(planner, "replan_every", 1),
-        filter_config=_CACHE[key + ("filter",)],
-        measure=measure,
-        record_beliefs=keep,
-    )
+    filter_config = _CACHE[key + ("filter",)]
+    if area_m is None:
+        if hasattr(planner, "reset"):
+            planner.reset()
+        res = simulate_search(grid, sensor, planner, target, start, steps, noise,
+                              replan_every=getattr(planner, "replan_every", 1),
+                              filter_config=filter_config, measure=measure,
+                              record_beliefs=keep)  # fmt: skip
+        window = Window(0.0, 0.0, grid.size_m)
+    else:
+        res = _area_search(key, grid, sensor, target, start, steps, noise, filter_config,
+                           measure)  # fmt: skip
+        window = res.windows[-1]
     out = {**search_metrics(res, name, grid, steps), "plan_ms": [float(v) for v in res.plan_ms]}
+    if area_m is not None:
+        out["final_window_m"] = window.size_m
     if keep:
-        belief = res.beliefs[-1]
+        belief = res.beliefs[-1] if res.beliefs else res.final_belief
+        mapper = _planner_for(key, window.size_m)[1] if area_m is not None else mapper
         info = mapper.map(belief) if mapper is not None else None
         if info is not None and info.ndim == 3:
             info = info.sum(axis=2)
@@ -277,8 +289,47 @@ def run_one(task):
             "poses": np.array([[p.north_m, p.east_m, p.yaw_deg] for p in [start, *res.poses]]),
             "belief": belief,
             "map": info,
+            "extent": (window.east_m, window.east_m + window.size_m,
+                       window.north_m, window.north_m + window.size_m),
+            "area_m": grid.size_m,
         }
     return out
+
+
+def _planner_for(key, size_m: float):
+    """The planner and map provider of a row on a window of side ``size_m`` (built once per
+    worker and side)."""
+    from onboard.config import load_config
+    from onboard.geometry import Grid
+    from onboard.planning import make_planner
+
+    built = _CACHE.setdefault(key + ("windows",), {})
+    if size_m not in built:
+        _, planner, maps, metric, options, config = key
+        base, sensor, _, _ = _setup(key)
+        grid = Grid(size_m=size_m, n=base.n, headings=base.headings)
+        mapper = build_mapper(maps, grid, sensor, metric, load_config(config).maps.symmetry)
+        kw = dict(options) if planner == "ergodic" else {}
+        built[size_m] = (make_planner(planner, grid, sensor, mapper, **kw), mapper)
+    return built[size_m]
+
+
+def _area_search(key, area_grid, sensor, target, start, steps, noise, filter_config, measure):
+    """One search over an area of side ``area_grid.size_m`` with a grid that follows the
+    belief; the lawnmower mows the whole area whatever the grid does."""
+    from onboard.simulate import simulate_area_search
+    from onboard.window import Window, Zoom
+
+    follow = key[1] != "lawnmower"
+    first = _planner_for(key, area_grid.size_m)[0]
+    for planner, _ in _CACHE[key + ("windows",)].values():
+        if hasattr(planner, "reset"):
+            planner.reset()
+    return simulate_area_search(
+        Zoom(Window(0.0, 0.0, area_grid.size_m)), area_grid.n, sensor,
+        lambda grid: _planner_for(key, grid.size_m)[0], target, start, steps, noise,
+        replan_every=getattr(first, "replan_every", 1), filter_config=filter_config,
+        measure=measure, headings=area_grid.headings, follow=follow)
 
 
 # -- aggregation and output ------------------------------------------------------------------
@@ -350,7 +401,9 @@ def evaluate_modality(args, modality: str, options: dict, pool,
             notes[(planner, maps)] = str(e)
             rows.append({"planner": planner, "maps": maps, **dict.fromkeys(ROW_FIELDS)})
             continue
-        tasks = [(key, name, args.seed, i, args.steps, i < keep_n) for i in range(args.searches)]
+        area = (getattr(args, "area_m", None), getattr(args, "start", "random"))
+        tasks = [(key, name, args.seed, i, args.steps, i < keep_n, area)
+                 for i in range(args.searches)]
         it = pool.imap(run_one, tasks) if pool is not None else map(run_one, tasks)
         results = list(
             tqdm(
@@ -407,15 +460,21 @@ def plot_traces(path, modality: str, traces: dict, grid) -> None:
                 continue
             t = traces[key][c]
             background = t["map"] if t["map"] is not None else t["belief"]
-            ax.imshow(background, origin="lower", extent=extent, cmap="Greys")
+            window = t.get("extent", extent)  # where the last grid lay
+            ax.imshow(background, origin="lower", extent=window, cmap="Greys")
             ax.contour(
                 t["belief"],
                 levels=3,
                 origin="lower",
-                extent=extent,
+                extent=window,
                 colors="tab:blue",
                 linewidths=0.6,
             )
+            if window != extent:
+                e0, e1, n0, n1 = window
+                ax.plot([e0, e1, e1, e0, e0], [n0, n0, n1, n1, n0], color="tab:blue", lw=0.6)
+                ax.set_xlim(extent[0], extent[1])
+                ax.set_ylim(extent[2], extent[3])
             p = t["poses"]
             ax.plot(p[:, 1], p[:, 0], "-", color="tab:orange", lw=0.8)
             ax.plot(p[0, 1], p[0, 0], "o", color="tab:green", ms=4)
@@ -477,6 +536,8 @@ def run(args) -> int:
                 *(("rows", r) for r in args.rows or ()),
                 *(("scenario", s) for s in args.scenario or ()),
                 *(("planner_option", o) for o in args.planner_option or ()),
+                *(("area_m", f"{args.area_m:g}"),) * (getattr(args, "area_m", None) is not None),
+                *(("start", args.start),) * (getattr(args, "start", "random") != "random"),
                 ("report", args.report),
             )
         )
@@ -484,6 +545,8 @@ def run(args) -> int:
         for table, extra in tables:
             text.append(markdown_table(table, extra["notes"]))
             grid, _ = _geometry(args.config, table["modality"])
+            if getattr(args, "area_m", None) is not None:
+                grid = type(grid)(size_m=args.area_m, n=grid.n, headings=grid.headings)
             suffix = "" if table["scenario"] == "nominal" else f"_{table['scenario']}"
             png = f"trajectories_{table['modality']}{suffix}.png"
             plot_traces(out / png, f"{table['modality']} {table['scenario']}", extra["traces"],
