@@ -40,7 +40,7 @@ class Window:
 
     @classmethod
     def centred(cls, north_m: float, east_m: float, size_m: float) -> Window:
-        return cls(north_m - size_m / 2, east_m - size_m / 2, size_m)
+        return cls(float(north_m - size_m / 2), float(east_m - size_m / 2), float(size_m))
 
     @property
     def centre_ne_m(self) -> tuple[float, float]:

@@ -9,7 +9,7 @@ import pytest
 from onboard.belief import HistogramFilter
 from onboard.geometry import Grid
 from onboard.sensors import BearingSensor, FovSensor, Pose
-from onboard.window import Window, square_transfer
+from onboard.window import Window, WindowedFilter, Zoom, square_transfer
 
 
 def brute_transfer(old, new):
@@ -99,3 +99,89 @@ def test_zooming_in_keeps_the_mean_and_spreads_nothing_that_was_inside():
     # Mass moves only within the squares it overlaps (and the few per cent the new ring does
     # not reach, to its nearest point): the mean moves by less than an old square.
     assert math.dist(mean_f, mean_g) < f.point_size_m[0]
+
+
+# -- following the belief --------------------------------------------------------------------
+
+
+def squares_of(window, n=8, q=2, ring=True):
+    f = HistogramFilter(Grid(size_m=window.size_m, n=n), BearingSensor(),
+                        outside_prior=0.2 if ring else 0.0, subdivision=q)
+    north, east = window.from_grid(f.points_north_m, f.points_east_m)
+    return north, east, f.point_size_m, f.cells
+
+
+def test_a_concentrated_belief_zooms_in_around_its_mass_and_a_diffuse_one_stays():
+    zoom = Zoom(Window(0.0, 0.0, 1000.0), min_size_m=40.0)
+    north, east, size, cells = squares_of(zoom.area)
+    diffuse = np.ones(north.size)
+    assert zoom.next_window(zoom.area, north, east, size, diffuse, cells) is None
+    mass = np.zeros(north.size)
+    k = int(np.argmin(np.hypot(north[:cells] - 630.0, east[:cells] - 270.0)))
+    mass[k] = 1.0
+    new = zoom.next_window(zoom.area, north, east, size, mass, cells)
+    # One 62.5 m square, with a quarter of margin each side: 93.75 m, snapped up to 40 x 2^1.5.
+    assert new.size_m == pytest.approx(40.0 * 2**1.5)
+    assert new.centre_ne_m == pytest.approx((north[k], east[k]))
+
+
+def test_mass_on_the_outside_ring_doubles_the_window_toward_it():
+    zoom = Zoom(Window(0.0, 0.0, 200.0), min_size_m=25.0)
+    window = Window(50.0, 50.0, 100.0)
+    north, east, size, cells = squares_of(window)
+    mass = np.zeros(north.size)
+    ring = np.arange(cells, north.size)
+    east_side = ring[east[ring] > 150.0]
+    mass[east_side] = 1.0
+    mass[:cells] = 0.5 / cells
+    new = zoom.next_window(window, north, east, size, mass, cells)
+    assert new.size_m == pytest.approx(zoom.snapped(200.0))
+    assert new.centre_ne_m[1] > window.centre_ne_m[1] + 30.0
+    # Never past the largest side: twice the area.
+    big = Window(-100.0, -100.0, 400.0)
+    north, east, size, cells = squares_of(big)
+    mass = np.zeros(north.size)
+    mass[cells:] = 1.0
+    assert zoom.next_window(big, north, east, size, mass, cells) is None
+
+
+def test_sides_snap_to_a_few_allowed_values():
+    zoom = Zoom(Window(0.0, 0.0, 2000.0), min_size_m=40.0)
+    assert zoom.snapped(1.0) == 40.0
+    assert zoom.snapped(40.0) == pytest.approx(40.0)
+    assert zoom.snapped(41.0) == pytest.approx(40.0 * math.sqrt(2))
+    assert zoom.snapped(1e6) == 4000.0
+    with pytest.raises(ValueError, match="min_size_m"):
+        Zoom(Window(0.0, 0.0, 100.0), min_size_m=200.0)
+    with pytest.raises(ValueError, match="mass"):
+        Zoom(Window(0.0, 0.0, 100.0), mass=1.0)
+
+
+def test_the_windowed_filter_reads_poses_and_reports_estimates_in_the_area_frame():
+    rng = np.random.default_rng(3)
+    sensor = BearingSensor()
+    area = Window(-500.0, 200.0, 1000.0)
+    target = (-120.0, 610.0)
+    make = lambda: HistogramFilter(Grid(size_m=1000.0, n=12), sensor, outside_prior=0.2,  # noqa: E731
+                                   absent_prior=0.2, outlier_weight=0.05, subdivision=2,
+                                   squares=True)
+    moving = WindowedFilter(make(), Zoom(area, min_size_m=40.0, every=5))
+    fixed = make()
+    moved_at = None
+    for k in range(60):
+        pose = Pose(float(rng.uniform(-500, 500)), float(rng.uniform(200, 1200)), 0.0)
+        z = sensor.sample(pose, target, rng)
+        if moving.update(z, pose) and moved_at is None:
+            moved_at = k
+        fixed.update(z, area.to_grid(pose))
+        if moved_at is None:  # the same filter until the window moves
+            a, b = moving.estimate(), fixed.estimate()
+            assert a.mean_north_m == pytest.approx(b.mean_north_m + area.north_m)
+            assert a.mean_east_m == pytest.approx(b.mean_east_m + area.east_m)
+    assert moved_at is not None and moving.window.size_m < 200.0
+    est = moving.estimate()
+    w = moving.window
+    assert w.north_m < target[0] < w.north_m + w.size_m
+    assert w.east_m < target[1] < w.east_m + w.size_m
+    assert est.located and math.dist((est.mean_north_m, est.mean_east_m), target) <= est.radius90_m
+    assert moving.filter.p_absent == pytest.approx(fixed.p_absent, abs=1e-6)

@@ -140,3 +140,17 @@ def test_network_rows_follow_the_configs_maps_symmetry(tmp_path, symmetry):
     finally:
         es._CACHE.pop(key, None)
     assert mapper.symmetry == symmetry
+
+
+def test_an_area_of_a_kilometre_is_searched_with_a_grid_that_follows_the_belief(capsys, tmp_path):
+    """The ergodic planner from the area's centre finds the emitter to well under a 28-cell
+    grid's 36 m cell; the lawnmower mows the whole area meanwhile."""
+    (table,) = run_json(capsys, "--modality", "bearing", "--rows", "ergodic/exact", "--rows",
+                        "lawnmower/none", "--area-m", "1000", "--start", "centre", "--steps",
+                        "100", "--searches", "1", "--report", str(tmp_path))
+    ergodic, lawnmower = table["rows"]
+    assert ergodic["error_m_median"] < 3.0 and ergodic["time_to_10m_s_median"] < 100
+    assert lawnmower["planner"] == "lawnmower" and lawnmower["error_m_median"] is not None
+    text = (tmp_path / "search.md").read_text()
+    assert "--area-m 1000 --start centre" in text
+    assert (tmp_path / "trajectories_bearing.png").stat().st_size > 1000
