@@ -28,6 +28,10 @@ from onboard.geometry import Grid, bearing_deg, wrap_deg
 
 # Offsets closer than this (metres) count as co-located.
 COLOCATED_M = 1e-9
+# A FOV square seen from within this many of its sides spans a wide angle: its sector
+# fractions are read at FOV_NEAR_POINTS x FOV_NEAR_POINTS points, not 2 x 2.
+FOV_NEAR_SIDES = 4.0
+FOV_NEAR_POINTS = 8
 
 
 @dataclass(frozen=True)
@@ -243,18 +247,31 @@ class FovSensor:
 
     def log_likelihood_square(self, z: int, pose: Pose, north, east, size_m) -> np.ndarray:
         """``log P(z | pose, target spread evenly over the square of side size_m centred at
-        (north, east))``: the mean of ``P`` over 2 x 2 points of the square."""
+        (north, east))``: the mean of ``P`` over 2 x 2 points of the square, or over
+        ``FOV_NEAR_POINTS`` x ``FOV_NEAR_POINTS`` points when the pose is within
+        ``FOV_NEAR_SIDES`` sides of its centre."""
         return self.log_likelihood_view(z, self.square_view(pose, north, east, size_m))
 
-    def square_view(self, pose: Pose, north, east, size_m, points: int = 2) -> tuple:
+    def square_view(self, pose: Pose, north, east, size_m) -> tuple:
         """What ``log_likelihood_view`` needs of the squares seen from a pose, shared by every
-        noise level: the fractions of each square's ``points`` x ``points`` points in the
-        front and in the back sector (co-located points are in neither)."""
+        noise level: the fractions of each square's points (as ``log_likelihood_square``
+        takes them) in the front and in the back sector (co-located points are in neither)."""
+        north, east, size = np.broadcast_arrays(*(np.asarray(a, dtype=float)
+                                                  for a in (north, east, size_m)))
+        front, back = self._sector_fractions(pose, north, east, size, 2)
+        near = np.hypot(north - pose.north_m, east - pose.east_m) < FOV_NEAR_SIDES * size
+        if np.any(near):
+            front, back = np.array(front), np.array(back)
+            front[near], back[near] = self._sector_fractions(pose, north[near], east[near],
+                                                             size[near], FOV_NEAR_POINTS)
+        return front, back
+
+    def _sector_fractions(self, pose: Pose, north, east, size, points: int) -> tuple:
+        """The fractions of each square's ``points`` x ``points`` points in the front and the
+        back sector."""
         f = (np.arange(points) + 0.5) / points - 0.5
         fn, fe = (a.ravel()[:, None] for a in np.meshgrid(f, f, indexing="ij"))
-        size = np.asarray(size_m, dtype=float)
-        beta, colocated = _bearings_to(pose, np.asarray(north) + fn * size,
-                                       np.asarray(east) + fe * size)  # fmt: skip
+        beta, colocated = _bearings_to(pose, north + fn * size, east + fe * size)
         rel = np.abs(wrap_deg(beta - pose.yaw_deg))
         front = ((rel <= self.front_deg) & ~colocated).mean(axis=0)
         back = ((rel >= self.back_deg) & ~colocated).mean(axis=0)

@@ -181,11 +181,14 @@ def scalar_likelihood(sensor, z, pose, north, east):
 
 def scalar_square_likelihood(sensor, z, pose, north, east, size):
     """The reading's probability from a square's emitter, as ``log_likelihood_square`` has it
-    (docs/belief.md): FOV averaged over 2 x 2 points, bearing with the square's spread."""
-    if sensor.modality == "fov":
-        return sum(scalar_likelihood(sensor, z, pose, north + a * size, east + b * size)
-                   for a in (-0.25, 0.25) for b in (-0.25, 0.25)) / 4
+    (docs/belief.md): FOV averaged over 2 x 2 points (8 x 8 within 4 sides of the pose),
+    bearing with the square's spread."""
     d = math.hypot(north - pose.north_m, east - pose.east_m)
+    if sensor.modality == "fov":
+        k = 8 if d < 4 * size else 2
+        offsets = [(i + 0.5) / k - 0.5 for i in range(k)]
+        return sum(scalar_likelihood(sensor, z, pose, north + a * size, east + b * size)
+                   for a in offsets for b in offsets) / k**2
     if d < size / 2:
         return 1 / 360
     sigma = min(math.hypot(sensor.sigma_deg, math.degrees(size / (math.sqrt(12) * d))), 120.0)
@@ -388,11 +391,11 @@ def test_bearing_density_matches_the_full_wrap_sum(rng):
 
 
 def test_square_likelihoods_against_loops_over_the_square(rng):
-    """FOV: the mean over 2 x 2 points of each square; bearing: the square's angular spread
-    added to the noise."""
+    """FOV: the mean over 2 x 2 points of each square (8 x 8 near the pose); bearing: the
+    square's angular spread added to the noise."""
     fov, bearing = FovSensor(), BearingSensor()
     north, east = rng.uniform(0, 50, 40), rng.uniform(0, 50, 40)
-    size = rng.uniform(0.5, 5, 40)
+    size = rng.uniform(0.5, 15, 40)
     pose = Pose(*rng.uniform(0, 50, 2), rng.uniform(0, 360))
     for z in (0, 1):
         got = fov.log_likelihood_square(z, pose, north, east, size)

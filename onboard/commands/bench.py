@@ -18,6 +18,8 @@ def add_arguments(p):
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--config", help="YAML configuration (grid size etc.)")
     p.add_argument("--n", type=int, help="override the grid size n (to see how stages scale)")
+    p.add_argument("--area-m", type=float, metavar="A",
+                   help="override the field's side in metres (the grid keeps its cells)")
     p.add_argument("--stages", help="comma-separated name prefixes to run (default: all)")
     p.add_argument("--budget-s", type=float, default=1.0, help="seconds of repeats per stage")
     p.add_argument("--no-reference", action="store_true", help="skip the plain-loop references")
@@ -32,6 +34,9 @@ def _config(args):
     config = load_config(args.config)
     if args.n:
         config = dataclasses.replace(config, grid=dataclasses.replace(config.grid, n=args.n))
+    if getattr(args, "area_m", None):
+        config = dataclasses.replace(config, field=dataclasses.replace(config.field,
+                                                                       size_m=args.area_m))
     return config
 
 
@@ -150,6 +155,7 @@ def run(args) -> int:
     default_threads = os.cpu_count() or 1
     out = {"stages": {}, "threads": default_threads, "machine": machine_description()}
     out["grid_n"] = config.grid.n
+    out["field_m"] = config.field.size_m
     references = {}
     for name, spec in stages.items():
         if name.startswith("_reference."):
