@@ -76,29 +76,43 @@ class Estimate:
     def located(self) -> bool:
         return self.status == "located"
 
-    def describe(self) -> str:
-        """One line for people: the estimate, or why there is none."""
+    def lat_lon(self, origin) -> tuple[float, float]:
+        """The mean in degrees of latitude and longitude, given the frame's ``GeoOrigin``."""
+        lat, lon, _ = origin.ned_to_geodetic(self.mean_north_m, self.mean_east_m)
+        return float(lat), float(lon)
+
+    def describe(self, origin=None) -> str:
+        """One line for people: the estimate, or why there is none (with latitude and
+        longitude when the frame's ``GeoOrigin`` is given)."""
+        where = ""
+        if origin is not None:
+            where = " lat {:.7f} lon {:.7f}".format(*self.lat_lon(origin))
         if self.status == "outside":
             return (f"no estimate: the emitter is likely outside the field (p {self.p_outside:.2f}"
-                    f", toward north {self.mean_north_m:.0f} m east {self.mean_east_m:.0f} m)")
+                    f", toward north {self.mean_north_m:.0f} m east {self.mean_east_m:.0f} m"
+                    f"{where})")
         if self.status == "absent":
             return (f"no estimate: the readings look like no emitter the sensor model "
                     f"describes (p {self.p_absent:.2f})")
         radius = "none" if self.radius90_m is None else f"{self.radius90_m:.1f} m"
-        text = (f"north {self.mean_north_m:.1f} m east {self.mean_east_m:.1f} m, 90 % radius "
-                f"{radius}")
+        text = (f"north {self.mean_north_m:.1f} m east {self.mean_east_m:.1f} m{where}, 90 % "
+                f"radius {radius}")
         if self.status == "unresolved":
             text = "no estimate yet: " + text
         return text + f" (p outside {self.p_outside:.2f}, absent {self.p_absent:.2f})"
 
-    def short(self) -> str:
-        """At most 50 characters, for a STATUSTEXT."""
+    def short(self, origin=None) -> str:
+        """At most 50 characters, for a STATUSTEXT; the estimate in latitude and longitude
+        (7 decimals: about a centimetre) when the frame's ``GeoOrigin`` is given."""
         if self.status == "outside":
             return f"no est: outside p{self.p_outside:.2f}"
         if self.status == "absent":
             return f"no est: no emitter p{self.p_absent:.2f}"
         if self.radius90_m is None:
             return f"no est yet N{self.mean_north_m:.0f} E{self.mean_east_m:.0f}"
+        if origin is not None:
+            return "est {:.7f} {:.7f} r90 {:.1f}m".format(*self.lat_lon(origin),
+                                                           self.radius90_m)
         return f"est N{self.mean_north_m:.0f} E{self.mean_east_m:.0f} r90 {self.radius90_m:.0f}m"
 
 

@@ -71,6 +71,7 @@ class ReplayResult:
         out = {
             "modality": p.config.sensor.modality,
             "estimate_ned": [e.mean_north_m, e.mean_east_m],
+            "estimate_lat_lon_deg": list(e.lat_lon(p.config.field.origin)),
             "radius90_m": e.radius90_m,
             "p_outside": e.p_outside,
             "p_absent": e.p_absent,
@@ -169,6 +170,7 @@ def write_report(
     from onboard.plots import plot_trajectory
 
     out = Path(directory)
+    grid_origin = result.pipeline.config.field.origin
     out.mkdir(parents=True, exist_ok=True)
     p = result.pipeline
     grid = p.grid
@@ -219,7 +221,7 @@ def write_report(
         f"applied, {s['targets_sent']} position targets logged while engaged",
         "- search time after engagement: "
         + (f"{s['flight_s']:.1f} s" if s["flight_s"] is not None else "never engaged"),
-        f"- final estimate: {result.pipeline.estimate().describe()}, entropy "
+        f"- final estimate: {result.pipeline.estimate().describe(grid_origin)}, entropy "
         f"{s['entropy_nats']:.2f} nats",
     ]
     if emitter_ne is not None:

@@ -277,7 +277,8 @@ class Service:
             summary = self.summary()
             np.save(self.log_dir / "belief.npy", self.pipeline.filter.belief)
             (self.log_dir / "summary.json").write_text(json.dumps(summary, indent=1))
-            log.info("stopped: %s; %s", self.pipeline.estimate().describe(), json.dumps(
+            final = self.pipeline.estimate().describe(self.config.field.origin)
+            log.info("stopped: %s; %s", final, json.dumps(
                 {k: summary[k] for k in ("measurements", "targets_sent")}))
         return summary
 
@@ -287,6 +288,7 @@ class Service:
         return {
             "modality": self.config.sensor.modality,
             "estimate_ned": [e.mean_north_m, e.mean_east_m],
+            "estimate_lat_lon_deg": list(e.lat_lon(self.config.field.origin)),
             "radius90_m": e.radius90_m,
             "p_outside": e.p_outside,
             "p_absent": e.p_absent,

@@ -65,7 +65,7 @@ def run(args) -> int:
         flight = summary["flight_s"]
         print(
             f"{summary['messages']} messages, {summary['measurements']} readings: estimate "
-            f"{result.pipeline.estimate().describe()}"
+            f"{result.pipeline.estimate().describe(result.pipeline.config.field.origin)}"
             + (f", error {summary['error_m']:.1f} m" if "error_m" in summary else "")
             + (f", {flight:.0f} s after engagement" if flight is not None else "")
             + f"; rejects {summary['rejects'] or 'none'}"

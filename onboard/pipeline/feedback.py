@@ -43,8 +43,9 @@ class Feedback:
             self._warn(e)
         if now >= self._next_text_ms:
             self._next_text_ms = now + int(rates.statustext_period_s * 1000)
-            self.out.statustext(e.short())
-            log.info("estimate %s, entropy %.2f nats, %d readings, rejects %s", e.describe(),
+            origin = self.config.field.origin
+            self.out.statustext(e.short(origin))
+            log.info("estimate %s, entropy %.2f nats, %d readings, rejects %s", e.describe(origin),
                      e.entropy_nats, readings, dict(rejects) or "none")  # fmt: skip
 
     def _warn(self, e: Estimate) -> None:
@@ -54,6 +55,6 @@ class Feedback:
             if p >= level and what not in self._warned:
                 self._warned.add(what)
                 self.out.statustext(f"{text} p {p:.2f}", codec.mavlink.MAV_SEVERITY_WARNING)
-                log.warning("%s (p %.2f): %s", text, p, e.describe())
+                log.warning("%s (p %.2f): %s", text, p, e.describe(self.config.field.origin))
             elif p < level / 2:
                 self._warned.discard(what)

@@ -49,7 +49,12 @@ def test_outside_warns_once_until_it_falls_back():
     # The periodic STATUSTEXT (every 10 s: ticks 0 and 10) says why there is no estimate.
     texts = [m.text for m in sent if m.get_type() == "STATUSTEXT"
              and m.severity == mavlink.MAV_SEVERITY_INFO]  # fmt: skip
-    assert texts == ["est N120 E40 r90 3m", "no est: outside p0.93"]
+    assert texts[1] == "no est: outside p0.93"
+    # The estimate in latitude and longitude, back to the field's metres within a centimetre.
+    word, lat, lon, r90, radius = texts[0].split()
+    assert (word, r90, radius) == ("est", "r90", "3.2m") and len(texts[0]) <= 50
+    north, east, _ = Config().field.origin.geodetic_to_ned(float(lat), float(lon))
+    assert abs(north - 120.0) < 0.01 and abs(east - 40.0) < 0.01
 
 
 def test_absent_says_there_is_no_estimate():
