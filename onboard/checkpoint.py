@@ -39,6 +39,7 @@ from onboard.belief import Estimate
 from onboard.config import Config
 from onboard.engagement import Engagement, State
 from onboard.sensors import Pose
+from onboard.window import Window
 
 log = logging.getLogger("onboard.service")
 
@@ -69,6 +70,7 @@ def identity(config: Config) -> dict:
                 "modality": config.sensor.modality,
                 "sensor": dataclasses.asdict(config.sensor_for()),
                 "filter": dataclasses.asdict(config.filter),
+                "area": dataclasses.asdict(config.area),
             }
         )
     )
@@ -104,6 +106,7 @@ class Checkpoint:
     hold_setpoints: int
     applied: int  # every reading applied (the arrays keep the newest of them)
     saved_unix_s: float
+    window: tuple[float, float, float] | None = None  # the grid's window (None: the field)
 
 
 def _est_row(e: Estimate) -> list[float]:
@@ -142,6 +145,7 @@ def capture(pipeline, config: Config) -> Checkpoint:
         hold_setpoints=pipeline.hold_setpoints,
         applied=pipeline.applied,
         saved_unix_s=time.time(),
+        window=dataclasses.astuple(pipeline.ingest.belief.window),
     )
 
 
@@ -149,7 +153,8 @@ def restore(pipeline, ck: Checkpoint) -> None:
     """Put a (checked) checkpoint's state into a fresh pipeline."""
     from onboard.pipeline import Measurement
 
-    pipeline.filter.set_state(ck.log_joint, ck.log_absent)
+    window = Window(*ck.window) if ck.window is not None else pipeline.ingest.belief.window
+    pipeline.ingest.belief.restore(window, ck.log_joint, ck.log_absent)
     pipeline.filter.updates = ck.updates
     state = State(ck.engagement_state)
     if state == State.DISENGAGED:
@@ -187,6 +192,7 @@ def save(path: str | Path, ck: Checkpoint) -> None:
         "hold_setpoints": ck.hold_setpoints,
         "applied": ck.applied,
         "saved_unix_s": ck.saved_unix_s,
+        "window": None if ck.window is None else [float(v) for v in ck.window],
     }
     tmp = path.with_name(path.name + ".tmp")
     try:
@@ -269,6 +275,7 @@ def load(path: str | Path) -> Checkpoint:
             # Written before the flight record was bounded: every applied reading is there.
             applied=int(header.get("applied", len(arrays["meas_t_ms"]))),
             saved_unix_s=float(header["saved_unix_s"]),
+            window=_window(header.get("window")),
         )
     except (KeyError, TypeError, ValueError) as e:
         raise CheckpointError("corrupt", f"{path}: header: {type(e).__name__}: {e}") from None
@@ -285,6 +292,15 @@ def check(ck: Checkpoint, config: Config) -> None:
                                         config.sensor_for()).shape  # fmt: skip
     if ck.log_joint.shape != shape:
         raise CheckpointError("mismatch", f"belief shape {ck.log_joint.shape} != {shape}")
+
+
+def _window(value) -> tuple[float, float, float] | None:
+    """A header's window: None, or three finite numbers with a positive side (else
+    ValueError)."""
+    if value is None:
+        return None
+    w = Window(*(float(v) for v in value))  # its own checks
+    return (w.north_m, w.east_m, w.size_m)
 
 
 def set_aside(path: Path, reason: str) -> Path:
@@ -324,7 +340,7 @@ def resume(pipeline, config: Config, directory: str | Path) -> bool:
     if ck is None:
         return False
     restore(pipeline, ck)
-    e = pipeline.filter.estimate()
+    e = pipeline.estimate()
     log.info(
         "resumed mission %s from %s saved %.1f s ago: %d readings, engagement %s, estimate "
         "north %.1f m east %.1f m, 90%% radius %s m, belief sha256 %s", config.mission_id,

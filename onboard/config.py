@@ -104,6 +104,20 @@ class MapsConfig:
 
 
 @dataclass(frozen=True)
+class AreaConfig:
+    """The grid as a window on the field that follows the belief (docs/area.md). ``follow``:
+    zoom in as the belief concentrates, move and grow toward the outside ring; the field
+    (``field.size_m``) is the search area and stays the geofence. The rest are ``Zoom``'s."""
+
+    follow: bool = False
+    min_size_m: float = 40.0
+    max_size_m: float | None = None  # None: twice the field's side
+    every: int = 5
+    mass: float = 0.995
+    grow_p: float = 0.5
+
+
+@dataclass(frozen=True)
 class PlannerConfig:
     """``name``: ``default`` (the best measured planner for the modality) or a planner name."""
 
@@ -237,6 +251,7 @@ class Config:
     fourier: FourierConfig = dataclasses.field(default_factory=FourierConfig)
     maps: MapsConfig = dataclasses.field(default_factory=MapsConfig)
     planner: PlannerConfig = dataclasses.field(default_factory=PlannerConfig)
+    area: AreaConfig = dataclasses.field(default_factory=AreaConfig)
     mavlink: MavlinkConfig = dataclasses.field(default_factory=MavlinkConfig)
     radio: RadioConfig = dataclasses.field(default_factory=RadioConfig)
     rates: RatesConfig = dataclasses.field(default_factory=RatesConfig)
@@ -248,6 +263,17 @@ class Config:
     def __post_init__(self):
         if self.sensor.modality == "fov" and self.maps.metric == "fisher":
             raise ValueError("maps.metric fisher needs sensor.modality bearing")
+        self.zoom()  # its checks, with the field's side
+
+    def zoom(self):
+        """The ``Zoom`` of ``area`` over the field, or None when the grid does not follow."""
+        from onboard.window import Window, Zoom
+
+        a = self.area
+        z = Zoom(Window(0.0, 0.0, self.field.size_m), min_size_m=min(a.min_size_m,
+                 self.field.size_m), max_size_m=a.max_size_m, every=a.every, mass=a.mass,
+                 grow_p=a.grow_p)  # fmt: skip
+        return z if a.follow else None
 
     @property
     def grid_geometry(self) -> Grid:

@@ -39,17 +39,26 @@ def plot_belief_and_map(belief, phi, grid: Grid, path, title: str = "", headings
 
 
 def plot_trajectory(belief, grid: Grid, north_m, east_m, path, target_ne=None, title: str = "",
-                    estimate_ne=None):
+                    estimate_ne=None, window=None):
     """A trajectory over the belief, with the estimate and the true emitter where known.
 
     The belief is drawn on a log scale (down to 1e-12 of its peak): late in a search nearly all
     the mass sits on one cell, which a linear scale shows as one bright cell on black.
+    ``window`` (a ``onboard.window.Window``): where the belief's grid lies in ``grid``'s field,
+    when it follows the belief; it is outlined.
     """
     b = np.asarray(belief, dtype=float)
     peak = float(b.max()) if b.size and b.max() > 0 else 1.0
     log_b = np.log10(np.maximum(b / peak, 1e-12))
     fig, ax = plt.subplots(figsize=(5.6, 5))
     im = _show(ax, log_b, grid, title or "trajectory over belief", cmap="magma")
+    if window is not None and window.size_m != grid.size_m:
+        e0, n0, side = window.east_m, window.north_m, window.size_m
+        im.set_extent((e0, e0 + side, n0, n0 + side))
+        ax.plot([e0, e0 + side, e0 + side, e0, e0], [n0, n0, n0 + side, n0 + side, n0], "w-",
+                lw=0.6)
+        ax.set_xlim(0, grid.size_m)
+        ax.set_ylim(0, grid.size_m)
     fig.colorbar(im, ax=ax, fraction=0.046, pad=0.04, label="log10 belief / peak")
     ax.plot(np.asarray(east_m), np.asarray(north_m), "c-", lw=1.2, label="trajectory")
     if len(north_m):

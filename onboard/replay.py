@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import logging
 import math
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -72,6 +72,7 @@ class ReplayResult:
             "modality": p.config.sensor.modality,
             "estimate_ned": [e.mean_north_m, e.mean_east_m],
             "estimate_lat_lon_deg": list(e.lat_lon(p.config.field.origin)),
+            "window": asdict(p.ingest.belief.window),
             "radius90_m": e.radius90_m,
             "p_outside": e.p_outside,
             "p_absent": e.p_absent,
@@ -181,7 +182,8 @@ def write_report(
     traj = out / "trajectory.png"
     if len(track):
         plot_trajectory(p.filter.belief, grid, track[:, 0], track[:, 1], traj, target_ne=emitter_ne,
-                        title=f"{p.config.sensor.modality} replay: final belief")  # fmt: skip
+                        title=f"{p.config.sensor.modality} replay: final belief",
+                        window=p.ingest.belief.window)  # fmt: skip
         written.append(traj)
     t = np.array([s.t_s for s in result.samples])
     if len(t):

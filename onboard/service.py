@@ -33,6 +33,7 @@ from onboard.mavlink.codec import mavlink
 from onboard.mavlink.link import MavlinkLink
 from onboard.mavlink.tlog import TlogWriter
 from onboard.pipeline import Pipeline, timed_plan
+from onboard.pipeline.plans import planner_on
 from onboard.radio.udp import UdpRadioSource
 
 log = logging.getLogger("onboard.service")
@@ -91,6 +92,7 @@ def _init_planning_worker(config: Config) -> None:
 
     threadpool_limits(1)
     mapper = build_mapper(config)
+    _WORKER["config"] = config
     _WORKER["planner"] = build_planner(config, mapper)
     _WORKER["names"] = (mapper.name, _WORKER["planner"].name)
 
@@ -110,8 +112,13 @@ def _max_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
-def _plan_in_worker(belief, pose):
-    return timed_plan(_WORKER["planner"], belief, pose)
+def _plan_in_worker(belief, pose, size_m: float):
+    """A plan on a window of side ``size_m`` (its planner built at its first plan)."""
+    planners = _WORKER.setdefault("planners", {_WORKER["config"].field.size_m:
+                                               _WORKER["planner"]})
+    if size_m not in planners:
+        planners[size_m] = planner_on(_WORKER["config"], size_m)
+    return timed_plan(planners[size_m], belief, pose)
 
 
 class Service:
@@ -168,7 +175,7 @@ class Service:
         self.link.tlog = self.tlog
         self.pipeline = Pipeline(
             config, send=self._send, tlog=self.tlog,
-            plan_submit=lambda b, p: self._planning.submit(_plan_in_worker, b, p),
+            plan_submit=lambda b, p, size: self._planning.submit(_plan_in_worker, b, p, size),
         )  # fmt: skip
         if not resume and (self.log_dir / checkpoint.NAME).exists():
             aside = checkpoint.set_aside(self.log_dir / checkpoint.NAME, "fresh")
@@ -289,6 +296,7 @@ class Service:
             "modality": self.config.sensor.modality,
             "estimate_ned": [e.mean_north_m, e.mean_east_m],
             "estimate_lat_lon_deg": list(e.lat_lon(self.config.field.origin)),
+            "window": asdict(p.ingest.belief.window),
             "radius90_m": e.radius90_m,
             "p_outside": e.p_outside,
             "p_absent": e.p_absent,

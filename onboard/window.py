@@ -180,7 +180,8 @@ class Zoom:
 
 
 class WindowedFilter:
-    """A ``HistogramFilter`` on a grid that follows the belief over the search area.
+    """A ``HistogramFilter`` on a grid that follows the belief over the search area (``zoom``
+    None: a grid fixed on the area, from the origin).
 
     Poses come in and estimates go out in the search's frame; the filter, the maps and the
     planner work in the window's grid (``window.to_grid`` / ``from_grid``). Every
@@ -188,12 +189,12 @@ class WindowedFilter:
     carries the belief there (``HistogramFilter.regridded``); ``window_changes`` counts those.
     """
 
-    def __init__(self, filt, zoom: Zoom):
+    def __init__(self, filt, zoom: Zoom | None):
         self.zoom = zoom
-        self.window = zoom.area
-        if filt.grid.size_m != zoom.area.size_m:
+        self.window = zoom.area if zoom is not None else Window(0.0, 0.0, filt.grid.size_m)
+        if filt.grid.size_m != self.window.size_m:
             raise ValueError(f"the filter's field ({filt.grid.size_m} m) is not the area's "
-                             f"({zoom.area.size_m} m)")  # fmt: skip
+                             f"({self.window.size_m} m)")  # fmt: skip
         self.filter = filt
         self.window_changes = 0
         self._since_look = 0
@@ -210,7 +211,7 @@ class WindowedFilter:
         """Apply a reading taken at ``pose`` (search frame); True when the window then moved."""
         self.filter.update(z, self.window.to_grid(pose))
         self._since_look += 1
-        if self._since_look < self.zoom.every:
+        if self.zoom is None or self._since_look < self.zoom.every:
             return False
         self._since_look = 0
         return self.look()
@@ -231,6 +232,17 @@ class WindowedFilter:
         self.window = new
         self.window_changes += 1
         return True
+
+    def restore(self, window: Window, log_joint, log_absent: float) -> None:
+        """Put a saved state in place: the belief on ``window``'s grid (checkpoints)."""
+        from onboard.geometry import Grid
+
+        f = self.filter
+        if window.size_m != f.grid.size_m:
+            f = f.regridded(Grid(size_m=window.size_m, n=f.grid.n, headings=f.grid.headings),
+                            (0.0, 0.0))  # the settings and shape; the state is set below
+        f.set_state(log_joint, log_absent)
+        self.filter, self.window = f, window
 
     def estimate(self):
         """The filter's estimate with its positions in the search frame."""

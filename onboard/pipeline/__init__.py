@@ -50,11 +50,12 @@ log = logging.getLogger("onboard.service")
 class Pipeline:
     """State of one mission. ``send(msg, **kw)`` takes what the pipeline emits (None: nothing
     is sent); ``tlog`` (a ``TlogWriter``) records every message handled, in order; plans come
-    from ``planner`` inline or from ``plan_submit(belief, pose)`` (a Future)."""
+    from ``planner`` inline or from ``plan_submit(belief, pose, size_m)`` (a Future; the belief
+    and pose in the grid's frame, ``size_m`` its side)."""
 
     def __init__(self, config: Config, planner: Planner | None = None,
                  send: Callable[..., None] | None = None, tlog=None,
-                 plan_submit: Callable[[np.ndarray, Pose], object] | None = None):
+                 plan_submit: Callable[[np.ndarray, Pose, float], object] | None = None):
         self.config = config
         self.grid = config.grid_geometry
         self.tlog = tlog
@@ -153,7 +154,7 @@ class Pipeline:
         transition = self.authority.update(local_s)
         if transition is not None and transition.new == State.ENGAGED:
             self.commander.engaged(now)
-        self.commander.tick(now, local_s, self.ingest.filter.belief)
+        self.commander.tick(now, local_s, self.ingest.belief)
         self.feedback.tick(now, self.estimate, self.applied, self.rejects)
 
     # -- state, for the service, checkpoints and summaries ---------------------------------
@@ -221,7 +222,7 @@ class Pipeline:
         return self.plans.times_ms
 
     def estimate(self) -> Estimate:
-        return self.ingest.filter.estimate()
+        return self.ingest.belief.estimate()
 
     def trajectory_ne(self) -> np.ndarray:
         """Measurement poses (north, east) in metres, shape (M, 2)."""

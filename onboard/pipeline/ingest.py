@@ -22,6 +22,7 @@ from onboard.mavlink.codec import mavlink
 from onboard.radio.wire import BearingReading, FovReading, Reading, WireError, decode_json
 from onboard.sensors import FovSensor, Pose
 from onboard.vehicle import PoseRejected, VehicleTracker
+from onboard.window import WindowedFilter
 
 log = logging.getLogger("onboard.service")
 
@@ -46,8 +47,9 @@ class Ingest:
     def __init__(self, config: Config, vehicle: VehicleTracker, encoder, rejects: Counter):
         self.config = config
         self.sensor = config.sensor_for()
-        self.filter = HistogramFilter.from_config(config.filter, config.grid_geometry,
-                                                  self.sensor)  # fmt: skip
+        # The belief, on a grid fixed on the field or following the belief (``area.follow``).
+        self.belief = WindowedFilter(HistogramFilter.from_config(
+            config.filter, config.grid_geometry, self.sensor), config.zoom())  # fmt: skip
         self.vehicle = vehicle
         self.rejects = rejects
         self._encoder = encoder
@@ -56,6 +58,11 @@ class Ingest:
         self.measurements: list[Measurement] = []
         self.applied = 0  # every reading applied to the belief, kept or not
         self._last_ms: dict[str, int] = {}  # source -> time of its last accepted reading
+
+    @property
+    def filter(self) -> HistogramFilter:
+        """The belief's filter, on the current window's grid."""
+        return self.belief.filter
 
     def datagram(self, data: bytes) -> bytes | None:
         """One radio datagram; returns the DEBUG_VECT packet that logs it (None if rejected)."""
@@ -144,9 +151,12 @@ class Ingest:
         if self.sensor.modality == "fov" and not math.isfinite(pose.yaw_deg):
             self.rejects["pose.no_attitude"] += 1
             return True
-        self.filter.update(z, pose)
+        if self.belief.update(z, pose):
+            w = self.belief.window
+            log.info("the grid follows the belief: now %.1f m wide at north %.1f east %.1f m",
+                     w.size_m, w.north_m, w.east_m)
         self.measurements.append(
-            Measurement(reading.time_boot_ms, pose, float(z), self.filter.estimate())
+            Measurement(reading.time_boot_ms, pose, float(z), self.belief.estimate())
         )
         self.applied += 1
         if len(self.measurements) > RECORD_MAX:  # a bounded flight record: the oldest tenth goes

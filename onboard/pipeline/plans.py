@@ -3,6 +3,7 @@ inline or beside the loop (a Future), and read off at the time of each target.""
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 from collections import Counter
@@ -13,6 +14,7 @@ import numpy as np
 from onboard.config import Config
 from onboard.planning.base import Planner, Waypoint
 from onboard.sensors import Pose
+from onboard.window import WindowedFilter
 
 log = logging.getLogger("onboard.service")
 
@@ -30,15 +32,34 @@ def timed_plan(planner: Planner, belief: np.ndarray, pose: Pose) -> tuple[list[W
     return plan, (time.perf_counter() - t0) * 1e3
 
 
+def planner_on(config: Config, size_m: float) -> Planner:
+    """The configured planner over the configured maps, on a grid of side ``size_m`` (a window
+    of the field; docs/area.md). Network maps that cannot load give exact ones."""
+    from onboard.mappers import mapper_for
+    from onboard.planning import DEFAULT_PLANNER, make_planner
+
+    cfg = dataclasses.replace(config, field=dataclasses.replace(config.field, size_m=size_m),
+                              area=dataclasses.replace(config.area, follow=False))
+    name = config.planner.name
+    if name == "default":
+        name = DEFAULT_PLANNER[config.sensor.modality]
+    return make_planner(name, cfg.grid_geometry, cfg.sensor_for(), mapper_for(cfg, fallback=True))
+
+
 class Plans:
-    """``planner`` plans inline; ``submit(belief, pose)`` returns a Future of ``(waypoints,
-    ms)`` from a worker instead (targets keep streaming and readings keep flowing while it
-    thinks); with neither there is never a plan (a replay)."""
+    """``planner`` plans inline; ``submit(belief, pose, size_m)`` returns a Future of
+    ``(waypoints, ms)`` from a worker instead (targets keep streaming and readings keep flowing
+    while it thinks); with neither there is never a plan (a replay).
+
+    Plans are made in the belief's window (its grid's frame and side; an inline planner for
+    another side than the field's is built once by ``planner_on``) and kept in the field's
+    frame."""
 
     def __init__(self, config: Config, planner: Planner | None,
-                 submit: Callable[[np.ndarray, Pose], object] | None, rejects: Counter):
+                 submit: Callable[[np.ndarray, Pose, float], object] | None, rejects: Counter):
         self.config = config
         self.planner = planner
+        self._planners = {} if planner is None else {config.field.size_m: planner}
         self.submit = submit
         self.rejects = rejects
         self.plan: list[Waypoint] = []
@@ -46,6 +67,7 @@ class Plans:
         self.times_ms: list[float] = []
         self._future = None
         self._asked_ms = 0
+        self._asked_window = None
         self.errors_in_a_row = 0
 
     @property
@@ -57,7 +79,7 @@ class Plans:
         self.plan, self.plan_ms = [], None
         self.errors_in_a_row = 0
 
-    def update(self, now: int, belief: np.ndarray, pose: Pose) -> None:
+    def update(self, now: int, belief: WindowedFilter, pose: Pose) -> None:
         """Collect a finished plan; ask for the next one when due. The plan's clock starts
         when it was asked for."""
         if self.planner is None and self.submit is None:
@@ -67,7 +89,8 @@ class Plans:
                 return
             future, self._future = self._future, None
             try:
-                self.plan, took_ms = future.result()
+                plan, took_ms = future.result()
+                self.plan = _in_field(plan, self._asked_window)
                 self.times_ms.append(took_ms)
                 self.plan_ms = self._asked_ms
                 self.errors_in_a_row = 0
@@ -76,19 +99,25 @@ class Plans:
         due = self.plan_ms is None or now - self.plan_ms >= self.config.planner.replan_s * 1000
         if not due or self._future is not None:
             return
-        self._asked_ms = now
+        self._asked_ms, window = now, belief.window
+        self._asked_window = window
         if self.submit is None:
             try:
-                self.plan, took_ms = timed_plan(self.planner, belief, pose)
+                planner = self._planners.get(window.size_m)
+                if planner is None:
+                    planner = self._planners[window.size_m] = planner_on(self.config,
+                                                                         window.size_m)
+                plan, took_ms = timed_plan(planner, belief.belief, window.to_grid(pose))
             except Exception:
                 self._failed()
                 return
+            self.plan = _in_field(plan, window)
             self.times_ms.append(took_ms)
             self.plan_ms = now
             self.errors_in_a_row = 0
             return
         try:
-            self._future = self.submit(belief, pose)
+            self._future = self.submit(belief.belief, window.to_grid(pose), window.size_m)
         except Exception as e:  # a dead planning worker: keep flying the last plan
             self.rejects["planner.unavailable"] += 1
             if self.rejects["planner.unavailable"] == 1:
@@ -108,3 +137,11 @@ class Plans:
             return None
         elapsed_s = (now - self.plan_ms) / 1000.0
         return next((w for w in self.plan if w.t_s >= elapsed_s + TARGET_LEAD_S), self.plan[-1])
+
+
+def _in_field(plan: list[Waypoint], window) -> list[Waypoint]:
+    """A plan made in ``window``'s grid, in the field's frame."""
+    if window.north_m == 0.0 and window.east_m == 0.0:
+        return plan
+    return [dataclasses.replace(w, north_m=w.north_m + window.north_m,
+                                east_m=w.east_m + window.east_m) for w in plan]

@@ -151,3 +151,26 @@ def test_the_open_world_state_round_trips(tmp_path, config, rng):
     assert q.filter.p_outside == p.filter.p_outside and q.filter.p_absent == p.filter.p_absent
     assert q.estimate() == p.estimate()
     assert [m.estimate for m in q.measurements] == [m.estimate for m in p.measurements]
+
+
+def test_a_window_that_followed_the_belief_is_restored_with_it(tmp_path, rng):
+    config = build(Config, {"sensor": {"modality": "bearing"}, "mission_id": "m2",
+                            "area": {"follow": True}})
+    p = Pipeline(config, planner=None)
+    from onboard.sensors import BearingSensor
+
+    sensor = BearingSensor()
+    for _ in range(40):
+        pose = Pose(*rng.uniform(0, 200, 2), 0.0)
+        p.ingest.belief.update(sensor.sample(pose, (130.0, 60.0), rng), pose)
+    moved = p.ingest.belief.window
+    assert moved.size_m < 200.0
+    checkpoint.save(tmp_path / checkpoint.NAME, checkpoint.capture(p, config))
+    q = Pipeline(config, planner=None)
+    assert checkpoint.resume(q, config, tmp_path)
+    assert q.ingest.belief.window == moved and q.filter.grid.size_m == moved.size_m
+    assert np.array_equal(q.filter.log_joint, p.filter.log_joint)
+    assert q.estimate() == p.estimate()
+    # A configuration that does not follow refuses it (the window is part of the belief).
+    fixed = build(Config, {"sensor": {"modality": "bearing"}, "mission_id": "m2"})
+    assert not checkpoint.resume(Pipeline(fixed, planner=None), fixed, tmp_path)
