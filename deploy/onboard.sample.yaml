@@ -10,7 +10,9 @@ field:
     lat_deg: -35.363261
     lon_deg: 149.16523
     alt_m: 584.0               # AMSL
-  size_m: 200.0                # side of the square field, m
+  size_m: 200.0                # side of the square field, m (the search area)
+  centre: null                 # {lat_deg, lon_deg, alt_m}: the field's centre instead; the
+                               # origin is then derived from it
 
 grid: {n: 28, headings: 36}    # belief cells per side; FOV headings (10 deg apart)
 
@@ -43,6 +45,15 @@ maps:
 planner:
   name: default                # default (best measured), ergodic, greedy or lawnmower
   replan_s: 1.0                # vehicle seconds between plans (measured best: every step)
+area:                          # docs/area.md
+  follow: false                # true: the grid is a window that zooms in on the belief and
+                               # moves and grows toward the outside ring (the field stays the
+                               # search area and the geofence)
+  min_size_m: 40.0             # the smallest window (its squares: 40 / 84 = 0.48 m)
+  max_size_m: null             # the largest (null: twice the field's side)
+  every: 5                     # readings between two looks
+  mass: 0.995                  # probability a zoomed window's squares must hold
+  grow_p: 0.5                  # share on the outside ring at which the window doubles
 
 mavlink:
   connection: tcp:127.0.0.1:5760   # e.g. udpin:127.0.0.1:14555 behind mavlink-router,

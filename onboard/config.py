@@ -26,10 +26,27 @@ class ConfigError(ValueError):
 
 @dataclass(frozen=True)
 class FieldConfig:
-    """The search field: its south-west corner on the globe and its side in metres."""
+    """The search field: its south-west corner on the globe and its side in metres. ``centre``,
+    when given, places the field around that point instead: ``origin`` is then derived from it
+    (the corner ``size_m / 2`` south and west of it, at its altitude)."""
 
     origin: GeoOrigin = field(default_factory=lambda: GeoOrigin(-35.363261, 149.165230, 584.0))
     size_m: float = 200.0
+    centre: GeoOrigin | None = None
+
+    def __post_init__(self):
+        if not (isinstance(self.size_m, (int, float)) and 0 < self.size_m < float("inf")):
+            raise ValueError(f"size_m must be a positive number of metres, got {self.size_m!r}")
+        if self.centre is not None:
+            # The corner's frame has its own radii: a few corrections put the centre at
+            # (size / 2, size / 2) in it to well under a millimetre.
+            c, half = self.centre, self.size_m / 2
+            lat, lon, _ = c.ned_to_geodetic(-half, -half)
+            for _ in range(4):
+                corner = GeoOrigin(float(lat), float(lon), c.alt_m)
+                north, east, _ = corner.geodetic_to_ned(c.lat_deg, c.lon_deg)
+                lat, lon, _ = corner.ned_to_geodetic(north - half, east - half)
+            object.__setattr__(self, "origin", GeoOrigin(float(lat), float(lon), c.alt_m))
 
 
 @dataclass(frozen=True)
@@ -346,6 +363,10 @@ def build(cls, data, path: str = ""):
     for name, value in data.items():
         key = f"{path}.{name}" if path else name
         typ = hints[name]
+        if typing.get_origin(typ) in (typing.Union, types.UnionType) and value is not None:
+            inner = [a for a in typing.get_args(typ) if a is not type(None)]
+            if len(inner) == 1 and dataclasses.is_dataclass(inner[0]):
+                typ = inner[0]  # an optional section, given
         if dataclasses.is_dataclass(typ):
             kwargs[name] = build(typ, value, key)
         else:

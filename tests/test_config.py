@@ -48,3 +48,12 @@ def test_sample_config_is_valid_and_equals_the_defaults():
 
     sample = Path(__file__).resolve().parents[1] / "deploy" / "onboard.sample.yaml"
     assert load_config(sample) == Config()
+
+
+def test_a_field_given_by_its_centre_puts_that_point_in_the_middle():
+    cfg = build(Config, {"field": {"size_m": 1500.0,
+                                   "centre": {"lat_deg": 51.5, "lon_deg": -0.12, "alt_m": 20.0}}})
+    north, east, down = cfg.field.origin.geodetic_to_ned(51.5, -0.12, 20.0)
+    assert abs(north - 750.0) < 1e-3 and abs(east - 750.0) < 1e-3 and abs(down) < 1e-9
+    with pytest.raises(ConfigError, match="size_m"):
+        build(Config, {"field": {"size_m": -5.0}})
