@@ -210,6 +210,10 @@ def run(args) -> int:
     return 0
 
 
+# The large area ``cycle.*`` is also timed over, its grid following the belief.
+CYCLE_AREA_M = 2000.0
+
+
 def cycle_stages(config):
     """One reading through belief, network map, coefficients and plan to a position target.
 
@@ -218,45 +222,52 @@ def cycle_stages(config):
     encoding of the target it streams.
     """
     import dataclasses
+    import itertools
 
     import numpy as np
 
     from onboard.belief import HistogramFilter
     from onboard.mavlink import codec
     from onboard.mavlink.codec import mavlink
+    from onboard.pipeline.plans import planner_on
     from onboard.sensors import Pose
-    from onboard.service import build_mapper, build_planner
+    from onboard.window import WindowedFilter
 
     stages = {}
-    for modality in ("bearing", "fov"):
+    for modality, area_m in itertools.product(("bearing", "fov"), (None, CYCLE_AREA_M)):
 
-        def setup(modality=modality):
+        def setup(modality=modality, area_m=area_m):
             cfg = dataclasses.replace(
                 config, sensor=dataclasses.replace(config.sensor, modality=modality)
             )
+            if area_m is not None:  # a large area, the grid following the belief
+                cfg = dataclasses.replace(
+                    cfg, field=dataclasses.replace(cfg.field, size_m=area_m),
+                    area=dataclasses.replace(cfg.area, follow=True))  # fmt: skip
             grid, sensor = cfg.grid_geometry, cfg.sensor_for()
-            mapper = build_mapper(cfg)
-            planner = build_planner(cfg, mapper)
-            f = HistogramFilter.from_config(cfg.filter, grid, sensor)
+            f = WindowedFilter(HistogramFilter.from_config(cfg.filter, grid, sensor), cfg.zoom())
             rng = np.random.default_rng(0)
             target = (0.7 * grid.size_m, 0.4 * grid.size_m)
             pose = Pose(0.3 * grid.size_m, 0.3 * grid.size_m, 30.0)
             for _ in range(8):  # a belief with some structure, as mid-search
                 f.update(sensor.sample(pose, target, rng), pose)
                 pose = Pose(pose.north_m + 5.0, pose.east_m + 2.0, pose.yaw_deg + 20.0)
+            planner = planner_on(cfg, f.window.size_m)  # the service's, on the belief's window
             enc = mavlink.MAVLink(None, srcSystem=1, srcComponent=191)
             return cfg, f, planner, sensor, target, pose, rng, enc
 
         def cycle(inp):
             cfg, f, planner, sensor, target, pose, rng, enc = inp
             f.update(sensor.sample(pose, target, rng), pose)
-            wp = planner.plan(f.belief, pose)[0]
-            lat, lon, _ = cfg.field.origin.ned_to_geodetic(wp.north_m, wp.east_m)
+            wp = planner.plan(f.belief, f.window.to_grid(pose))[0]
+            lat, lon, _ = cfg.field.origin.ned_to_geodetic(wp.north_m + f.window.north_m,
+                                                           wp.east_m + f.window.east_m)
             codec.encode_position_target_global(
                 enc, 0, 1, 1, float(lat), float(lon), cfg.safety.altitude_m, wp.yaw_deg
             ).pack(enc)
 
-        stages[f"cycle.{modality}"] = (setup, cycle)
+        name = f"cycle.{modality}" + ("" if area_m is None else f".area{area_m:.0f}m")
+        stages[name] = (setup, cycle)
     return stages
 
 
