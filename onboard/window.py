@@ -89,6 +89,11 @@ def square_transfer(old: tuple, new: tuple) -> csr_matrix:
                           shape=(on.size, on.size))  # fmt: skip
 
 
+def cells_per_side(squares: int) -> int:
+    """The side of a square grid of ``squares`` squares."""
+    return max(1, round(math.sqrt(squares)))
+
+
 def _overlap_1d(c1, s1, c2, s2):
     """Length of the overlap of the intervals ``c1 +- s1/2`` and ``c2 +- s2/2``."""
     lo = np.maximum(c1 - s1 / 2, c2 - s2 / 2)
@@ -154,7 +159,9 @@ class Zoom:
         ``cells`` the window's, the rest its outside ring); ``mass``: their probabilities given
         an emitter. Grows (doubles, centred on the mean) when the ring holds ``grow_p`` or
         more; zooms in when the heaviest squares holding ``mass`` fit in a window of at most
-        half the side (with a quarter of margin around them), centred on them.
+        half the side (with a quarter of margin around them), centred on them; moves, at the
+        same side, when those squares reach into the window's outermost row of squares and
+        fit in the side.
         """
         mass = np.asarray(mass, dtype=float)
         total = mass.sum()
@@ -174,9 +181,17 @@ class Zoom:
         lo_n, hi_n = (north[keep] - half).min(), (north[keep] + half).max()
         lo_e, hi_e = (east[keep] - half).min(), (east[keep] + half).max()
         side = self.snapped(1.5 * max(hi_n - lo_n, hi_e - lo_e))
-        if side > window.size_m / 2 + 1e-9:
+        centre = ((lo_n + hi_n) / 2, (lo_e + hi_e) / 2)
+        if side <= window.size_m / 2 + 1e-9:
+            return Window.centred(*centre, side)
+        # Pressing against the boundary: the squares reach the window's outer cells.
+        edge = window.size_m / cells_per_side(cells)
+        inside = (lo_n >= window.north_m + edge and lo_e >= window.east_m + edge
+                  and hi_n <= window.north_m + window.size_m - edge
+                  and hi_e <= window.east_m + window.size_m - edge)  # fmt: skip
+        if inside or side > window.size_m:
             return None
-        return Window.centred((lo_n + hi_n) / 2, (lo_e + hi_e) / 2, side)
+        return Window.centred(*centre, window.size_m)
 
 
 class WindowedFilter:

@@ -185,3 +185,21 @@ def test_the_windowed_filter_reads_poses_and_reports_estimates_in_the_area_frame
     assert w.east_m < target[1] < w.east_m + w.size_m
     assert est.located and math.dist((est.mean_north_m, est.mean_east_m), target) <= est.radius90_m
     assert moving.filter.p_absent == pytest.approx(fixed.p_absent, abs=1e-6)
+
+
+def test_mass_pressing_against_the_edge_moves_the_window_at_its_side():
+    zoom = Zoom(Window(0.0, 0.0, 1000.0), min_size_m=40.0)
+    window = Window(400.0, 400.0, 80.0)
+    north, east, size, cells = squares_of(window)
+    mass = np.zeros(north.size)
+    # A blob 35 m wide (too wide to zoom into 40 m) reaching the window's north-east squares.
+    near = np.hypot(north[:cells] - 468.0, east[:cells] - 468.0) < 22.0
+    mass[:cells][near] = 1.0
+    new = zoom.next_window(window, north, east, size, mass, cells)
+    assert new is not None and new.size_m == window.size_m
+    assert new.centre_ne_m[0] > window.centre_ne_m[0] + 10.0
+    assert new.centre_ne_m[1] > window.centre_ne_m[1] + 10.0
+    # The same blob in the middle stays.
+    mass[:] = 0.0
+    mass[:cells][np.hypot(north[:cells] - 440.0, east[:cells] - 440.0) < 22.0] = 1.0
+    assert zoom.next_window(window, north, east, size, mass, cells) is None
