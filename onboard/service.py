@@ -33,7 +33,7 @@ from onboard.mavlink.codec import mavlink
 from onboard.mavlink.link import MavlinkLink
 from onboard.mavlink.tlog import TlogWriter
 from onboard.pipeline import Pipeline, timed_plan
-from onboard.pipeline.plans import planner_on
+from onboard.pipeline.plans import PlannerCache
 from onboard.radio.udp import UdpRadioSource
 
 log = logging.getLogger("onboard.service")
@@ -92,8 +92,8 @@ def _init_planning_worker(config: Config) -> None:
 
     threadpool_limits(1)
     mapper = build_mapper(config)
-    _WORKER["config"] = config
     _WORKER["planner"] = build_planner(config, mapper)
+    _WORKER["planners"] = PlannerCache(config, _WORKER["planner"])
     _WORKER["names"] = (mapper.name, _WORKER["planner"].name)
 
 
@@ -113,12 +113,8 @@ def _max_rss_mb() -> float:
 
 
 def _plan_in_worker(belief, pose, size_m: float):
-    """A plan on a window of side ``size_m`` (its planner built at its first plan)."""
-    planners = _WORKER.setdefault("planners", {_WORKER["config"].field.size_m:
-                                               _WORKER["planner"]})
-    if size_m not in planners:
-        planners[size_m] = planner_on(_WORKER["config"], size_m)
-    return timed_plan(planners[size_m], belief, pose)
+    """A plan on a window of side ``size_m`` (``PlannerCache``)."""
+    return timed_plan(_WORKER["planners"](size_m), belief, pose)
 
 
 class Service:

@@ -203,3 +203,17 @@ def test_mass_pressing_against_the_edge_moves_the_window_at_its_side():
     mass[:] = 0.0
     mass[:cells][np.hypot(north[:cells] - 440.0, east[:cells] - 440.0) < 22.0] = 1.0
     assert zoom.next_window(window, north, east, size, mass, cells) is None
+
+
+def test_the_planner_cache_keeps_the_most_recently_used_sides():
+    from onboard.config import Config, build
+    from onboard.pipeline import plans
+
+    cfg = build(Config, {"sensor": {"modality": "bearing"}, "maps": {"provider": "exact"}})
+    cache = plans.PlannerCache(cfg)
+    a = cache(200.0)
+    assert cache(200.0) is a and a.grid.size_m == 200.0
+    for side in (80.0, 40.0, 113.0):
+        assert cache(side).grid.size_m == side
+    assert len(cache._kept) == plans.PLANNERS_KEPT
+    assert cache(200.0) is not a  # the oldest went first and is built again

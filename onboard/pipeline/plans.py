@@ -6,7 +6,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import time
-from collections import Counter
+from collections import Counter, OrderedDict
 from collections.abc import Callable
 
 import numpy as np
@@ -46,6 +46,32 @@ def planner_on(config: Config, size_m: float) -> Planner:
     return make_planner(name, cfg.grid_geometry, cfg.sensor_for(), mapper_for(cfg, fallback=True))
 
 
+# Window planners kept at once (a FOV planner with its maps and bases holds about 30 MB); the
+# least recently used goes first. A window side met again is built again (about 2 s for FOV,
+# in the planning worker, while the last plan keeps flying).
+PLANNERS_KEPT = 3
+
+
+class PlannerCache:
+    """``planner_on(config, side)`` for the sides a search meets, the ``PLANNERS_KEPT`` most
+    recently used kept; ``first`` (optional) is the field's own planner."""
+
+    def __init__(self, config: Config, first: Planner | None = None):
+        self.config = config
+        self._kept: OrderedDict[float, Planner] = OrderedDict()
+        if first is not None:
+            self._kept[config.field.size_m] = first
+
+    def __call__(self, size_m: float) -> Planner:
+        planner = self._kept.pop(size_m, None)
+        if planner is None:
+            planner = planner_on(self.config, size_m)
+        self._kept[size_m] = planner
+        while len(self._kept) > PLANNERS_KEPT:
+            self._kept.popitem(last=False)
+        return planner
+
+
 class Plans:
     """``planner`` plans inline; ``submit(belief, pose, size_m)`` returns a Future of
     ``(waypoints, ms)`` from a worker instead (targets keep streaming and readings keep flowing
@@ -59,7 +85,7 @@ class Plans:
                  submit: Callable[[np.ndarray, Pose, float], object] | None, rejects: Counter):
         self.config = config
         self.planner = planner
-        self._planners = {} if planner is None else {config.field.size_m: planner}
+        self._planners = PlannerCache(config, planner) if planner is not None else None
         self.submit = submit
         self.rejects = rejects
         self.plan: list[Waypoint] = []
@@ -103,10 +129,7 @@ class Plans:
         self._asked_window = window
         if self.submit is None:
             try:
-                planner = self._planners.get(window.size_m)
-                if planner is None:
-                    planner = self._planners[window.size_m] = planner_on(self.config,
-                                                                         window.size_m)
+                planner = self._planners(window.size_m)
                 plan, took_ms = timed_plan(planner, belief.belief, window.to_grid(pose))
             except Exception:
                 self._failed()
