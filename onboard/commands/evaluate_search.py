@@ -536,7 +536,7 @@ def run(args) -> int:
                 *(("rows", r) for r in args.rows or ()),
                 *(("scenario", s) for s in args.scenario or ()),
                 *(("planner_option", o) for o in args.planner_option or ()),
-                *(("area_m", f"{args.area_m:g}"),) * (getattr(args, "area_m", None) is not None),
+                *((("area_m", f"{args.area_m:g}"),) if getattr(args, "area_m", None) else ()),
                 *(("start", args.start),) * (getattr(args, "start", "random") != "random"),
                 ("report", args.report),
             )
