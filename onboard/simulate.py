@@ -34,12 +34,17 @@ class Kinematics:
 
 @dataclass
 class SearchResult:
+    """Poses, readings and estimates of each step, in the search area's frame; ``windows``: where
+    the belief's grid lay at each step (the field itself unless it follows the belief)."""
+
     target_ne_m: tuple[float, float]
     poses: list[Pose] = field(default_factory=list)
     measurements: list = field(default_factory=list)
     estimates: list[Estimate] = field(default_factory=list)
     beliefs: list[np.ndarray] = field(default_factory=list)
     plan_ms: list[float] = field(default_factory=list)
+    windows: list[Window] = field(default_factory=list)
+    final_belief: np.ndarray | None = None  # the cells of the last window
 
     def errors_m(self) -> np.ndarray:
         t = self.target_ne_m
@@ -93,44 +98,15 @@ def simulate_search(
     ``measure(pose, rng)``: the reading the world gives (default: ``sensor.sample`` toward
     ``target_ne_m``).
     """
+    belief = WindowedFilter(_filter(grid, sensor, filter_config), None)
+    return _fly(belief, belief.window, lambda _: planner, True, sensor, target_ne_m, start, steps,
+                rng, kinematics, replan_every, measure, record_beliefs, on_step)
+
+
+def _filter(grid: Grid, sensor: Sensor, filter_config) -> HistogramFilter:
     if filter_config is None:
-        filt = HistogramFilter(grid, sensor)
-    else:
-        filt = HistogramFilter.from_config(filter_config, grid, sensor)
-    result = SearchResult(target_ne_m=(float(target_ne_m[0]), float(target_ne_m[1])))
-    pose = start
-    queue: list[Waypoint] = []
-    since_plan = replan_every
-    for k in range(steps):
-        if since_plan >= replan_every or not queue:
-            t0 = time.perf_counter()
-            queue = list(planner.plan(filt.belief, pose))
-            result.plan_ms.append((time.perf_counter() - t0) * 1e3)
-            since_plan = 0
-        pose = move_toward(pose, queue.pop(0), grid, kinematics)
-        since_plan += 1
-        if measure is None:
-            z = sensor.sample(pose, result.target_ne_m, rng)
-        else:
-            z = measure(pose, rng)
-        filt.update(z, pose)
-        result.poses.append(pose)
-        result.measurements.append(z)
-        result.estimates.append(filt.estimate())
-        if record_beliefs:
-            result.beliefs.append(filt.belief)
-        if on_step is not None:
-            on_step(k, filt, pose)
-    return result
-
-
-@dataclass
-class AreaSearchResult(SearchResult):
-    """A search over an area: poses and estimates in the area's frame, and the window of each
-    step."""
-
-    windows: list[Window] = field(default_factory=list)
-    final_belief: np.ndarray | None = None  # the cells of the last window
+        return HistogramFilter(grid, sensor)
+    return HistogramFilter.from_config(filter_config, grid, sensor)
 
 
 def simulate_area_search(
@@ -149,25 +125,32 @@ def simulate_area_search(
     measure: Callable[[Pose, np.random.Generator], object] | None = None,
     headings: int = 36,
     follow: bool = True,
-) -> AreaSearchResult:
+) -> SearchResult:
     """``simulate_search`` over ``zoom.area`` with a grid of ``grid_n`` cells that follows the
     belief (``WindowedFilter``). ``planner_for(grid)`` gives the planner of a window's grid
     (the caller caches them by side); it plans in the window's frame, the vehicle flies in the
     area's, clipped to the area (the geofence), and replans at once when the window moves.
     ``follow=False``: the planner keeps the area's grid and frame (a lawnmower over the area)
     while the belief still follows."""
-    area = zoom.area
-    grid = Grid(size_m=area.size_m, n=grid_n, headings=headings)
-    filt = (HistogramFilter(grid, sensor) if filter_config is None
-            else HistogramFilter.from_config(filter_config, grid, sensor))  # fmt: skip
-    belief = WindowedFilter(filt, zoom)
-    result = AreaSearchResult(target_ne_m=(float(target_ne_m[0]), float(target_ne_m[1])))
+    grid = Grid(size_m=zoom.area.size_m, n=grid_n, headings=headings)
+    belief = WindowedFilter(_filter(grid, sensor, filter_config), zoom)
+    return _fly(belief, zoom.area, planner_for, follow, sensor, target_ne_m, start, steps, rng,
+                kinematics, replan_every, measure, False, None)
+
+
+def _fly(belief: WindowedFilter, area: Window, planner_for, follow: bool, sensor: Sensor,
+         target_ne_m, start: Pose, steps: int, rng, kinematics: Kinematics, replan_every: int,
+         measure, record_beliefs: bool, on_step) -> SearchResult:
+    """The loop of both simulations: plan (in the window's frame, or the area's when not
+    ``follow``), move within the area, measure, update."""
+    area_grid = belief.grid
+    result = SearchResult(target_ne_m=(float(target_ne_m[0]), float(target_ne_m[1])))
     pose, queue, since_plan = start, [], replan_every
-    for _ in range(steps):
+    for k in range(steps):
         window = belief.window if follow else area
         if since_plan >= replan_every or not queue:
             t0 = time.perf_counter()
-            planner = planner_for(belief.grid if follow else grid)
+            planner = planner_for(belief.grid if follow else area_grid)
             planned = planner.plan(belief.belief, window.to_grid(pose))
             result.plan_ms.append((time.perf_counter() - t0) * 1e3)
             queue = [replace(w, north_m=w.north_m + window.north_m,
@@ -182,5 +165,9 @@ def simulate_area_search(
         result.measurements.append(z)
         result.estimates.append(belief.estimate())
         result.windows.append(belief.window)
+        if record_beliefs:
+            result.beliefs.append(belief.belief)
+        if on_step is not None:
+            on_step(k, belief.filter, pose)
     result.final_belief = belief.belief
     return result
