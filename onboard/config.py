@@ -280,7 +280,10 @@ class Config:
     def __post_init__(self):
         if self.sensor.modality == "fov" and self.maps.metric == "fisher":
             raise ValueError("maps.metric fisher needs sensor.modality bearing")
-        self.zoom()  # its checks, with the field's side
+        try:
+            self.zoom()  # its checks, with the field's side
+        except ValueError as e:
+            raise ValueError(f"area: {e}") from None
 
     def zoom(self):
         """The ``Zoom`` of ``area`` over the field, or None when the grid does not follow."""

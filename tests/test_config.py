@@ -57,3 +57,12 @@ def test_a_field_given_by_its_centre_puts_that_point_in_the_middle():
     assert abs(north - 750.0) < 1e-3 and abs(east - 750.0) < 1e-3 and abs(down) < 1e-9
     with pytest.raises(ConfigError, match="size_m"):
         build(Config, {"field": {"size_m": -5.0}})
+
+
+def test_bad_area_settings_name_the_section():
+    with pytest.raises(ConfigError, match="area: zoom mass"):
+        build(Config, {"area": {"follow": True, "mass": 1.5}})
+    with pytest.raises(ConfigError, match="area.every: must be an integer"):
+        build(Config, {"area": {"every": 2.5}})
+    assert build(Config, {"area": {"follow": True}}).zoom().area.size_m == 200.0
+    assert Config().zoom() is None
