@@ -187,6 +187,11 @@ def encode_named_float(mav, time_boot_ms: int, name: str, value: float):
     return mav.named_value_float_encode(int(time_boot_ms) & 0xFFFFFFFF, name.encode()[:10], value)
 
 
+def encode_named_int(mav, time_boot_ms: int, name: str, value: int):
+    return mav.named_value_int_encode(int(time_boot_ms) & 0xFFFFFFFF, name.encode()[:10],
+                                      int(value))
+
+
 def encode_statustext(mav, text: str, severity: int = mavlink.MAV_SEVERITY_INFO):
     return mav.statustext_encode(severity, text.encode()[:50])
 

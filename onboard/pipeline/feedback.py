@@ -1,5 +1,6 @@
 """Progress for the ground station and the log: NAMED_VALUE_FLOAT ``EST_N``, ``EST_E``, ``R90``
-(-1 when no disc holds 90 %), ``ENTROPY``, ``P_OUT`` and ``P_ABS`` at ``rates.feedback_hz``, and
+(-1 when no disc holds 90 %), ``ENTROPY``, ``P_OUT`` and ``P_ABS``, and NAMED_VALUE_INT
+``EST_LAT``, ``EST_LON`` (the mean in 1e-7 degrees) at ``rates.feedback_hz``, and
 the estimate (or why there is none) as STATUSTEXT every ``rates.statustext_period_s``, both in
 vehicle time. When ``p_outside`` or ``p_absent`` rises past ``filter.warn_p`` a WARNING
 STATUSTEXT says so at once; it is said again only after the probability has fallen below half
@@ -40,6 +41,10 @@ class Feedback:
                                 ("R90", radius), ("ENTROPY", e.entropy_nats),
                                 ("P_OUT", e.p_outside), ("P_ABS", e.p_absent)):  # fmt: skip
                 self.out.emit(codec.encode_named_float(self.out.mav, now, name, value))
+            # The mean in 1e-7 degrees (about a centimetre), where a float would round to metres.
+            lat, lon = e.lat_lon(self.config.field.origin)
+            for name, value in (("EST_LAT", lat), ("EST_LON", lon)):
+                self.out.emit(codec.encode_named_int(self.out.mav, now, name, round(value * 1e7)))
             self._warn(e)
         if now >= self._next_text_ms:
             self._next_text_ms = now + int(rates.statustext_period_s * 1000)

@@ -40,6 +40,14 @@ def test_probabilities_and_no_radius_reach_the_ground_station():
     assert named(sent, "R90")[1] == -1.0  # no disc holds 90 %
 
 
+def test_the_estimate_reaches_the_ground_station_in_degrees_to_a_centimetre():
+    sent = run([estimate(), estimate()])
+    ints = {m.name: m.value for m in sent if m.get_type() == "NAMED_VALUE_INT"}
+    north, east, _ = Config().field.origin.geodetic_to_ned(ints["EST_LAT"] * 1e-7,
+                                                          ints["EST_LON"] * 1e-7)
+    assert abs(north - 120.0) < 0.02 and abs(east - 40.0) < 0.02
+
+
 def test_outside_warns_once_until_it_falls_back():
     highs = [estimate(0.93, 0.0, status="outside")] * 3
     sent = run([estimate(0.1), *highs, estimate(0.2), *highs, estimate(0.4), *highs])
