@@ -39,6 +39,8 @@ from sim_bridge.vehicle import VehicleConfig
 DEFAULT_LISTEN = ("tcp:127.0.0.1:5760",)
 DEFAULT_CONNECT = ("udpout:127.0.0.1:14550",)
 DEFAULT_RADIO_UDP = ("127.0.0.1", 14580)
+# The longest MAVLink 2 frame: header, 255 payload bytes, CRC and signature.
+MAX_FRAME_BYTES = 280
 
 
 @dataclass(frozen=True)
@@ -209,6 +211,9 @@ class Bridge:
             self.autopilot.time_boot_ms, int(lat * 1e7), int(lon * 1e7),
             int(ap.home.alt_m * 1000) + 30_000, 30_000, 0, 0, 0, 0).pack(forger)
         frames = [frame] + ([self._last_position_frame] if self._last_position_frame else [])
+        # Link garbage before may end in what reads as the start of a long frame, which would
+        # swallow these whole: a frame's length of zeros completes it (as bad data) first.
+        self.hub.inject(bytes(MAX_FRAME_BYTES))
         for data in frames:
             self.hub.inject(data)
             self.forged_sent += 1
