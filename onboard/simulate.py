@@ -12,7 +12,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -153,8 +153,7 @@ def _fly(belief: WindowedFilter, area: Window, planner_for, follow: bool, sensor
             planner = planner_for(belief.grid if follow else area_grid)
             planned = planner.plan(belief.belief, window.to_grid(pose))
             result.plan_ms.append((time.perf_counter() - t0) * 1e3)
-            queue = [replace(w, north_m=w.north_m + window.north_m,
-                             east_m=w.east_m + window.east_m) for w in planned]
+            queue = [window.moved_from_grid(w) for w in planned]
             since_plan = 0
         pose = move_toward(pose, queue.pop(0), area, kinematics)
         since_plan += 1

@@ -12,12 +12,13 @@ new square covers goes to the new hypothesis nearest to it. Nothing is created o
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from scipy.sparse import coo_matrix, csr_matrix
 from scipy.spatial import cKDTree
 
+from onboard.geometry import Grid
 from onboard.sensors import Pose
 
 
@@ -53,6 +54,15 @@ class Window:
     def from_grid(self, north_m, east_m):
         """Grid-frame coordinates (scalars or arrays) in the search's frame."""
         return np.asarray(north_m) + self.north_m, np.asarray(east_m) + self.east_m
+
+    def moved_from_grid(self, item, *pairs: tuple[str, str]):
+        """A dataclass (a waypoint, an estimate) whose ``(north, east)`` field pairs, default
+        ``("north_m", "east_m")``, are in the grid's frame, with them in the search's."""
+        changes = {}
+        for n, e in pairs or (("north_m", "east_m"),):
+            changes[n] = getattr(item, n) + self.north_m
+            changes[e] = getattr(item, e) + self.east_m
+        return replace(item, **changes)
 
 
 def square_transfer(old: tuple, new: tuple) -> csr_matrix:
@@ -233,8 +243,6 @@ class WindowedFilter:
 
     def look(self) -> bool:
         """Move the window if the belief asks for it (``Zoom.next_window``)."""
-        from onboard.geometry import Grid
-
         f = self.filter
         mass = np.exp(f._point_log_mass())
         north, east = self.window.from_grid(f.points_north_m, f.points_east_m)
@@ -250,8 +258,6 @@ class WindowedFilter:
 
     def restore(self, window: Window, log_joint, log_absent: float) -> None:
         """Put a saved state in place: the belief on ``window``'s grid (checkpoints)."""
-        from onboard.geometry import Grid
-
         f = self.filter
         if window.size_m != f.grid.size_m:
             f = f.regridded(Grid(size_m=window.size_m, n=f.grid.n, headings=f.grid.headings),
@@ -261,11 +267,5 @@ class WindowedFilter:
 
     def estimate(self):
         """The filter's estimate with its positions in the search frame."""
-        from dataclasses import replace
-
-        e = self.filter.estimate()
-        w = self.window
-        return replace(e, mean_north_m=e.mean_north_m + w.north_m,
-                       mean_east_m=e.mean_east_m + w.east_m,
-                       map_north_m=e.map_north_m + w.north_m,
-                       map_east_m=e.map_east_m + w.east_m)  # fmt: skip
+        return self.window.moved_from_grid(self.filter.estimate(), ("mean_north_m", "mean_east_m"),
+                                           ("map_north_m", "map_east_m"))  # fmt: skip

@@ -276,8 +276,6 @@ def run_one(task):
                            measure)  # fmt: skip
         window = res.windows[-1]
     out = {**search_metrics(res, name, grid, steps), "plan_ms": [float(v) for v in res.plan_ms]}
-    if area_m is not None:
-        out["final_window_m"] = window.size_m
     if keep:
         belief = res.beliefs[-1] if res.beliefs else res.final_belief
         mapper = _planner_for(key, window.size_m)[1] if area_m is not None else mapper

@@ -116,7 +116,7 @@ class Plans:
             future, self._future = self._future, None
             try:
                 plan, took_ms = future.result()
-                self.plan = _in_field(plan, self._asked_window)
+                self.plan = [self._asked_window.moved_from_grid(w) for w in plan]
                 self.times_ms.append(took_ms)
                 self.plan_ms = self._asked_ms
                 self.errors_in_a_row = 0
@@ -134,7 +134,7 @@ class Plans:
             except Exception:
                 self._failed()
                 return
-            self.plan = _in_field(plan, window)
+            self.plan = [window.moved_from_grid(w) for w in plan]
             self.times_ms.append(took_ms)
             self.plan_ms = now
             self.errors_in_a_row = 0
@@ -161,10 +161,3 @@ class Plans:
         elapsed_s = (now - self.plan_ms) / 1000.0
         return next((w for w in self.plan if w.t_s >= elapsed_s + TARGET_LEAD_S), self.plan[-1])
 
-
-def _in_field(plan: list[Waypoint], window) -> list[Waypoint]:
-    """A plan made in ``window``'s grid, in the field's frame."""
-    if window.north_m == 0.0 and window.east_m == 0.0:
-        return plan
-    return [dataclasses.replace(w, north_m=w.north_m + window.north_m,
-                                east_m=w.east_m + window.east_m) for w in plan]
