@@ -174,6 +174,7 @@ def run(args) -> int:
         "modality": args.modality,
         "target_ned": [float(target[0]), float(target[1])],
         "estimate_ned": est,
+        "estimate_lat_lon_deg": s["estimate_lat_lon_deg"],
         "error_m": math.hypot(est[0] - target[0], est[1] - target[1]),
         "radius90_m": s["radius90_m"],
         "p_outside": s["p_outside"],

@@ -28,7 +28,8 @@ def test_demo_log_dir_replays_to_the_demo_summary(tmp_path):
          "--emitter-ned", ",".join(str(v) for v in d["target_ned"])],
         capture_output=True, text=True, timeout=120, check=True)  # fmt: skip
     r = json.loads(rep.stdout.strip().splitlines()[-1])
-    for key in ("modality", "estimate_ned", "radius90_m", "measurements", "error_m", "target_ned"):
+    for key in ("modality", "estimate_ned", "estimate_lat_lon_deg", "radius90_m", "measurements",
+                "error_m", "target_ned"):
         assert r[key] == d[key], key
     assert abs(r["targets_sent"] - d["targets_sent"]) <= 2
     assert abs(r["flight_s"] - d["flight_s"]) < 1.5
