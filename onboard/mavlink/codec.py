@@ -178,9 +178,10 @@ def encode_reading(mav, reading: Reading):
 
 
 def decode_reading(msg) -> Reading | None:
-    """The reading in a DEBUG_VECT, or None for somebody else's DEBUG_VECT."""
+    """The reading in a DEBUG_VECT, or None for somebody else's DEBUG_VECT (``WireError``
+    for one of ours with a bad channel)."""
     name = msg.name.decode(errors="replace") if isinstance(msg.name, bytes) else msg.name
-    return reading_from_debug_vect(name, msg.time_usec, msg.x, msg.y)
+    return reading_from_debug_vect(name, msg.time_usec, msg.x, msg.y, msg.z)
 
 
 def encode_named_float(mav, time_boot_ms: int, name: str, value: float):
