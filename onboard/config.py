@@ -7,6 +7,7 @@ Every section has built-in defaults, so an empty file (or none) is a valid confi
 from __future__ import annotations
 
 import dataclasses
+import math
 import types
 import typing
 from dataclasses import dataclass, field
@@ -166,12 +167,59 @@ class MavlinkConfig:
             raise ValueError(f"system_id must be in [1, 255], got {self.system_id!r}")
 
 
+INPUT_KINDS = ("kraken_http", "kraken_post", "json_udp", "named_value_float")
+
+
+@dataclass(frozen=True)
+class RadioInput:
+    """One front end (docs/radios.md): ``kind`` says which format, the rest how to reach it and
+    how to read it. Keys a kind does not use must keep their defaults."""
+
+    kind: Literal["kraken_http", "kraken_post", "json_udp", "named_value_float"]
+    url: str = ""  # kraken_http: the page to poll, e.g. http://127.0.0.1:8081/DOA_value.html
+    listen: str = ""  # kraken_post, json_udp: HOST:PORT to listen on
+    period_s: float = 0.2  # kraken_http: polling period
+    array_offset_deg: float = 0.0  # kraken_*: clockwise from the nose to the array's zero
+    min_confidence: float = 0.0  # kraken_*: lines below it are rejected
+    min_power_db: float | None = None  # kraken_*: lines below it are rejected
+    clock: Literal["companion", "utc"] = "companion"  # what the epoch stamps are read in
+    clock_offset_ms: float = 0.0  # the front end's clock minus that reference
+    channel: int | None = None  # every reading on this channel; None: the reading's own
+    name: str = ""  # named_value_float: the value's name (at most 10 characters)
+    quantity: Literal["rssi_dbm", "bearing_deg", "relative_bearing_deg"] = "rssi_dbm"
+
+    def __post_init__(self):
+        need = {"kraken_http": "url", "kraken_post": "listen", "json_udp": "listen",
+                "named_value_float": "name"}[self.kind]
+        if not getattr(self, need):
+            raise ValueError(f"a {self.kind} input needs {need}")
+        if self.kind == "kraken_http" and not self.url.startswith(("http://", "https://")):
+            raise ValueError(f"url must start with http:// or https://, got {self.url!r}")
+        if self.kind in ("kraken_post", "json_udp"):
+            from onboard.radio.udp import parse_host_port
+
+            parse_host_port(self.listen)
+        if len(self.name) > 10:
+            raise ValueError(f"name must be at most 10 characters, got {self.name!r}")
+        _positive(self, "period_s")
+        if not (math.isfinite(self.clock_offset_ms) and math.isfinite(self.array_offset_deg)):
+            raise ValueError("clock_offset_ms and array_offset_deg must be finite")
+        if self.channel is not None and not 0 <= self.channel < 2**24:
+            raise ValueError(f"channel must be in [0, 2^24), got {self.channel!r}")
+
+
 @dataclass(frozen=True)
 class RadioConfig:
-    """Radio inputs: a local UDP port (empty string: none) and/or the MAVLink payload."""
+    """Radio inputs: a local UDP port for the project's JSON (empty string: none), the MAVLink
+    payload, and the front ends in ``inputs`` (docs/radios.md)."""
 
     udp_listen: str = "127.0.0.1:14580"
     mavlink_payload: bool = True
+    inputs: tuple[RadioInput, ...] = ()
+    # The channel searched (a frequency in kHz or a tag id); None: the first one heard.
+    channel: int | None = None
+    max_channels: int = 8  # beliefs kept, one per channel heard; readings on more are rejected
+    timesync_period_s: float = 1.0  # TIMESYNC requests to the autopilot (the companion clock)
     max_age_s: float = 5.0  # readings older than this behind the newest pose are rejected
     future_s: float = 1.0  # readings newer than this ahead of the newest pose are rejected
     pending_max: int = 64  # readings waiting for a later pose, at most
@@ -180,7 +228,10 @@ class RadioConfig:
     min_interval_ms: int = 20
 
     def __post_init__(self):
-        _positive(self, "max_age_s", "future_s", "pending_max")
+        _positive(self, "max_age_s", "future_s", "pending_max", "max_channels",
+                  "timesync_period_s")
+        if self.channel is not None and not 0 <= self.channel < 2**24:
+            raise ValueError(f"channel must be in [0, 2^24), got {self.channel!r}")
         if self.min_interval_ms < 0:
             raise ValueError(f"min_interval_ms must be >= 0, got {self.min_interval_ms!r}")
 
@@ -344,6 +395,8 @@ def _check_scalar(value, typ, path: str):
         if not isinstance(value, (list, tuple)):
             raise ConfigError(f"{path}: must be a list, got {value!r}")
         (item,) = typing.get_args(typ)[:1]
+        if dataclasses.is_dataclass(item):
+            return tuple(build(item, v, f"{path}[{i}]") for i, v in enumerate(value))
         return tuple(_check_scalar(v, item, f"{path}[{i}]") for i, v in enumerate(value))
     return value
 

@@ -1,11 +1,12 @@
 """The one loop that drives a pipeline, whether it flies or replays.
 
 A source is an iterable of timestamped events: ``("mav", message, local_s)`` (a MAVLink
-message), ``("udp", datagram, local_s)`` (a radio datagram) and ``("tick", None, local_s)``
+message), ``("udp", datagram, local_s)`` (a radio datagram), ``("radio", (index, bytes),
+local_s)`` (what front end ``radio.inputs[index]`` received) and ``("tick", None, local_s)``
 (periodic work). The live service's source (``LiveEvents``) reads what its link and radio
 threads queued and ticks between bounded batches; a log's source is the tlog read through
 the same connection factory as a live link, with a tick after every message. The pipeline sees
-the same three calls either way.
+the same calls either way.
 """
 
 from __future__ import annotations
@@ -89,6 +90,8 @@ def drive(pipeline, events: Iterable[Event],
             pipeline.on_mavlink(payload, local_s)
         elif kind == "udp":
             pipeline.on_datagram(payload, local_s)
+        elif kind == "radio":
+            pipeline.on_radio(*payload, local_s)
         else:
             pipeline.tick(local_s)
         if after is not None:

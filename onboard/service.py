@@ -34,6 +34,7 @@ from onboard.mavlink.link import MavlinkLink
 from onboard.mavlink.tlog import TlogWriter
 from onboard.pipeline import Pipeline, timed_plan
 from onboard.pipeline.plans import PlannerCache
+from onboard.radio import inputs as radio_inputs
 from onboard.radio.udp import UdpRadioSource
 
 log = logging.getLogger("onboard.service")
@@ -117,6 +118,21 @@ def _plan_in_worker(belief, pose, size_m: float):
     return timed_plan(_WORKER["planners"](size_m), belief, pose)
 
 
+def channel_summaries(pipeline, config: Config) -> dict[str, dict]:
+    """Every channel's estimate, by channel (JSON keys are strings)."""
+    readings = pipeline.ingest.applied_by_channel
+    out = {}
+    for channel, e in pipeline.ingest.estimates().items():
+        out[str(channel)] = {
+            "estimate_ned": [e.mean_north_m, e.mean_east_m],
+            "estimate_lat_lon_deg": list(e.lat_lon(config.field.origin)),
+            "radius90_m": e.radius90_m, "status": e.status, "p_outside": e.p_outside,
+            "p_absent": e.p_absent, "readings": readings[channel],
+            "selected": channel == pipeline.ingest.selected,
+        }
+    return out
+
+
 class Service:
     """Runs one mission until ``stop()`` (or SIGTERM via the command line).
 
@@ -187,6 +203,25 @@ class Service:
                 config.radio.udp_listen, on_datagram=lambda d, t: self._put(("udp", d, t))
             )
             log.info("radio input: udp %s:%d", *self.radio.address)
+        self.sources: list = []  # the front ends' threads, started with the link
+
+    def _start_inputs(self) -> None:
+        """A thread for each front end of ``radio.inputs`` that needs one; an input that cannot
+        start (its port taken, say) is said and skipped: the others still fly."""
+        for index, inp in enumerate(self.config.radio.inputs):
+            def put(data: bytes, t: float, index=index) -> None:
+                self._put(("radio", (index, data), t))
+
+            try:
+                source = radio_inputs.start_source(inp, put)
+            except (OSError, ValueError) as e:
+                log.error("radio input %s did not start: %s", radio_inputs.describe(inp), e)
+                self.pipeline.out.statustext(f"emitter search: radio input {index} failed"[:50],
+                                             mavlink.MAV_SEVERITY_ERROR)  # fmt: skip
+                continue
+            if source is not None:
+                self.sources.append(source)
+            log.info("radio input %d: %s", index, radio_inputs.describe(inp))
 
     def _signing_setup(self):
         """The link's setup hook for MAVLink 2 signing, or None when signing is off."""
@@ -259,6 +294,7 @@ class Service:
         self.link.start()
         if self.radio is not None:
             self.radio.start()
+        self._start_inputs()
         deadline = None if duration_s is None else time.monotonic() + duration_s
         p = self.pipeline
         try:
@@ -267,6 +303,8 @@ class Service:
             self.link.stop()
             if self.radio is not None:
                 self.radio.stop()
+            for source in self.sources:
+                source.stop()
             self.link.join(timeout=2)
             self._take_link_rejects()
             try:
@@ -292,6 +330,11 @@ class Service:
             "modality": self.config.sensor.modality,
             "estimate_ned": [e.mean_north_m, e.mean_east_m],
             "estimate_lat_lon_deg": list(e.lat_lon(self.config.field.origin)),
+            "channel": p.ingest.selected,
+            "channels": channel_summaries(p, self.config),
+            "clocks": p.ingest.clocks.describe(),
+            "clock_sigma_ms_median": (float(np.median(p.ingest.clock_sigma_ms))
+                                      if p.ingest.clock_sigma_ms else None),
             "window": asdict(p.ingest.belief.window),
             "radius90_m": e.radius90_m,
             "p_outside": e.p_outside,

@@ -158,6 +158,13 @@ class VehicleClock:
         t0, b0 = self._anchor
         return int(b0 + max(local_s - t0, 0.0) * self.rate * 1000.0)
 
+    def boot_ms_at(self, local_s: float) -> float | None:
+        """Vehicle time at local time ``local_s``, before or after the newest message."""
+        if self._anchor is None:
+            return None
+        t0, b0 = self._anchor
+        return b0 + (local_s - t0) * self.rate * 1000.0
+
 
 class VehicleTracker:
     """Consumes the autopilot's messages; answers "where was the vehicle at time t"."""

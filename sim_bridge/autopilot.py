@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from onboard.geometry import GeoOrigin
+from sim_bridge.clock import sim_utc_ms
 from sim_bridge.flavours import FLAVOURS, Flavour, ModeInfo
 from sim_bridge.mav import mavlink
 from sim_bridge.vehicle import PointMassVehicle, Setpoint, VehicleConfig
@@ -569,7 +570,9 @@ class Autopilot:
                                          self.armed else 50, int(self._battery_pct), 0, 0, 0, 0,
                                          0, 0)
         if name == "SYSTEM_TIME":
-            return mav.system_time_encode(0, t_ms)
+            # GPS time once the receiver has had a fix (0 before), as ArduPilot's RTC.
+            utc_us = int(round(sim_utc_ms(self.t_s) * 1000)) if self._fix_announced else 0
+            return mav.system_time_encode(utc_us, t_ms)
         if name == "GPS_RAW_INT":
             if self.gps_lost:
                 fix, sats = mavlink.GPS_FIX_TYPE_NO_GPS, 0

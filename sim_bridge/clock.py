@@ -12,6 +12,16 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
+# Simulated UTC at simulated time zero (2026-01-01T00:00:00Z): the GPS time the simulated
+# autopilot reports in SYSTEM_TIME once it has a fix, and the simulated front ends stamp with.
+SIM_EPOCH_S = 1_767_225_600.0
+
+
+def sim_utc_ms(t_s: float) -> float:
+    """Simulated UTC, ms since the Unix epoch, at simulated time ``t_s`` (never reset: an
+    autopilot's reboot restarts its boot clock, not the GPS's)."""
+    return (SIM_EPOCH_S + t_s) * 1000.0
+
 
 @dataclass(frozen=True)
 class ClockConfig:

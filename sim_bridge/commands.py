@@ -89,7 +89,9 @@ class CommandHandler:
                 self._data_stream(msg.req_stream_id, msg.req_message_rate, msg.start_stop)
         elif kind == "TIMESYNC":
             if msg.tc1 == 0:
-                reply(self._mav.timesync_encode(int(self.ap.t_s * 1e9), msg.ts1))
+                # tc1: the boot time in ns, as ArduPilot's micros64() * 1000.
+                reply(self._mav.timesync_encode(
+                    int(round((self.ap.t_s - self.ap.boot_s) * 1e9)), msg.ts1))
         elif kind in ("MISSION_REQUEST_LIST",):
             if self._for_us(msg):
                 reply(self._mav.mission_count_encode(msg.get_srcSystem(), msg.get_srcComponent(),

@@ -13,8 +13,8 @@ One part per role, wired here once:
 - ``feedback``: progress to the ground station.
 
 The pipeline knows nothing of sockets or of whether it is flying or replaying: a live link and
-a tlog feed it through the same three calls (``on_mavlink``, ``on_datagram``, ``tick``, see
-``onboard.loop``), and what it sends goes to ``send`` (nowhere in a replay). Its decisions
+a tlog feed it through the same calls (``on_mavlink``, ``on_datagram``, ``on_radio``, ``tick``,
+see ``onboard.loop``), and what it sends goes to ``send`` (nowhere in a replay). Its decisions
 depend only on the messages, their order and their local times, so a replay reproduces the live
 estimate.
 """
@@ -92,6 +92,8 @@ class Pipeline:
         if kind == "DEBUG_VECT":
             self.ingest.debug_vect(msg)
             return
+        if kind == "NAMED_VALUE_FLOAT" and msg.get_srcComponent() != self.out.mav.srcComponent:
+            self.ingest.named_value(msg)
         if kind in ("COMMAND_LONG", "COMMAND_INT") and self._for_us(msg):
             self._unsupported(msg)
             return
@@ -111,6 +113,10 @@ class Pipeline:
             return
         if self.vehicle.clock.resets != resets:
             self._clock_reset()
+        if kind == "SYSTEM_TIME":
+            self.ingest.clocks.system_time(msg)
+        elif kind == "TIMESYNC":
+            self.ingest.clocks.timesync_reply(msg, local_s)
         self.telemetry.observe(msg, local_s)
         if understood == "GLOBAL_POSITION_INT":
             self.ingest.retry_pending()
@@ -141,6 +147,12 @@ class Pipeline:
         if packet is not None and self.tlog is not None:
             self.tlog.write(packet, local_s)
 
+    def on_radio(self, index: int, data: bytes, local_s: float) -> None:
+        """One body or datagram from front end ``radio.inputs[index]``."""
+        for packet in self.ingest.radio(index, data):
+            if self.tlog is not None:
+                self.tlog.write(packet, local_s)
+
     # -- periodic work ---------------------------------------------------------------------
 
     def tick(self, local_s: float) -> None:
@@ -151,6 +163,9 @@ class Pipeline:
         now = self.vehicle.clock.now_ms(local_s)
         if now is None:
             return
+        ts1 = self.ingest.clocks.request_due(local_s)
+        if ts1 is not None:  # the companion clock's round trips (onboard.radio.clock)
+            self.out.emit(self.out.mav.timesync_encode(0, ts1))
         transition = self.authority.update(local_s)
         if transition is not None and transition.new == State.ENGAGED:
             self.commander.engaged(now)
