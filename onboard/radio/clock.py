@@ -35,7 +35,7 @@ import numpy as np
 
 log = logging.getLogger("onboard.service")
 
-WINDOW = 32
+WINDOW = 128
 JUMP_MS = 2000.0
 SPAN_MS = 500.0
 STALE_MS = 60_000.0
