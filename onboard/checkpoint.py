@@ -30,6 +30,7 @@ import math
 import os
 import threading
 import time
+from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -107,6 +108,12 @@ class Checkpoint:
     applied: int  # every reading applied (the arrays keep the newest of them)
     saved_unix_s: float
     window: tuple[float, float, float] | None = None  # the grid's window (None: the field)
+    channel: int = 0  # the channel of log_joint: the one searched
+    auto_select: bool = False  # still waiting for the first channel heard
+    meas_channel: np.ndarray | None = None  # (M,) int64; None: all on ``channel``
+    # The other channels' beliefs: (channel, updates, window, log_joint, log_absent), each.
+    others: tuple = ()
+    applied_by_channel: dict | None = None
 
 
 def _est_row(e: Estimate) -> list[float]:
@@ -146,6 +153,14 @@ def capture(pipeline, config: Config) -> Checkpoint:
         applied=pipeline.applied,
         saved_unix_s=time.time(),
         window=dataclasses.astuple(pipeline.ingest.belief.window),
+        channel=pipeline.ingest.selected,
+        applied_by_channel=dict(pipeline.ingest.applied_by_channel),
+        auto_select=pipeline.ingest._auto_select,
+        meas_channel=np.array([m.channel for m in ms], dtype=np.int64),
+        others=tuple((c, b.filter.updates, dataclasses.astuple(b.window),
+                      b.filter.log_joint.copy(), float(b.filter.log_absent))
+                     for c, b in sorted(pipeline.ingest.beliefs.items())
+                     if c != pipeline.ingest.selected),  # fmt: skip
     )
 
 
@@ -153,9 +168,16 @@ def restore(pipeline, ck: Checkpoint) -> None:
     """Put a (checked) checkpoint's state into a fresh pipeline."""
     from onboard.pipeline import Measurement
 
-    window = Window(*ck.window) if ck.window is not None else pipeline.ingest.belief.window
-    pipeline.ingest.belief.restore(window, ck.log_joint, ck.log_absent)
+    ingest = pipeline.ingest
+    ingest.select(ck.channel)
+    ingest._auto_select = ck.auto_select
+    window = Window(*ck.window) if ck.window is not None else ingest.belief.window
+    ingest.belief.restore(window, ck.log_joint, ck.log_absent)
     pipeline.filter.updates = ck.updates
+    for channel, updates, other_window, log_joint, log_absent in ck.others:
+        belief = ingest.beliefs.setdefault(channel, ingest._new_belief())
+        belief.restore(Window(*other_window), log_joint, log_absent)
+        belief.filter.updates = updates
     state = State(ck.engagement_state)
     if state == State.DISENGAGED:
         pipeline.engagement = Engagement(State.DISENGAGED, latch_cleared=ck.latch_cleared)
@@ -166,10 +188,18 @@ def restore(pipeline, ck: Checkpoint) -> None:
     else:
         pipeline.engagement = Engagement(State.WAITING)
     pipeline.ever_engaged = ck.ever_engaged
+    channels = (ck.meas_channel if ck.meas_channel is not None
+                else np.full(len(ck.meas_t_ms), ck.channel))  # fmt: skip
     pipeline.measurements = [
-        Measurement(int(t), Pose(float(p[0]), float(p[1]), float(p[2])), float(z), _est_from_row(e))
-        for t, p, z, e in zip(ck.meas_t_ms, ck.meas_pose, ck.meas_z, ck.meas_est, strict=True)
+        Measurement(int(t), Pose(float(p[0]), float(p[1]), float(p[2])), float(z),
+                    _est_from_row(e), int(c))
+        for t, p, z, e, c in zip(ck.meas_t_ms, ck.meas_pose, ck.meas_z, ck.meas_est, channels,
+                                 strict=True)
     ]
+    ingest.applied_by_channel.clear()
+    ingest.applied_by_channel.update({int(c): n for c, n in ck.applied_by_channel.items()}
+                                     if ck.applied_by_channel else Counter(
+                                         int(c) for c in channels))
     pipeline.rejects.clear()  # the Counter every part of the pipeline counts into
     pipeline.rejects.update(ck.rejects)
     pipeline.targets_sent = ck.targets_sent
@@ -193,7 +223,18 @@ def save(path: str | Path, ck: Checkpoint) -> None:
         "applied": ck.applied,
         "saved_unix_s": ck.saved_unix_s,
         "window": None if ck.window is None else [float(v) for v in ck.window],
+        "channel": ck.channel,
+        "auto_select": ck.auto_select,
+        "applied_by_channel": {str(c): n for c, n in (ck.applied_by_channel or {}).items()},
+        "others": [{"channel": c, "updates": u, "window": [float(v) for v in w]}
+                   for c, u, w, _, _ in ck.others],
     }
+    others = {}
+    for k, (_, _, _, log_joint, log_absent) in enumerate(ck.others):
+        others[f"other{k}_log_joint"] = log_joint
+        others[f"other{k}_log_absent"] = np.array(log_absent)
+    if ck.meas_channel is not None:
+        others["meas_channel"] = ck.meas_channel
     tmp = path.with_name(path.name + ".tmp")
     try:
         with open(tmp, "wb") as f:
@@ -206,6 +247,7 @@ def save(path: str | Path, ck: Checkpoint) -> None:
                 meas_pose=ck.meas_pose,
                 meas_z=ck.meas_z,
                 meas_est=ck.meas_est,
+                **others,
             )
             f.flush()
             os.fsync(f.fileno())
@@ -231,6 +273,9 @@ def load(path: str | Path) -> Checkpoint:
                 arrays = {k: np.array(z[k]) for k in
                           ("log_joint", "log_absent", "meas_t_ms", "meas_pose", "meas_z",
                            "meas_est")}  # fmt: skip
+                # The channels (absent from a checkpoint of a single-channel version).
+                arrays.update({k: np.array(z[k]) for k in z.files
+                               if k.startswith("other") or k == "meas_channel"})
     except (OSError, ValueError, KeyError, EOFError, UnicodeDecodeError) as e:
         raise CheckpointError("corrupt", f"{path}: {type(e).__name__}: {e}") from None
     except Exception as e:  # zipfile.BadZipFile and friends: anything unreadable is corrupt
@@ -257,6 +302,11 @@ def load(path: str | Path) -> Checkpoint:
         raise CheckpointError("corrupt", f"{path}: arrays fail their checks")
     try:
         State(header["engagement_state"])
+        others = tuple(_other(arrays, k, o, lj.shape)
+                       for k, o in enumerate(header.get("others", [])))  # fmt: skip
+        meas_channel = arrays.get("meas_channel")
+        if meas_channel is not None and meas_channel.shape != (m,):
+            raise ValueError("meas_channel does not match the measurement table")
         return Checkpoint(
             identity=header["identity"],
             log_joint=lj,
@@ -276,9 +326,28 @@ def load(path: str | Path) -> Checkpoint:
             applied=int(header.get("applied", len(arrays["meas_t_ms"]))),
             saved_unix_s=float(header["saved_unix_s"]),
             window=_window(header.get("window")),
+            channel=int(header.get("channel", 0)),
+            auto_select=bool(header.get("auto_select", False)),
+            meas_channel=None if meas_channel is None else meas_channel.astype(np.int64),
+            others=others,
+            applied_by_channel={int(c): int(n) for c, n in
+                                dict(header.get("applied_by_channel", {})).items()},
         )
     except (KeyError, TypeError, ValueError) as e:
         raise CheckpointError("corrupt", f"{path}: header: {type(e).__name__}: {e}") from None
+
+
+def _other(arrays: dict, k: int, entry: dict, shape: tuple) -> tuple:
+    """Another channel's belief from the file; ValueError when it fails the checks."""
+    lj, la = arrays[f"other{k}_log_joint"], arrays[f"other{k}_log_absent"]
+    if not (lj.shape == shape and lj.dtype == np.float64 and np.all(np.isfinite(lj))
+            and la.shape == () and abs(float(np.logaddexp(np.logaddexp.reduce(lj.ravel()),
+                                                          la))) < 1e-6):
+        raise ValueError(f"the belief of channel {entry.get('channel')!r} fails its checks")
+    window = _window(entry["window"])
+    if window is None:
+        raise ValueError(f"channel {entry.get('channel')!r} has no window")
+    return int(entry["channel"]), int(entry["updates"]), window, lj, float(la)
 
 
 def check(ck: Checkpoint, config: Config) -> None:

@@ -163,3 +163,23 @@ def test_timesync_requests_go_out_and_answers_lock_the_companion_clock():
     assert f.p.ingest.clocks.timesync.mapping is not None
     boot, sigma = f.p.ingest.clocks.to_boot_ms(1_002_500.0, "companion")
     assert boot == pytest.approx(2500.0, abs=1.0)
+
+
+def test_every_channel_survives_a_restart(tmp_path):
+    from onboard import checkpoint
+
+    cfg = config(channel=434100)
+    f = Flight(cfg)
+    f.fly(0, 3000)
+    for k, c in enumerate([433920, 434100, 433920, 434100, 433920]):
+        f.p.on_datagram(datagram(time_boot_ms=1000 + 300 * k, bearing_deg=40.0 * k, channel=c),
+                        1003.1)
+    checkpoint.save(tmp_path / checkpoint.NAME, checkpoint.capture(f.p, cfg))
+    q = Pipeline(cfg, planner=None)
+    assert checkpoint.resume(q, cfg, tmp_path)
+    assert q.ingest.selected == 434100 and sorted(q.ingest.beliefs) == [433920, 434100]
+    for c in (433920, 434100):
+        got, had = q.ingest.beliefs[c].filter, f.p.ingest.beliefs[c].filter
+        assert (got.log_joint == had.log_joint).all() and got.updates == had.updates
+    assert q.ingest.applied_by_channel == {433920: 3, 434100: 2}
+    assert [m.channel for m in q.measurements] == [433920, 434100, 433920, 434100, 433920]
