@@ -170,7 +170,13 @@ class Pipeline:
         if transition is not None and transition.new == State.ENGAGED:
             self.commander.engaged(now)
         self.commander.tick(now, local_s, self.ingest.belief)
-        self.feedback.tick(now, self.estimate, self.applied, self.rejects)
+        self.feedback.tick(now, self.estimate, self.applied, self.rejects, self._channels)
+
+    def _channels(self) -> tuple[int, dict[int, Estimate]]:
+        """The channel searched and the estimate of every channel with readings."""
+        ingest = self.ingest
+        return ingest.selected, {c: b.estimate() for c, b in sorted(ingest.beliefs.items())
+                                 if b.filter.updates}  # fmt: skip
 
     # -- state, for the service, checkpoints and summaries ---------------------------------
 

@@ -4,7 +4,11 @@
 the estimate (or why there is none) as STATUSTEXT every ``rates.statustext_period_s``, both in
 vehicle time. When ``p_outside`` or ``p_absent`` rises past ``filter.warn_p`` a WARNING
 STATUSTEXT says so at once; it is said again only after the probability has fallen below half
-of that."""
+of that.
+
+With readings on more than one channel, or on a channel other than 0, NAMED_VALUE_INT
+``CHANNEL`` says which one is searched (the values above are its), and every other channel's
+estimate follows the searched one's STATUSTEXT as ``ch<channel> <estimate>``."""
 
 from __future__ import annotations
 
@@ -29,7 +33,9 @@ class Feedback:
         self._warned: set[str] = set()
 
     def tick(self, now: int, estimate: Callable[[], Estimate], readings: int,
-             rejects: Counter) -> None:
+             rejects: Counter, channels: Callable[[], tuple[int, dict[int, Estimate]]]
+             | None = None) -> None:
+        """``channels()``: the channel searched and every channel's estimate."""
         rates = self.config.rates
         if now < self._next_values_ms and now < self._next_text_ms:
             return
@@ -45,13 +51,28 @@ class Feedback:
             lat, lon = e.lat_lon(self.config.field.origin)
             for name, value in (("EST_LAT", lat), ("EST_LON", lon)):
                 self.out.emit(codec.encode_named_int(self.out.mav, now, name, round(value * 1e7)))
+            selected, others = self._channels(channels)
+            if others or selected:
+                self.out.emit(codec.encode_named_int(self.out.mav, now, "CHANNEL", selected))
             self._warn(e)
         if now >= self._next_text_ms:
             self._next_text_ms = now + int(rates.statustext_period_s * 1000)
             origin = self.config.field.origin
             self.out.statustext(e.short(origin))
+            _, others = self._channels(channels)
+            for channel, other in others.items():
+                self.out.statustext(f"ch{channel} {other.short(origin)}")
+                log.info("channel %d: %s", channel, other.describe(origin))
             log.info("estimate %s, entropy %.2f nats, %d readings, rejects %s", e.describe(origin),
                      e.entropy_nats, readings, dict(rejects) or "none")  # fmt: skip
+
+    @staticmethod
+    def _channels(channels) -> tuple[int, dict[int, Estimate]]:
+        """The channel searched and the others' estimates."""
+        if channels is None:
+            return 0, {}
+        selected, estimates = channels()
+        return selected, {c: e for c, e in estimates.items() if c != selected}
 
     def _warn(self, e: Estimate) -> None:
         level = self.config.filter.warn_p

@@ -183,3 +183,19 @@ def test_every_channel_survives_a_restart(tmp_path):
         assert (got.log_joint == had.log_joint).all() and got.updates == had.updates
     assert q.ingest.applied_by_channel == {433920: 3, 434100: 2}
     assert [m.channel for m in q.measurements] == [433920, 434100, 433920, 434100, 433920]
+
+
+def test_the_ground_station_hears_every_channel():
+    sent = []
+    f = Flight(config(channel=434100))
+    f.p.out._send = lambda msg, **kw: sent.append(msg)
+    f.fly(0, 3000)
+    for k, c in enumerate([433920, 434100, 433920]):
+        f.p.on_datagram(datagram(time_boot_ms=1000 + 300 * k, bearing_deg=40.0 * k, channel=c),
+                        1003.1)
+    f.p.tick(1003.2)
+    texts = [m.text for m in sent if m.get_type() == "STATUSTEXT"]
+    channel = [m.value for m in sent if m.get_type() == "NAMED_VALUE_INT" and m.name == "CHANNEL"]
+    assert channel == [434100]
+    assert any(t.startswith("ch433920 ") for t in texts)
+    assert not any(t.startswith("ch434100") for t in texts)  # the searched one speaks plainly
