@@ -77,6 +77,8 @@ class ReplayResult:
             "p_outside": e.p_outside,
             "p_absent": e.p_absent,
             "status": e.status,
+            "channel": p.ingest.selected,
+            "channels": p.channel_summaries(),
             "flight_s": self.flight_s,
             "measurements": p.applied,
             "targets_sent": self.targets_logged,

@@ -118,21 +118,6 @@ def _plan_in_worker(belief, pose, size_m: float):
     return timed_plan(_WORKER["planners"](size_m), belief, pose)
 
 
-def channel_summaries(pipeline, config: Config) -> dict[str, dict]:
-    """Every channel's estimate, by channel (JSON keys are strings)."""
-    readings = pipeline.ingest.applied_by_channel
-    out = {}
-    for channel, e in pipeline.ingest.estimates().items():
-        out[str(channel)] = {
-            "estimate_ned": [e.mean_north_m, e.mean_east_m],
-            "estimate_lat_lon_deg": list(e.lat_lon(config.field.origin)),
-            "radius90_m": e.radius90_m, "status": e.status, "p_outside": e.p_outside,
-            "p_absent": e.p_absent, "readings": readings[channel],
-            "selected": channel == pipeline.ingest.selected,
-        }
-    return out
-
-
 class Service:
     """Runs one mission until ``stop()`` (or SIGTERM via the command line).
 
@@ -331,7 +316,7 @@ class Service:
             "estimate_ned": [e.mean_north_m, e.mean_east_m],
             "estimate_lat_lon_deg": list(e.lat_lon(self.config.field.origin)),
             "channel": p.ingest.selected,
-            "channels": channel_summaries(p, self.config),
+            "channels": p.channel_summaries(),
             "clocks": p.ingest.clocks.describe(),
             "clock_sigma_ms_median": (float(np.median(p.ingest.clock_sigma_ms))
                                       if p.ingest.clock_sigma_ms else None),

@@ -178,6 +178,19 @@ class Pipeline:
         return ingest.selected, {c: b.estimate() for c, b in sorted(ingest.beliefs.items())
                                  if b.filter.updates}  # fmt: skip
 
+    def channel_summaries(self) -> dict[str, dict]:
+        """Every channel's estimate, by channel (strings: JSON keys), for the summaries."""
+        out = {}
+        for channel, e in self.ingest.estimates().items():
+            out[str(channel)] = {
+                "estimate_ned": [e.mean_north_m, e.mean_east_m],
+                "estimate_lat_lon_deg": list(e.lat_lon(self.config.field.origin)),
+                "radius90_m": e.radius90_m, "status": e.status, "p_outside": e.p_outside,
+                "p_absent": e.p_absent, "readings": self.ingest.applied_by_channel[channel],
+                "selected": channel == self.ingest.selected,
+            }
+        return out
+
     # -- state, for the service, checkpoints and summaries ---------------------------------
 
     @property
