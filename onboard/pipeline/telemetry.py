@@ -21,10 +21,11 @@ MISSING_REPEAT_S = 30.0
 
 
 def wanted_telemetry(config: Config, autopilot: int) -> dict[str, float]:
-    """Messages the service asks for, Hz: pose, mode, landed state, health, home."""
+    """Messages the service asks for, Hz: pose, mode, landed state, health, home, and UTC for
+    front ends that stamp in it."""
     m = config.mavlink
     px4 = autopilot == mavlink.MAV_AUTOPILOT_PX4
-    return {
+    wanted = {
         # A pilot's mode change shows only in HEARTBEAT: ask for it at 4 Hz so the service
         # stops commanding within a quarter second of it.
         "HEARTBEAT": 4.0,
@@ -36,6 +37,9 @@ def wanted_telemetry(config: Config, autopilot: int) -> dict[str, float]:
         "ESTIMATOR_STATUS" if px4 else "EKF_STATUS_REPORT": 2.0,
         "HOME_POSITION": 0.5,
     }
+    if any(inp.clock == "utc" for inp in config.radio.inputs):
+        wanted["SYSTEM_TIME"] = 1.0  # the UTC reference of front ends stamped in GPS time
+    return wanted
 
 
 class TelemetryRequests:
