@@ -199,3 +199,27 @@ def test_the_ground_station_hears_every_channel():
     assert channel == [434100]
     assert any(t.startswith("ch433920 ") for t in texts)
     assert not any(t.startswith("ch434100") for t in texts)  # the searched one speaks plainly
+
+
+def kraken_line(epoch_ms: int, doa_deg: float, confidence: float = 19.374,
+                freq_hz: int = 433920000) -> bytes:
+    """One DOA_value.html line in the KrakenSDR's layout (onboard/radio/kraken.py), its
+    spectrum cut to three values."""
+    return (f"{epoch_ms}, {doa_deg}, {confidence}, -44.7012, {freq_hz}, UCA, 100, NOCALL, 0.0, "
+            "0.0, 0.0, 0.0, GPS, R, R, R, R, 0.00, 0.41, 1.73 \n").encode()
+
+
+def test_a_kraken_line_becomes_a_bearing_from_north_at_its_own_time():
+    inp = {"kind": "kraken_http", "url": "http://127.0.0.1:8081/DOA_value.html", "clock": "utc",
+           "array_offset_deg": 10.0, "min_confidence": 5.0}
+    f = Flight(config(inputs=[inp]))
+    f.fly(0, 4000)
+    body = kraken_line(UTC0_MS + 2050, 237.0) + kraken_line(UTC0_MS + 2050, 100.0, 3.0)
+    f.p.on_radio(0, body, 1004.1)
+    (m,) = f.p.measurements
+    # The frame's middle: 50 ms (half its 100 ms) before the stamp that marks its end.
+    assert (m.time_boot_ms, m.channel) == (2000, 433920)
+    assert m.z == pytest.approx((237.0 + 10.0 + 20.0) % 360.0, abs=1e-3)  # yaw 20 deg at 2 s
+    assert f.p.rejects["kraken_http.low_confidence"] == 1
+    f.p.on_radio(0, b"<doa><bearing>1</bearing></doa>\n\xff\xfe", 1004.2)
+    assert f.p.rejects["kraken_http.not_csv"] == 2 and len(f.p.measurements) == 1
