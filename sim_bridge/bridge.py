@@ -21,9 +21,10 @@ from onboard.geometry import GeoOrigin
 from onboard.mavlink import signing
 from onboard.sensors import BearingSensor, FovSensor
 from sim_bridge.autopilot import Autopilot, AutopilotConfig
-from sim_bridge.clock import ClockConfig, SimClock
+from sim_bridge.clock import ClockConfig, SimClock, sim_utc_ms
 from sim_bridge.commands import CommandHandler
 from sim_bridge.faults import FaultConfig, LinkImpairment, RadioImpairment
+from sim_bridge.kraken import KrakenEmulatorConfig, KrakenRadioOutput
 from sim_bridge.links import LinkHub, LinkSpec
 from sim_bridge.mav import Encoder, mavlink
 from sim_bridge.radio import (
@@ -32,6 +33,7 @@ from sim_bridge.radio import (
     MavlinkRadioOutput,
     RadioPayload,
     UdpRadioOutput,
+    check_emitter_channels,
 )
 from sim_bridge.telemetry import TelemetryScheduler
 from sim_bridge.vehicle import VehicleConfig
@@ -55,10 +57,12 @@ class FieldConfig:
 @dataclass(frozen=True)
 class EmitterConfig:
     """Exactly one of ``field_ne_m`` (north, east from the field corner, m) or ``latlon``
-    (deg); neither gives a uniform random position in the field (from the seed)."""
+    (deg); neither gives a uniform random position in the field (from the seed). ``channel``:
+    the one its readings carry (a frequency in kHz)."""
 
     field_ne_m: tuple[float, float] | None = None
     latlon: tuple[float, float] | None = None
+    channel: int = 0
 
     def __post_init__(self):
         if self.field_ne_m is not None and self.latlon is not None:
@@ -67,17 +71,22 @@ class EmitterConfig:
 
 @dataclass(frozen=True)
 class RadioConfig:
-    """Payload: ``sensor`` (None = no payload), reading rate (Hz), output ``udp``/``mavlink``."""
+    """Payload: ``sensor`` (None = no payload), reading rate (Hz), output ``udp``/``mavlink``/
+    ``kraken`` (an emulated KrakenSDR serving HTTP, ``kraken``; bearing sensor only)."""
 
     sensor: BearingSensor | FovSensor | None = field(default_factory=FovSensor)
     rate_hz: float = 1.0
     output: str = "udp"
     udp_target: tuple[str, int] = DEFAULT_RADIO_UDP
     strength: FovStrengthModel = field(default_factory=FovStrengthModel)
+    kraken: KrakenEmulatorConfig = field(default_factory=KrakenEmulatorConfig)
 
     def __post_init__(self):
-        if self.output not in ("udp", "mavlink"):
-            raise ValueError(f"radio output must be 'udp' or 'mavlink', got {self.output!r}")
+        if self.output not in ("udp", "mavlink", "kraken"):
+            raise ValueError(f"radio output must be 'udp', 'mavlink' or 'kraken', got "
+                             f"{self.output!r}")  # fmt: skip
+        if self.output == "kraken" and not isinstance(self.sensor, BearingSensor):
+            raise ValueError("a KrakenSDR output needs the bearing sensor")
         if not (0 < self.rate_hz <= 100):
             raise ValueError(f"radio rate_hz must be in (0, 100], got {self.rate_hz!r}")
 
@@ -91,6 +100,8 @@ class BridgeConfig:
     connect: tuple[str, ...] = DEFAULT_CONNECT
     search_field: FieldConfig = field(default_factory=FieldConfig)
     emitter: EmitterConfig = field(default_factory=EmitterConfig)
+    # Further emitters, each measured on its own channel every reading period.
+    more_emitters: tuple[EmitterConfig, ...] = ()
     radio: RadioConfig = field(default_factory=RadioConfig)
     faults: FaultConfig = field(default_factory=FaultConfig)
     seed: int = 0
@@ -100,15 +111,19 @@ class BridgeConfig:
     # are otherwise silent but for HEARTBEAT until asked, as ArduPilot's are by default).
     free_streams: bool = False
 
+    def __post_init__(self):
+        check_emitter_channels((self.emitter, *self.more_emitters))
+
 
 class Bridge:
     """Builds every part from a BridgeConfig and runs the loop (``run`` or ``start``)."""
 
     def __init__(self, config: BridgeConfig):
         self.config = config
-        seeds = np.random.SeedSequence(config.seed).spawn(4)
-        rng_emitter, rng_radio, rng_link, rng_radio_faults = (np.random.default_rng(s)
-                                                               for s in seeds)
+        # A fifth stream for the KrakenSDR emulator leaves the first four as they were.
+        seeds = np.random.SeedSequence(config.seed).spawn(5)
+        rng_emitter, rng_radio, rng_link, rng_radio_faults, rng_kraken = (
+            np.random.default_rng(s) for s in seeds)
         ap_cfg = config.autopilot
         self.clock = SimClock(config.clock)
         self.encoder = Encoder(ap_cfg.system_id, ap_cfg.component_id)
@@ -128,9 +143,11 @@ class Bridge:
         field_origin = GeoOrigin(
             home.lat_deg if f.origin_lat_deg is None else f.origin_lat_deg,
             home.lon_deg if f.origin_lon_deg is None else f.origin_lon_deg, home.alt_m)
-        self.emitter = Emitter.place(field_origin, home, field_ne_m=config.emitter.field_ne_m,
-                                     latlon=config.emitter.latlon, field_size_m=f.size_m,
-                                     rng=rng_emitter)
+        self.emitters = [Emitter.place(field_origin, home, field_ne_m=e.field_ne_m,
+                                       latlon=e.latlon, field_size_m=f.size_m, rng=rng_emitter,
+                                       channel=e.channel)
+                         for e in (config.emitter, *config.more_emitters)]  # fmt: skip
+        self.emitter = self.emitters[0]
         self.payload: RadioPayload | None = None
         self.radio_out = None
         rc = config.radio
@@ -140,6 +157,8 @@ class Bridge:
                                         rng_radio)
             if rc.output == "udp":
                 self.radio_out = UdpRadioOutput(*rc.udp_target)
+            elif rc.output == "kraken":
+                self.radio_out = KrakenRadioOutput(rc.kraken, rc.strength, rng_kraken)
             else:
                 self.radio_out = MavlinkRadioOutput(ap_cfg.system_id, self._send_payload)
         self._next_radio_s = 1.0 / rc.rate_hz
@@ -228,12 +247,21 @@ class Bridge:
         if isinstance(out, UdpRadioOutput):
             for _ in range(self.payload.impairment.garbage.count_due(t)):
                 out.send_raw(self.payload.garbage(self.autopilot.time_boot_ms))
+        elif isinstance(out, KrakenRadioOutput):
+            for _ in range(self.payload.impairment.garbage.count_due(t)):
+                out.send_garbage(int(sim_utc_ms(t)))
         if t + 1e-9 < self._next_radio_s:
             return
         self._next_radio_s += 1.0 / self.config.radio.rate_hz
         n, e, yaw = self.autopilot.true_pose()
-        reading = self.payload.measure(self.autopilot.time_boot_ms, t, n, e, yaw)
-        if reading is not None:
+        readings = [(em, r) for em in self.emitters if (r := self.payload.measure(
+            self.autopilot.time_boot_ms, t, n, e, yaw, em)) is not None]  # fmt: skip
+        if isinstance(out, KrakenRadioOutput):
+            # One frame, one line per channel, stamped in simulated UTC (as SYSTEM_TIME).
+            frame = [(r, em.distance_m(n, e)) for em, r in readings]
+            self.readings_sent += out.send_frame(frame, yaw, sim_utc_ms(t))
+            return
+        for _, reading in readings:
             out.send(reading)
             self.readings_sent += 1
 

@@ -28,10 +28,13 @@ from sim_bridge.faults import FaultConfigError
 from sim_bridge.flavours import FLAVOURS
 from sim_bridge.options import (
     add_radio_options,
+    emitter_fields,
     faults,
     floats,
     interval,
+    kraken,
     mode_change,
+    radio_output,
     sensor,
     strength,
 )
@@ -107,6 +110,7 @@ def _links(values, default):
 def config_from_args(a) -> BridgeConfig:
     home = GeoOrigin(*a.home)
     fo = a.field_origin
+    emitters = [EmitterConfig(**kw) for kw in emitter_fields(a)]
     return BridgeConfig(
         autopilot=AutopilotConfig(flavour=a.flavour, system_id=a.sysid, home=home,
                                   home_yaw_deg=a.home_yaw_deg, gps_fix_s=a.gps_fix_s,
@@ -119,9 +123,10 @@ def config_from_args(a) -> BridgeConfig:
         connect=_links(a.connect, DEFAULT_CONNECT),
         search_field=FieldConfig(None if fo is None else fo[0], None if fo is None else fo[1],
                                  a.field_size_m),
-        emitter=EmitterConfig(field_ne_m=a.emitter_ned, latlon=a.emitter_latlon),
-        radio=RadioConfig(sensor=sensor(a), rate_hz=a.radio_rate_hz, output=a.radio_out,
-                          udp_target=a.radio_udp, strength=strength(a)),
+        emitter=emitters[0],
+        more_emitters=tuple(emitters[1:]),
+        radio=RadioConfig(sensor=sensor(a), rate_hz=a.radio_rate_hz, output=radio_output(a),
+                          udp_target=a.radio_udp, strength=strength(a), kraken=kraken(a)),
         faults=faults(a),
         seed=a.seed,
         echo_statustext=a.verbose,
@@ -149,10 +154,13 @@ def main(argv: list[str] | None = None) -> int:
           f"seed={config.seed} speedup={config.clock.speedup:g}", flush=True)
     for kind, addr in bridge.hub.addresses():
         print(f"link {kind} {addr[0]}:{addr[1]}" if addr else f"link {kind}", flush=True)
-    print(bridge.emitter.describe(), flush=True)
+    for emitter in bridge.emitters:
+        print(emitter.describe(), flush=True)
     rc = config.radio
     if rc.sensor is not None:
         where = f"udp {rc.udp_target[0]}:{rc.udp_target[1]}" if rc.output == "udp" else "mavlink"
+        if rc.output == "kraken":
+            where = f"kraken {bridge.radio_out.url}"
         print(f"radio {rc.sensor.modality} {rc.rate_hz:g} Hz -> {where}", flush=True)
     try:
         bridge.run(duration_s=a.duration if a.duration is not None else float("inf"))

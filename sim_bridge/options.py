@@ -6,8 +6,11 @@ from __future__ import annotations
 import argparse
 from dataclasses import replace
 
+from onboard.radio.wire import CHANNEL_LIMIT
 from onboard.sensors import BearingSensor, FovSensor
 from sim_bridge.faults import FaultConfig, Interval, ModeChange, load_faults_yaml
+from sim_bridge.kraken import DEFAULT_HTTP as DEFAULT_KRAKEN_HTTP
+from sim_bridge.kraken import KrakenEmulatorConfig
 from sim_bridge.radio import FovStrengthModel
 
 
@@ -45,12 +48,47 @@ def hostport(text: str) -> tuple[str, int]:
     return host, int(port)
 
 
+def emitter_option(what: str, kind: str):
+    """The parser of ``A,B[@CHANNEL]``: ``(kind, (A, B), channel or 0)``."""
+
+    def parse(text: str) -> tuple[str, tuple[float, ...], int]:
+        coords, at, channel = text.partition("@")
+        if not at:
+            return kind, floats(coords, 2, what), 0
+        if not channel.isdigit() or not 0 <= int(channel) < CHANNEL_LIMIT:
+            raise argparse.ArgumentTypeError(
+                f"{what} channel must be an integer in [0, {CHANNEL_LIMIT}), got {channel!r}")
+        return kind, floats(coords, 2, what), int(channel)
+
+    return parse
+
+
+def emitter_fields(a) -> list[dict]:
+    """``Emitter.place`` / ``EmitterConfig`` keywords of each emitter given, in order; one
+    random emitter (no position) when none is."""
+    return [{"field_ne_m": xy if kind == "ned" else None,
+             "latlon": xy if kind == "latlon" else None, "channel": channel}
+            for kind, xy, channel in a.emitters or [("random", None, 0)]]  # fmt: skip
+
+
+def kraken(a) -> KrakenEmulatorConfig:
+    return KrakenEmulatorConfig(http=a.kraken_http, post_url=a.kraken_post,
+                                array_offset_deg=a.kraken_array_offset_deg)
+
+
+def radio_output(a) -> str:
+    """Where the readings go: ``kraken`` for the KrakenSDR emulator, else ``--radio-out``."""
+    return "kraken" if a.radio == "kraken" else a.radio_out
+
+
 def add_radio_options(p: argparse.ArgumentParser) -> None:
     """Payload, emitter and radio-fault options shared by both commands."""
     g = p.add_argument_group("radio payload and emitter")
-    g.add_argument("--radio", choices=("fov", "bearing", "none"), default="fov",
+    g.add_argument("--radio", choices=("fov", "bearing", "kraken", "none"), default="fov",
                    help="payload modality: two-antenna FOV (forward/aft dBm) or beam-steered "
-                        "bearing; 'none' for no payload (default fov)")
+                        "bearing; kraken: the bearing payload as an emulated KrakenSDR serving "
+                        "/DOA_value.html on --kraken-http (--radio-out is then unused); "
+                        "'none' for no payload (default fov)")
     g.add_argument("--radio-rate-hz", type=float, default=1.0,
                    help="readings per second of simulated time (default 1)")
     g.add_argument("--radio-out", choices=("udp", "mavlink"), default="udp",
@@ -76,11 +114,24 @@ def add_radio_options(p: argparse.ArgumentParser) -> None:
                    help="side of the square search field, m (default 200)")
     g.add_argument("--field-origin", type=lambda s: floats(s, 2, "--field-origin"),
                    metavar="LAT,LON", help="south-west corner of the field (default: home)")
-    e = g.add_mutually_exclusive_group()
-    e.add_argument("--emitter-ned", type=lambda s: floats(s, 2, "--emitter-ned"),
-                   metavar="NORTH,EAST", help="emitter in metres from the field's SW corner")
-    e.add_argument("--emitter-latlon", type=lambda s: floats(s, 2, "--emitter-latlon"),
-                   metavar="LAT,LON", help="emitter latitude/longitude, deg")
+    g.add_argument("--emitter-ned", dest="emitters", action="append",
+                   type=emitter_option("--emitter-ned", "ned"), metavar="NORTH,EAST[@CHANNEL]",
+                   help="emitter in metres from the field's SW corner; repeatable, each on its "
+                        "own channel (a frequency in kHz, e.g. 120,80@433920)")
+    g.add_argument("--emitter-latlon", dest="emitters", action="append",
+                   type=emitter_option("--emitter-latlon", "latlon"),
+                   metavar="LAT,LON[@CHANNEL]",
+                   help="emitter latitude/longitude, deg; repeatable like --emitter-ned")
+    k = p.add_argument_group("KrakenSDR emulator (--radio kraken)")
+    k.add_argument("--kraken-http", type=hostport, default=DEFAULT_KRAKEN_HTTP,
+                   metavar="HOST:PORT",
+                   help="serve GET /DOA_value.html here; port 0 picks one (default "
+                        f"{DEFAULT_KRAKEN_HTTP[0]}:{DEFAULT_KRAKEN_HTTP[1]}, as the real one)")
+    k.add_argument("--kraken-post", metavar="URL",
+                   help="also POST each estimate in the Kraken Pro JSON form to this URL")
+    k.add_argument("--kraken-array-offset-deg", type=float, default=0.0,
+                   help="clockwise angle from the vehicle's nose to the array's zero "
+                        "direction, deg (default 0)")
     p.add_argument("--seed", type=int, help="seed of every random draw (default: random, printed)")
     f = p.add_argument_group("faults (times in simulated seconds since boot)")
     f.add_argument("--faults", metavar="FILE.yaml",
@@ -95,7 +146,7 @@ def add_radio_options(p: argparse.ArgumentParser) -> None:
 def sensor(a):
     if a.radio == "none":
         return None
-    if a.radio == "bearing":
+    if a.radio in ("bearing", "kraken"):
         return BearingSensor(sigma_deg=a.bearing_sigma_deg)
     return FovSensor(a.fov_p[0], a.fov_p[1], a.fov_p[2], a.fov_limits_deg[0], a.fov_limits_deg[1])
 

@@ -33,6 +33,7 @@ from onboard.radio.wire import (
     BearingReading,
     FovReading,
     Reading,
+    check_channel,
     debug_vect_fields,
     encode_json,
 )
@@ -90,7 +91,8 @@ class FovStrengthModel:
 @dataclass(frozen=True)
 class Emitter:
     """Emitter position: ``north_m``/``east_m`` in the field frame (from the field's SW corner)
-    and from home, and its latitude/longitude in degrees."""
+    and from home, and its latitude/longitude in degrees; ``channel`` is the one its readings
+    carry (a frequency in kHz; 0 when not given)."""
 
     field_north_m: float
     field_east_m: float
@@ -98,10 +100,12 @@ class Emitter:
     home_east_m: float
     lat_deg: float
     lon_deg: float
+    channel: int = 0
 
     @classmethod
     def place(cls, field_origin: GeoOrigin, home: GeoOrigin, *, field_ne_m=None, latlon=None,
-              field_size_m: float = 200.0, rng: np.random.Generator | None = None) -> Emitter:
+              field_size_m: float = 200.0, rng: np.random.Generator | None = None,
+              channel: int = 0) -> Emitter:
         """From field NED, from latitude/longitude, or uniform in the field (needs ``rng``)."""
         if latlon is not None:
             lat, lon = latlon
@@ -113,12 +117,27 @@ class Emitter:
             lat, lon, _ = field_origin.ned_to_geodetic(*field_ne_m)
         fn, fe, _ = field_origin.geodetic_to_ned(lat, lon)
         hn, he, _ = home.geodetic_to_ned(lat, lon)
-        return cls(float(fn), float(fe), float(hn), float(he), float(lat), float(lon))
+        return cls(float(fn), float(fe), float(hn), float(he), float(lat), float(lon),
+                   check_channel(channel))
 
     def describe(self) -> str:
         return (f"emitter field_north_m={self.field_north_m:.2f} "
                 f"field_east_m={self.field_east_m:.2f}"
-                f" lat_deg={self.lat_deg:.7f} lon_deg={self.lon_deg:.7f}")
+                f" lat_deg={self.lat_deg:.7f} lon_deg={self.lon_deg:.7f}"
+                + (f" channel={self.channel}" if self.channel else ""))
+
+    def distance_m(self, home_north_m: float, home_east_m: float) -> float:
+        """Horizontal distance from a point in home NED metres."""
+        return math.hypot(self.home_north_m - home_north_m, self.home_east_m - home_east_m)
+
+
+def check_emitter_channels(emitters) -> None:
+    """Several emitters (``Emitter`` or ``EmitterConfig``) are told apart by their channels
+    only: each needs its own."""
+    channels = [e.channel for e in emitters]
+    if len(emitters) > 1 and len(set(channels)) < len(channels):
+        raise ValueError(f"several emitters need distinct channels (NORTH,EAST@CHANNEL), got "
+                         f"{channels}")  # fmt: skip
 
 
 class UdpRadioOutput:
@@ -187,12 +206,14 @@ class RadioPayload:
         self.last_z: int | None = None
 
     def measure(self, time_boot_ms: int, t_s: float, north_m: float, east_m: float,
-                yaw_deg: float) -> Reading | None:
-        """One reading from the pose (home NED metres, yaw degrees), or None when dropped."""
+                yaw_deg: float, emitter: Emitter | None = None) -> Reading | None:
+        """One reading of ``emitter`` (default: the payload's), on its channel, from the pose
+        (home NED metres, yaw degrees), or None when dropped."""
         if self.impairment.dropped(t_s):
             return None
+        emitter = self.emitter if emitter is None else emitter
         pose = Pose(north_m, east_m, yaw_deg)
-        target = (self.emitter.home_north_m, self.emitter.home_east_m)
+        target = (emitter.home_north_m, emitter.home_east_m)
         corrupt = self.impairment.corruption()
         if isinstance(self.sensor, BearingSensor):
             z = self.sensor.sample(pose, target, self._rng)
@@ -200,7 +221,7 @@ class RadioPayload:
                 z = math.nan
             elif corrupt == "outlier":
                 z = float(self._rng.uniform(0.0, 360.0))
-            return BearingReading(time_boot_ms, z)
+            return BearingReading(time_boot_ms, z, emitter.channel)
         assert isinstance(self.sensor, FovSensor)
         z = self.sensor.sample(pose, target, self._rng)
         self.last_z = z
@@ -212,7 +233,7 @@ class RadioPayload:
             aft = math.nan if not math.isnan(fwd) else aft
         elif corrupt == "outlier":
             fwd, aft = (round(float(v), 2) for v in self._rng.uniform(-110.0, -30.0, size=2))
-        return FovReading(time_boot_ms, fwd, aft)
+        return FovReading(time_boot_ms, fwd, aft, emitter.channel)
 
     def garbage(self, time_boot_ms: int) -> bytes:
         return garbage_radio_datagram(self._rng, time_boot_ms)

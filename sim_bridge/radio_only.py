@@ -27,9 +27,24 @@ from onboard.mavlink.streams import StreamRequester, encode_request
 from onboard.radio.wire import PAYLOAD_COMPONENT_ID
 from onboard.vehicle import VehicleClock
 from sim_bridge.faults import RadioImpairment
+from sim_bridge.kraken import KrakenRadioOutput
 from sim_bridge.mav import mavlink
-from sim_bridge.options import add_radio_options, faults, sensor, strength
-from sim_bridge.radio import Emitter, MavlinkRadioOutput, RadioPayload, UdpRadioOutput
+from sim_bridge.options import (
+    add_radio_options,
+    emitter_fields,
+    faults,
+    kraken,
+    radio_output,
+    sensor,
+    strength,
+)
+from sim_bridge.radio import (
+    Emitter,
+    MavlinkRadioOutput,
+    RadioPayload,
+    UdpRadioOutput,
+    check_emitter_channels,
+)
 
 # Yaw from ATTITUDE is used with a position when it is at most this much older or newer, ms.
 YAW_MATCH_MS = 500
@@ -157,8 +172,8 @@ def main(argv: list[str] | None = None) -> int:
     if payload_sensor is None:
         parser.error("--radio none makes no sense for the radio-only command")
     fault_config = faults(a)
-    rng_emitter, rng_radio, rng_faults = (np.random.default_rng(s) for s in
-                                          np.random.SeedSequence(a.seed).spawn(3))
+    rng_emitter, rng_radio, rng_faults, rng_kraken = (
+        np.random.default_rng(s) for s in np.random.SeedSequence(a.seed).spawn(4))
     try:
         conn = open_connection(a.mavlink, a.sysid or 1, PAYLOAD_COMPONENT_ID)
     except (ValueError, OSError) as e:
@@ -174,15 +189,25 @@ def main(argv: list[str] | None = None) -> int:
         print("no HOME_POSITION received and no --field-origin given", file=sys.stderr)
         return 1
     field_origin = GeoOrigin(origin[0], origin[1])
-    emitter = Emitter.place(field_origin, field_origin, field_ne_m=a.emitter_ned,
-                            latlon=a.emitter_latlon, field_size_m=a.field_size_m, rng=rng_emitter)
+    try:
+        emitters = [Emitter.place(field_origin, field_origin, field_size_m=a.field_size_m,
+                                  rng=rng_emitter, **kw) for kw in emitter_fields(a)]
+        check_emitter_channels(emitters)
+    except ValueError as e:
+        parser.error(str(e))
     print(f"sim-bridge radio seed={a.seed} origin={origin[0]:.7f},{origin[1]:.7f}", flush=True)
-    print(emitter.describe(), flush=True)
-    payload = RadioPayload(payload_sensor, emitter, strength(a),
+    for emitter in emitters:
+        print(emitter.describe(), flush=True)
+    payload = RadioPayload(payload_sensor, emitters[0], strength(a),
                            RadioImpairment(fault_config.radio, rng_faults),
                            rng_radio)
-    if a.radio_out == "udp":
+    if radio_output(a) == "udp":
         out = UdpRadioOutput(*a.radio_udp)
+    elif radio_output(a) == "kraken":
+        # The vehicle's UTC is not known here: the emulated Kraken stamps with this computer's
+        # clock, as a real one on the companion computer does (the service's clock: companion).
+        out = KrakenRadioOutput(kraken(a), strength(a), rng_kraken)
+        print(f"radio kraken -> {out.url}", flush=True)
     else:
         out = MavlinkRadioOutput(tracker.system_id or 1, conn.write)
         conn.mav.srcSystem = tracker.system_id or 1
@@ -201,6 +226,9 @@ def main(argv: list[str] | None = None) -> int:
         if isinstance(out, UdpRadioOutput) and vehicle_ms is not None:
             for _ in range(payload.impairment.garbage.count_due(vehicle_ms / 1000.0)):
                 out.send_raw(payload.garbage(vehicle_ms))
+        elif isinstance(out, KrakenRadioOutput) and vehicle_ms is not None:
+            for _ in range(payload.impairment.garbage.count_due(vehicle_ms / 1000.0)):
+                out.send_garbage(int(time.time() * 1000))
         pose = tracker.pose
         if kind != "GLOBAL_POSITION_INT" or pose is None:
             continue
@@ -212,9 +240,14 @@ def main(argv: list[str] | None = None) -> int:
         next_reading_ms = max(next_reading_ms + period_ms, pose.time_boot_ms)
         n, e, _ = field_origin.geodetic_to_ned(pose.lat_deg, pose.lon_deg)
         # Emitter and pose are both in the field frame here (home := field origin).
-        reading = payload.measure(pose.time_boot_ms, pose.time_boot_ms / 1000.0, float(n),
-                                  float(e), pose.yaw_deg)
-        if reading is not None:
+        readings = [(em, r) for em in emitters if (r := payload.measure(
+            pose.time_boot_ms, pose.time_boot_ms / 1000.0, float(n), float(e), pose.yaw_deg,
+            em)) is not None]  # fmt: skip
+        if isinstance(out, KrakenRadioOutput):
+            frame = [(r, em.distance_m(float(n), float(e))) for em, r in readings]
+            sent += out.send_frame(frame, pose.yaw_deg, time.time() * 1000.0)
+            continue
+        for _, reading in readings:
             out.send(reading)
             sent += 1
     out.close()

@@ -126,6 +126,8 @@ MAX_BODY_BYTES = 64 * 1024
 # Fields before the spectrum in a DOA_value.html line.
 CSV_HEADER_FIELDS = 17
 MAX_LATENCY_MS = 60_000.0
+# What the POST server reads of an oversized body before it answers 413.
+MAX_DRAIN_BYTES = 1 << 20
 # Objects in one JSON list body, at most.
 MAX_POST_OBJECTS = 64
 # Seconds between two log lines about the same failing source.
@@ -403,15 +405,15 @@ class KrakenHttpPoller(threading.Thread):
             self._log.warning("kraken %s: %s (%d errors in %d polls)", self.url, e, self.errors,
                               self.polls)  # fmt: skip
             return False
+        stable = body == self._pending
+        if self._pending is not None and not stable:
+            self.partial += 1
+        self._pending = None
         if body == self._last:
-            self._pending = None
             return False
-        if not body.endswith(b"\n") and body != self._pending:
-            if self._pending is not None:
-                self.partial += 1
+        if not body.endswith(b"\n") and not stable:
             self._pending = body
             return False
-        self._pending = None
         self._last = body
         self.bodies += 1
         try:
@@ -475,6 +477,11 @@ class KrakenPostServer:
                     self._answer(411)
                     return
                 body = self.rfile.read(min(length, MAX_BODY_BYTES + 1))
+                # The rest of an oversized body is read and dropped (up to a bound), so that
+                # closing does not reset the connection before the client reads the 413.
+                left = min(length - len(body), MAX_DRAIN_BYTES)
+                while left > 0 and (chunk := self.rfile.read(min(left, 65536))):
+                    left -= len(chunk)
                 owner.received += 1
                 try:
                     on_body(body, time.time())
