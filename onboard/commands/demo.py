@@ -5,6 +5,12 @@ simulated autopilot, emitter and radio) and ``onboard run`` (the service, with a
 that it arms, takes off and selects the guided mode itself), listens as a ground station for the
 service's NAMED_VALUE_FLOAT progress, stops the service after the search budget (vehicle time
 from engagement), and prints a summary and a PNG of the trajectory over the final belief.
+
+``--radio kraken`` flies the bearing payload as an emulated KrakenSDR instead of the project's
+UDP JSON: the service polls its DOA_value.html over HTTP, maps its UTC stamps to boot time
+through SYSTEM_TIME and turns its array-relative bearings into bearings from north with the
+yaw at each reading's time (docs/radios.md). ``--emitters N`` puts N emitters on N channels;
+the service searches the first and reports them all.
 """
 
 from __future__ import annotations
@@ -13,11 +19,24 @@ import json
 import math
 import sys
 
+# Channels of the demo's emitters when there are several, or when a KrakenSDR hears them:
+# frequencies in kHz, 180 kHz apart from 433.92 MHz.
+FIRST_CHANNEL_KHZ = 433_920
+CHANNEL_STEP_KHZ = 180
+# The emulated KrakenSDR's array points 90 degrees right of the nose (the service is told so).
+KRAKEN_ARRAY_OFFSET_DEG = 90.0
+
 HELP = "fly a simulated search end to end (bridge + service on loopback) and summarise it"
 
 
 def add_arguments(p):
-    p.add_argument("--modality", choices=["fov", "bearing"], default="fov")
+    p.add_argument("--modality", choices=["fov", "bearing"], default=None,
+                   help="payload (default fov; bearing with --radio kraken)")
+    p.add_argument("--radio", choices=["native", "kraken"], default="native",
+                   help="native: the project's UDP JSON; kraken: an emulated KrakenSDR polled "
+                        "over HTTP (bearing)")
+    p.add_argument("--emitters", type=int, default=1,
+                   help="emitters, each on its own channel; the first is searched (default 1)")
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--speedup", type=float, default=10.0, help="simulated seconds per second")
     p.add_argument("--budget-s", type=float, default=150.0, help="search time after engagement")
@@ -56,6 +75,16 @@ def run(args) -> int:
     say = (lambda *a: print(*a, file=sys.stderr, flush=True)) if args.json else print
     if args.quiet:
         say = lambda *a: None  # noqa: E731
+    kraken = args.radio == "kraken"
+    if args.modality is None:
+        args.modality = "bearing" if kraken else "fov"
+    if kraken and args.modality != "bearing":
+        print("onboard demo: error: a KrakenSDR reports bearings: --radio kraken needs "
+              "--modality bearing", file=sys.stderr)
+        return 2
+    if not 1 <= args.emitters <= 8:
+        print("onboard demo: error: --emitters must be in [1, 8]", file=sys.stderr)
+        return 2
     rng = np.random.default_rng(args.seed)
     config = Config()
     grid = Grid(size_m=config.field.size_m)
@@ -63,18 +92,33 @@ def run(args) -> int:
     margin = config.safety.geofence_margin_m
     target = rng.uniform(0.0, grid.size_m, 2)
     start = rng.uniform(margin, grid.size_m - margin, 2)
+    # The first emitter and the start are the single-emitter demo's for the same seed.
+    targets = [target] + [rng.uniform(0.0, grid.size_m, 2) for _ in range(args.emitters - 1)]
+    on_channels = kraken or args.emitters > 1
+    channels = ([FIRST_CHANNEL_KHZ + CHANNEL_STEP_KHZ * k for k in range(args.emitters)]
+                if on_channels else [0])  # fmt: skip
     home_lat, home_lon, _ = origin.ned_to_geodetic(*start)
     work = Path(args.log_dir) if args.log_dir else Path(tempfile.mkdtemp(prefix="onboard-demo-"))
     work.mkdir(parents=True, exist_ok=True)
     mav_port = _free_port(socket.SOCK_STREAM)
     radio_port = _free_port(socket.SOCK_DGRAM)
+    kraken_port = _free_port(socket.SOCK_STREAM)
     gcs_port = _free_port(socket.SOCK_DGRAM)
+    radio: dict = {"udp_listen": f"127.0.0.1:{radio_port}"}
+    if kraken:
+        # Poll faster than the emulator's page changes (one frame per simulated second).
+        radio = {"udp_listen": "", "inputs": [{
+            "kind": "kraken_http", "url": f"http://127.0.0.1:{kraken_port}/DOA_value.html",
+            "period_s": min(0.2, 0.4 / args.speedup), "clock": "utc",
+            "array_offset_deg": KRAKEN_ARRAY_OFFSET_DEG}]}
+    if on_channels:
+        radio["channel"] = channels[0]
     service_config = {
         "sensor": {"modality": args.modality},
         "maps": {"provider": args.maps},
         "planner": {"name": args.planner},
         "mavlink": {"connection": f"tcp:127.0.0.1:{mav_port}"},
-        "radio": {"udp_listen": f"127.0.0.1:{radio_port}"},
+        "radio": radio,
         "autonomy": {"set_mode": True, "arm": True, "takeoff": True},
         "logging": {"log_dir": str(work)},
         "mission_id": f"demo-{args.modality}-{args.seed}",
@@ -86,10 +130,16 @@ def run(args) -> int:
         "--listen", f"tcp:127.0.0.1:{mav_port}", "--connect", f"udpout:127.0.0.1:{gcs_port}",
         f"--home={home_lat:.8f},{home_lon:.8f},{origin.alt_m}",
         f"--field-origin={origin.lat_deg},{origin.lon_deg}",
-        "--radio", args.modality, "--radio-udp", f"127.0.0.1:{radio_port}",
-        "--emitter-ned", f"{target[0]:.3f},{target[1]:.3f}",
         "--speedup", str(args.speedup), "--seed", str(args.seed), "--gps-fix-s", "2",
     ]  # fmt: skip
+    if kraken:
+        bridge_cmd += ["--radio", "kraken", "--kraken-http", f"127.0.0.1:{kraken_port}",
+                       "--kraken-array-offset-deg", str(KRAKEN_ARRAY_OFFSET_DEG)]
+    else:
+        bridge_cmd += ["--radio", args.modality, "--radio-udp", f"127.0.0.1:{radio_port}"]
+    for (n, e), channel in zip(targets, channels, strict=True):
+        at = f"@{channel}" if on_channels else ""
+        bridge_cmd += ["--emitter-ned", f"{n:.3f},{e:.3f}{at}"]
     # A new flight each time: never resume an earlier demo's checkpoint from the same folder.
     service_cmd = [
         sys.executable, "-m", "onboard.cli", "run", "--config", str(config_path), "--fresh",
@@ -109,8 +159,10 @@ def run(args) -> int:
             service_cmd, stdout=subprocess.DEVNULL, stderr=open(work / "service.log", "w")
         )
         say(f"emitter at north {target[0]:.1f} m, east {target[1]:.1f} m; start at "
-            f"({start[0]:.1f}, {start[1]:.1f}) m; {args.modality} payload, {args.flavour}, "
-            f"speed-up {args.speedup:g}")  # fmt: skip
+            f"({start[0]:.1f}, {start[1]:.1f}) m; {args.modality} payload"
+            f"{' (KrakenSDR)' if kraken else ''}, {args.flavour}, speed-up {args.speedup:g}")
+        for (n, e), channel in list(zip(targets, channels, strict=True))[1:]:
+            say(f"another emitter on channel {channel} at north {n:.1f} m, east {e:.1f} m")
         next_print = 0.0
         while time.monotonic() < wall_limit:
             if service.poll() is not None or bridge.poll() is not None:
@@ -183,6 +235,11 @@ def run(args) -> int:
         "flight_s": (now_ms - engaged_ms) / 1000.0,
         "measurements": s["measurements"],
         "targets_sent": s["targets_sent"],
+        "radio": args.radio,
+        "channel": s["channel"],
+        "channels": _channel_results(s["channels"], targets, channels),
+        "clock_sigma_ms_median": s["clock_sigma_ms_median"],
+        "rejects": s["rejects"],
     }
     belief_path = work / service_config["mission_id"] / "belief.npy"
     if args.png and belief_path.exists():
@@ -212,7 +269,24 @@ def run(args) -> int:
             f"{result['measurements']} readings, {result['targets_sent']} targets sent; "
             f"picture {args.png}; {kept}"
         )
+        for channel, c in result["channels"].items():
+            if len(result["channels"]) > 1:
+                err = "no readings" if c["error_m"] is None else f"error {c['error_m']:.1f} m"
+                print(f"  channel {channel}{' (searched)' if c.get('selected') else ''}: "
+                      f"{c.get('readings', 0)} readings, {err}")
     return 0
+
+
+def _channel_results(summaries: dict, targets, channels) -> dict:
+    """Each emitter's channel: the service's estimate, the truth and the error."""
+    out = {}
+    for (n, e), channel in zip(targets, channels, strict=True):
+        s = dict(summaries.get(str(channel), {}))
+        est = s.get("estimate_ned")
+        s["target_ned"] = [float(n), float(e)]
+        s["error_m"] = None if est is None else math.hypot(est[0] - n, est[1] - e)
+        out[str(channel)] = s
+    return out
 
 
 def _metres(v: float | None) -> str:
