@@ -10,6 +10,10 @@ normalised. A real search leaves that closed world, so the filter can carry more
   carried once per level of ``noise_levels`` (``Sensor.noisier``; None: the modality's
   ``DEFAULT_NOISE_LEVELS``) and the levels are marginalised, so the posterior learns how noisy
   the readings are;
+- **sensor hypotheses**: an unknown that every reading shares (RSSI's transmit power ``P0``)
+  is carried the same way, once per variant of ``Sensor.hypotheses()``; the variants are the
+  product (noise level x hypothesis), level-major, so ``log_joint`` has ``levels x
+  hypotheses`` rows (bearing and FOV have one hypothesis: one row per level);
 - **outliers**: each reading is, with probability ``outlier_weight``, uniform whatever the
   emitter's position: ``P(z | x) = (1 - w) P_model(z | x) + w u(z)``.
 
@@ -40,7 +44,8 @@ LOG_RANGE = 700.0
 # How much noisier than configured the sensor may be, when the configuration does not say. FOV
 # readings from a sensor with little contrast look like readings with no emitter at all, so it
 # gets a narrower range than the bearing sensor (1.33 takes 0.9 / 0.1 to 0.8 / 0.2).
-DEFAULT_NOISE_LEVELS = {"bearing": (1.0, 1.5, 2.0, 3.0), "fov": (1.0, 1.33)}
+DEFAULT_NOISE_LEVELS = {"bearing": (1.0, 1.5, 2.0, 3.0), "fov": (1.0, 1.33),
+                        "rssi": (1.0, 1.5, 2.0)}
 # Points per side of each square when the 90 % radius is measured (each hypothesis's probability
 # spread evenly over its square): at least 4, more while the squares that carry the
 # probability are few, up to RADIUS_POINTS points in all.
@@ -267,7 +272,8 @@ def _normalised(log_joint: np.ndarray, log_absent: float) -> tuple[np.ndarray, f
 
 class HistogramFilter:
     """Bayes filter for one sensor over the field and the optional open-world hypotheses
-    (module docstring). ``log_joint`` has shape ``(levels, points)``: the field's squares
+    (module docstring). ``log_joint`` has shape ``(variants, points)``: a row per noise level
+    and sensor hypothesis (``variants``, level-major), a column per place, the field's squares
     (``subdivision`` a cell side, row-major over the field) then the outside points;
     ``log_absent`` is the absent hypothesis. Together they log-sum-exp to zero."""
 
@@ -304,7 +310,9 @@ class HistogramFilter:
         if noise_levels is None:
             noise_levels = DEFAULT_NOISE_LEVELS[sensor.modality]
         self.levels = tuple(float(v) for v in noise_levels)
-        self.variants = tuple(sensor if v == 1.0 else sensor.noisier(v) for v in self.levels)
+        self.hypotheses = len(sensor.hypotheses())
+        self.variants = tuple(h for v in self.levels
+                              for h in (sensor if v == 1.0 else sensor.noisier(v)).hypotheses())
         self.subdivision = subdivision
         self.squares = squares
         fine = Grid(size_m=grid.size_m, n=grid.n * subdivision, headings=grid.headings)
@@ -317,9 +325,10 @@ class HistogramFilter:
             north, east = np.concatenate([north, on]), np.concatenate([east, oe])
             sizes = np.concatenate([sizes, np.full(on.size, spacing)])
         self.points_north_m, self.points_east_m, self.point_size_m = north, east, sizes
-        # The prior: field, outside and absent as configured, uniform within each, levels alike.
+        # The prior: field, outside and absent as configured, uniform within each, variants
+        # alike.
         field_p = 1.0 - outside_prior - absent_prior
-        k = len(self.levels)
+        k = len(self.variants)
         prior = np.empty(north.size)
         prior[: self.cells] = math.log(field_p / (k * self.cells))
         if north.size > self.cells:
@@ -430,10 +439,21 @@ class HistogramFilter:
     def p_field(self) -> float:
         return float(math.exp(logsumexp(self.log_joint[:, : self.cells])))
 
+    def _variant_log_mass(self) -> np.ndarray:
+        """log P(variant), places marginalised, shape (levels, hypotheses)."""
+        return logsumexp(self.log_joint, axis=1).reshape(len(self.levels), self.hypotheses)
+
     def noise_posterior(self) -> np.ndarray:
         """P(noise level | readings, emitter present), shape (levels,)."""
-        log_levels = logsumexp(self.log_joint, axis=1)
+        log_levels = logsumexp(self._variant_log_mass(), axis=1)
         return np.exp(log_levels - logsumexp(log_levels))
+
+    def power_posterior(self) -> np.ndarray:
+        """P(sensor hypothesis | readings, emitter present), shape (hypotheses,): for RSSI the
+        posterior over the levels of the transmit power ``sensor.p0_grid_dbm`` (bearing, FOV
+        and a known power: ``[1.0]``)."""
+        log_h = logsumexp(self._variant_log_mass(), axis=0)
+        return np.exp(log_h - logsumexp(log_h))
 
     # -- update ---------------------------------------------------------------------------------
 

@@ -10,6 +10,13 @@ parameters from these objects, never from copies.
 - ``FovSensor``: forward and aft directional antennas; ``z = 1`` when the forward strength
   exceeds the aft one. ``P(z = 1)`` is ``p_front`` within ``front_deg`` of the nose,
   ``p_back`` beyond ``back_deg``, ``p_side`` in between.
+- ``RssiSensor``: an omnidirectional antenna's received strength, log-distance path loss
+  ``z = P0 - 10 n log10(max(d, d_min) / 1 m) + w`` with the transmit power ``P0`` unknown.
+
+``hypotheses()`` gives the variants of a sensor that the filter carries side by side for the
+whole search: an unknown shared by every reading (RSSI's ``P0``, one variant per level of its
+prior) must be a persistent hypothesis, not marginalised afresh at each reading. The bearing
+and FOV sensors have none: ``(self,)``.
 
 At zero offset (sensor on the target) the bearing is undefined: the bearing model is uniform and
 the FOV model gives ``p_side``.
@@ -22,7 +29,7 @@ from dataclasses import dataclass, replace
 from typing import Literal
 
 import numpy as np
-from scipy.special import ndtr
+from scipy.special import log_ndtr, logsumexp, ndtr, ndtri
 
 from onboard.geometry import Grid, bearing_deg, wrap_deg
 
@@ -32,6 +39,8 @@ COLOCATED_M = 1e-9
 # fractions are read at FOV_NEAR_POINTS x FOV_NEAR_POINTS points, not 2 x 2.
 FOV_NEAR_SIDES = 4.0
 FOV_NEAR_POINTS = 8
+# Standard units beyond which a Gaussian's tail, Phi(-8.5) = 9.5e-18, is below double rounding.
+GAUSS_TAIL = 8.5
 
 
 @dataclass(frozen=True)
@@ -144,6 +153,10 @@ class BearingSensor:
     def noisier(self, level: float) -> BearingSensor:
         """The same sensor with ``level`` times the noise (sigma capped at 90 degrees)."""
         return replace(self, sigma_deg=min(self.sigma_deg * level, 90.0))
+
+    def hypotheses(self) -> tuple[BearingSensor, ...]:
+        """The persistent variants the filter carries: none beyond the sensor itself."""
+        return (self,)
 
     # -- discretised measurement (mutual information) -----------------------------------------
 
@@ -294,6 +307,10 @@ class FovSensor:
         return replace(self, p_front=self.p_side + c * (self.p_front - self.p_side),
                        p_back=self.p_side + c * (self.p_back - self.p_side))
 
+    def hypotheses(self) -> tuple[FovSensor, ...]:
+        """The persistent variants the filter carries: none beyond the sensor itself."""
+        return (self,)
+
     def sector_kernels(self, grid: Grid) -> tuple[np.ndarray, np.ndarray]:
         """Indicator kernels of the front and back sectors per heading, each ``(H, 2n-1, 2n-1)``.
 
@@ -344,7 +361,280 @@ class FovSensor:
         }
 
 
-Sensor = BearingSensor | FovSensor
+def _mirrored(lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(a, b)`` with ``Phi(b) - Phi(a) = Phi(hi) - Phi(lo)`` and ``a < 0`` or ``b <= 0``: an
+    interval in the upper tail mirrored into the lower one, where ``Phi`` keeps its relative
+    precision."""
+    upper = lo > 0.0
+    return np.where(upper, -hi, lo), np.where(upper, -lo, hi)
+
+
+def gauss_mass(lo, hi) -> np.ndarray:
+    """``Phi(hi) - Phi(lo)`` for ``lo <= hi`` (standard units), without cancellation in the
+    upper tail."""
+    a, b = _mirrored(*np.broadcast_arrays(np.asarray(lo, dtype=float),
+                                          np.asarray(hi, dtype=float)))
+    return ndtr(b) - ndtr(a)
+
+
+def log_gauss_mass(lo, hi) -> np.ndarray:
+    """``log(Phi(hi) - Phi(lo))`` for ``lo <= hi``, accurate far out in either tail. Where
+    both ends lie beyond ``GAUSS_TAIL`` it is 0: the mass misses 1 by under 2e-17, below the
+    rounding of anything it is added to (and the tails cost most of an RSSI update)."""
+    lo, hi = np.broadcast_arrays(np.asarray(lo, dtype=float), np.asarray(hi, dtype=float))
+    out = np.zeros(lo.shape)
+    need = (lo > -GAUSS_TAIL) | (hi < GAUSS_TAIL)
+    if not np.any(need):
+        return out
+    a, b = _mirrored(lo[need], hi[need])
+    mass = ndtr(b) - ndtr(a)
+    with np.errstate(divide="ignore"):
+        value = np.log(mass)
+    tiny = mass < 1e-250  # beyond ndtr's range: from the logarithms of the two ends
+    if np.any(tiny):
+        la, lb = log_ndtr(a[tiny]), log_ndtr(b[tiny])
+        with np.errstate(divide="ignore"):
+            value[tiny] = lb + np.log1p(-np.exp(la - lb))
+    out[need] = value
+    return out
+
+
+@dataclass(frozen=True)
+class RssiSensor:
+    """Received strength of an omnidirectional antenna, in dBm (docs/conventions.md §2).
+
+    ``z = P0 - 10 n log10(max(d, d_min_m) / 1 m) + w``, ``w ~ N(0, sigma_db^2)``: ``d`` the
+    horizontal distance to the emitter (m), ``n`` = ``path_loss_exponent``, ``P0`` the
+    transmit power as received at 1 m (dBm). Readings outside ``[z_min_dbm, z_max_dbm]`` are
+    out of range (``validate`` raises), so the density of an accepted reading is that Gaussian
+    truncated to the range: ``N(z; mu, s^2) / (Phi((z_max - mu) / s) - Phi((z_min - mu) / s))``
+    with ``mu = P0 - L(d)``, ``L(d) = 10 n log10(max(d, d_min))``.
+
+    ``P0`` is unknown: its prior is uniform over ``p0_levels`` levels from ``p0_min_dbm`` to
+    ``p0_max_dbm`` (``p0_grid_dbm``). Every reading shares it, so the filter carries one
+    variant per level for the whole search (``hypotheses``: each with ``p0_dbm`` fixed) and
+    learns it. ``p0_dbm`` set fixes it (a transmitter of known power: one hypothesis). With it
+    None a single reading's model is the mixture ``P(z | d) = sum_k pi_k P(z | d, P0_k)``,
+    ``pi_k = 1 / K``: the likelihoods and the bins below use it.
+
+    Mutual information: ``bins`` bins of width ``(z_max - z_min) / bins`` over the range, bin
+    ``m`` holding the Gaussian mass of ``[z_min + m w, z_min + (m + 1) w]``, each ``P0``
+    level's row renormalised to sum to 1 over the range, then mixed.
+
+    ``true_p0_dbm``: the simulated emitter's power, read by ``sample`` only (None: the middle of
+    the prior range); the filter and the maps never see it.
+    """
+
+    sigma_db: float = 4.0
+    path_loss_exponent: float = 2.0
+    d_min_m: float = 1.0
+    z_min_dbm: float = -130.0
+    z_max_dbm: float = -10.0
+    p0_min_dbm: float = -60.0
+    p0_max_dbm: float = -10.0
+    p0_levels: int = 11
+    p0_dbm: float | None = None
+    true_p0_dbm: float | None = None
+    bins: int = 30
+    modality: Literal["rssi"] = "rssi"
+
+    def __post_init__(self):
+        for name in ("sigma_db", "path_loss_exponent", "d_min_m"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0.0):
+                raise ValueError(f"rssi {name} must be a finite number > 0, got {v!r}")
+        if not (math.isfinite(self.z_min_dbm) and math.isfinite(self.z_max_dbm)
+                and self.z_min_dbm < self.z_max_dbm):
+            raise ValueError(f"rssi range needs finite z_min_dbm < z_max_dbm, got "
+                             f"{self.z_min_dbm!r} and {self.z_max_dbm!r}")
+        if not (math.isfinite(self.p0_min_dbm) and math.isfinite(self.p0_max_dbm)
+                and self.p0_min_dbm <= self.p0_max_dbm):
+            raise ValueError(f"rssi prior needs finite p0_min_dbm <= p0_max_dbm, got "
+                             f"{self.p0_min_dbm!r} and {self.p0_max_dbm!r}")
+        if int(self.p0_levels) != self.p0_levels or self.p0_levels < 1:
+            raise ValueError(f"rssi p0_levels must be an integer >= 1, got {self.p0_levels!r}")
+        for name in ("p0_dbm", "true_p0_dbm"):
+            v = getattr(self, name)
+            if v is not None and not math.isfinite(v):
+                raise ValueError(f"rssi {name} must be a finite number or null, got {v!r}")
+        if int(self.bins) != self.bins or self.bins < 2:
+            raise ValueError(f"rssi bins must be an integer >= 2, got {self.bins!r}")
+
+    @property
+    def p0_grid_dbm(self) -> np.ndarray:
+        """The prior's levels of ``P0`` (dBm at 1 m), evenly from ``p0_min_dbm`` to
+        ``p0_max_dbm`` (one level: the middle)."""
+        if self.p0_levels == 1:
+            return np.array([0.5 * (self.p0_min_dbm + self.p0_max_dbm)])
+        return np.linspace(self.p0_min_dbm, self.p0_max_dbm, int(self.p0_levels))
+
+    @property
+    def p0s_dbm(self) -> np.ndarray:
+        """The ``P0`` values this sensor's model mixes evenly: ``p0_dbm`` alone when fixed."""
+        return self.p0_grid_dbm if self.p0_dbm is None else np.array([float(self.p0_dbm)])
+
+    @property
+    def bin_width_db(self) -> float:
+        return (self.z_max_dbm - self.z_min_dbm) / self.bins
+
+    def path_loss_db(self, distance_m) -> np.ndarray:
+        """``L(d) = 10 n log10(max(d, d_min_m) / 1 m)``, dB."""
+        d = np.maximum(np.asarray(distance_m, dtype=float), self.d_min_m)
+        return 10.0 * self.path_loss_exponent * np.log10(d)
+
+    # -- continuous likelihood (filter) -------------------------------------------------------
+
+    def log_density(self, z_dbm: float, loss_db, sigma_db=None) -> np.ndarray:
+        """``log p(z | L)`` per dB for path loss(es) ``loss_db``: the truncated Gaussian of
+        the class docstring with ``mu = P0 - L``, mixed evenly over ``p0s_dbm``; ``sigma_db``
+        (broadcast with ``loss_db``) replaces the sensor's own."""
+        s = self.sigma_db if sigma_db is None else np.asarray(sigma_db, dtype=float)
+        loss, s = np.broadcast_arrays(np.asarray(loss_db, dtype=float), s)
+        mu = self.p0s_dbm.reshape((-1,) + (1,) * loss.ndim) - loss  # (K, ...)
+        log_f = (-0.5 * ((z_dbm - mu) / s) ** 2 - np.log(s * math.sqrt(2.0 * math.pi))
+                 - log_gauss_mass((self.z_min_dbm - mu) / s, (self.z_max_dbm - mu) / s))
+        if log_f.shape[0] == 1:
+            return log_f[0]
+        return logsumexp(log_f, axis=0) - math.log(log_f.shape[0])
+
+    def log_likelihood(self, z_dbm: float, pose: Pose, grid: Grid) -> np.ndarray:
+        """``log p(z | pose, target cell)`` for every target cell, shape ``(n, n)``."""
+        return self.log_likelihood_at(z_dbm, pose, *grid.centres_ne_m)
+
+    def log_likelihood_at(self, z_dbm: float, pose: Pose, north, east) -> np.ndarray:
+        """``log p(z | pose, target at (north, east))`` for arrays of target positions."""
+        z = self.validate(z_dbm)
+        d = np.hypot(np.asarray(north) - pose.north_m, np.asarray(east) - pose.east_m)
+        return self.log_density(z, self.path_loss_db(d))
+
+    def log_likelihood_square(self, z_dbm: float, pose: Pose, north, east, size_m) -> np.ndarray:
+        """``log p(z | pose, target spread evenly over the square of side size_m centred at
+        (north, east))``, approximately: the square's own spread of path loss is added in
+        quadrature to the noise (``square_view``)."""
+        return self.log_likelihood_view(z_dbm, self.square_view(pose, north, east, size_m))
+
+    def square_view(self, pose: Pose, north, east, size_m) -> tuple:
+        """What ``log_likelihood_view`` needs of the squares seen from a pose, shared by every
+        noise level and ``P0`` hypothesis: the path loss to each centre and the square's spread
+        of path loss, ``|dL/dd| size / sqrt(12) = 10 n size / (sqrt(12) ln(10) r)`` dB with
+        ``r = max(d, d_min_m, size / 2)`` (the spread of a uniform square's points along any
+        direction is ``size / sqrt(12)``; ``r`` keeps it finite at and inside the square)."""
+        d = np.hypot(np.asarray(north) - pose.north_m, np.asarray(east) - pose.east_m)
+        size = np.asarray(size_m, dtype=float)
+        r = np.maximum(np.maximum(d, self.d_min_m), 0.5 * size)
+        spread = 10.0 * self.path_loss_exponent * size / (math.sqrt(12.0) * math.log(10.0) * r)
+        return self.path_loss_db(d), spread
+
+    def log_likelihood_view(self, z_dbm: float, view: tuple) -> np.ndarray:
+        z = self.validate(z_dbm)
+        loss, spread = view
+        return self.log_density(z, loss, np.hypot(self.sigma_db, spread))
+
+    def log_uniform(self) -> float:
+        """Log-density of a reading that carries no information: uniform over the range."""
+        return -math.log(self.z_max_dbm - self.z_min_dbm)
+
+    def noisier(self, level: float) -> RssiSensor:
+        """The same sensor with ``level`` times the noise."""
+        return replace(self, sigma_db=self.sigma_db * level)
+
+    def hypotheses(self) -> tuple[RssiSensor, ...]:
+        """One variant per ``P0`` level, each with its ``p0_dbm`` fixed (``(self,)`` when the
+        power is known): the filter carries them for the whole search."""
+        if self.p0_dbm is not None:
+            return (self,)
+        return tuple(replace(self, p0_dbm=float(p)) for p in self.p0_grid_dbm)
+
+    # -- discretised measurement (mutual information) -----------------------------------------
+
+    def bin_probabilities(self, distance_m) -> np.ndarray:
+        """``P(bin m | d) = sum_k pi_k P(bin m | d, P0_k)``, shape ``d.shape + (bins,)``.
+
+        ``P(bin m | d, P0) = (Phi((e_(m+1) - mu) / s) - Phi((e_m - mu) / s)) / total``,
+        ``e_m = z_min + m w``, ``mu = P0 - L(d)``, ``total`` the row's sum (the mass in the
+        range). A row whose mass underflows (``mu`` some 38 sigma beyond the range) is put on
+        the end bin nearest to ``mu``: the limit of the truncated Gaussian.
+        """
+        d = np.asarray(distance_m, dtype=float)
+        edges = self.z_min_dbm + np.arange(self.bins + 1) * self.bin_width_db
+        mu = (self.p0s_dbm[:, None] - self.path_loss_db(d).ravel()[None, :])[..., None]
+        u = (edges - mu) / self.sigma_db  # (K, points, bins + 1)
+        p = gauss_mass(u[..., :-1], u[..., 1:])
+        total = p.sum(axis=-1, keepdims=True)
+        lost = total[..., 0] == 0.0
+        if np.any(lost):
+            end = np.where(mu[..., 0] < self.z_min_dbm, 0, self.bins - 1)
+            p[lost, end[lost]] = 1.0
+            total[lost] = 1.0
+        p = (p / total).mean(axis=0)
+        return p.reshape(d.shape + (self.bins,))
+
+    def offset_kernels(self, grid: Grid) -> np.ndarray:
+        """``P(bin m | offset)`` over target-minus-sensor offsets, shape ``(bins, 2n-1, 2n-1)``
+        (distance ``c |offset|``; the zero offset is at ``d_min_m``)."""
+        di, dj = grid.offsets_cells
+        p = self.bin_probabilities(grid.cell_m * np.hypot(di, dj))
+        return np.moveaxis(p, -1, 0)
+
+    def bin_of(self, z_dbm: float) -> int:
+        """Index of the bin containing a reading in dBm (the ends hold the range's limits)."""
+        m = math.floor((float(z_dbm) - self.z_min_dbm) / self.bin_width_db)
+        return int(min(max(m, 0), self.bins - 1))
+
+    # -- simulation ---------------------------------------------------------------------------
+
+    @property
+    def simulated_p0_dbm(self) -> float:
+        """The power ``sample`` transmits at: ``true_p0_dbm``, or the middle of the prior."""
+        if self.true_p0_dbm is not None:
+            return float(self.true_p0_dbm)
+        return 0.5 * (self.p0_min_dbm + self.p0_max_dbm)
+
+    def sample(self, pose: Pose, target_ne_m: tuple[float, float],
+               rng: np.random.Generator) -> float:
+        """Draw a reading in ``[z_min_dbm, z_max_dbm]`` from the pose with the emitter at
+        ``target_ne_m`` transmitting ``simulated_p0_dbm``: the truncated Gaussian, by its
+        inverse CDF (one uniform draw; mirrored in the upper tail for precision)."""
+        d = math.hypot(target_ne_m[0] - pose.north_m, target_ne_m[1] - pose.east_m)
+        mu = self.simulated_p0_dbm - float(self.path_loss_db(d))
+        a, b = (self.z_min_dbm - mu) / self.sigma_db, (self.z_max_dbm - mu) / self.sigma_db
+        if a > 0.0:
+            x = -float(ndtri(rng.uniform(ndtr(-b), ndtr(-a))))
+        else:
+            x = float(ndtri(rng.uniform(ndtr(a), ndtr(b))))
+        return float(min(max(mu + self.sigma_db * x, self.z_min_dbm), self.z_max_dbm))
+
+    def validate(self, z_dbm) -> float:
+        """A reading must be a finite number of dBm in ``[z_min_dbm, z_max_dbm]``."""
+        if isinstance(z_dbm, (bool, np.bool_)):
+            raise ValueError(f"rssi must be a number of dBm, got {z_dbm!r}")
+        try:
+            z = float(z_dbm)
+        except (TypeError, ValueError):
+            raise ValueError(f"rssi must be a number of dBm, got {z_dbm!r}") from None
+        if not math.isfinite(z) or not self.z_min_dbm <= z <= self.z_max_dbm:
+            raise ValueError(f"rssi must be finite and in [{self.z_min_dbm:g}, "
+                             f"{self.z_max_dbm:g}] dBm, got {z_dbm!r}")
+        return z
+
+    def params(self) -> dict:
+        return {
+            "modality": self.modality,
+            "sigma_db": self.sigma_db,
+            "path_loss_exponent": self.path_loss_exponent,
+            "d_min_m": self.d_min_m,
+            "z_min_dbm": self.z_min_dbm,
+            "z_max_dbm": self.z_max_dbm,
+            "p0_min_dbm": self.p0_min_dbm,
+            "p0_max_dbm": self.p0_max_dbm,
+            "p0_levels": self.p0_levels,
+            "p0_dbm": self.p0_dbm,
+            "true_p0_dbm": self.true_p0_dbm,
+            "bins": self.bins,
+        }
+
+
+Sensor = BearingSensor | FovSensor | RssiSensor
 
 
 def sensor_from_params(params: dict) -> Sensor:
@@ -355,4 +645,7 @@ def sensor_from_params(params: dict) -> Sensor:
         return BearingSensor(**p)
     if modality == "fov":
         return FovSensor(**p)
-    raise ValueError(f"unknown sensor modality {modality!r}; expected 'bearing' or 'fov'")
+    if modality == "rssi":
+        return RssiSensor(**p)
+    raise ValueError(f"unknown sensor modality {modality!r}; expected 'bearing', 'fov' or "
+                     "'rssi'")

@@ -13,9 +13,11 @@ from onboard.belief import (
     validate_belief,
 )
 from onboard.geometry import Grid
-from onboard.sensors import BearingSensor, FovSensor, Pose
+from onboard.sensors import BearingSensor, FovSensor, Pose, RssiSensor
 
 SENSORS = [BearingSensor(), FovSensor()]
+# The open world's reference loops cover the RSSI sensor and its transmit-power hypotheses too.
+OPEN_SENSORS = [*SENSORS, RssiSensor(p0_levels=4)]
 
 
 def reference_update(belief, z, pose, grid, sensor):
@@ -169,9 +171,32 @@ OPEN = dict(outside_prior=0.15, absent_prior=0.1, outlier_weight=0.07, noise_lev
             outside_band_m=40.0, subdivision=2, squares=True)
 
 
+def rssi_density(sensor, z, d, sigma):
+    """The RSSI model's density at ``z`` from distance ``d``, scalar: the Gaussian around
+    ``mu = P0 - 10 n log10(max(d, d_min))`` truncated to the range, mixed evenly over the
+    sensor's ``P0`` values (one when it is fixed)."""
+
+    def mass(lo, hi):  # Phi(hi) - Phi(lo)
+        if lo > 0:
+            return 0.5 * (math.erfc(lo / math.sqrt(2)) - math.erfc(hi / math.sqrt(2)))
+        return 0.5 * (math.erfc(-hi / math.sqrt(2)) - math.erfc(-lo / math.sqrt(2)))
+
+    loss = 10 * sensor.path_loss_exponent * math.log10(max(d, sensor.d_min_m))
+    total = 0.0
+    for p0 in sensor.p0s_dbm:
+        mu = float(p0) - loss
+        inside = mass((sensor.z_min_dbm - mu) / sigma, (sensor.z_max_dbm - mu) / sigma)
+        total += math.exp(-0.5 * ((z - mu) / sigma) ** 2) / (sigma * math.sqrt(2 * math.pi)
+                                                              * inside)
+    return total / len(sensor.p0s_dbm)
+
+
 def scalar_likelihood(sensor, z, pose, north, east):
     """``P(z | emitter at (north, east))`` from the sensor's scalar model."""
     colocated = math.hypot(north - pose.north_m, east - pose.east_m) < 1e-9
+    if sensor.modality == "rssi":
+        d = math.hypot(north - pose.north_m, east - pose.east_m)
+        return rssi_density(sensor, z, d, sensor.sigma_db)
     beta = math.degrees(math.atan2(east - pose.east_m, north - pose.north_m)) % 360
     if sensor.modality == "bearing":
         return float(sensor.density(z, beta, colocated))
@@ -182,8 +207,12 @@ def scalar_likelihood(sensor, z, pose, north, east):
 def scalar_square_likelihood(sensor, z, pose, north, east, size):
     """The reading's probability from a square's emitter, as ``log_likelihood_square`` has it
     (docs/belief.md): FOV averaged over 2 x 2 points (8 x 8 within 4 sides of the pose),
-    bearing with the square's spread."""
+    bearing and RSSI with the square's spread."""
     d = math.hypot(north - pose.north_m, east - pose.east_m)
+    if sensor.modality == "rssi":  # |dL/dd| size / sqrt(12), the slope at max(d, d_min, size/2)
+        r = max(d, sensor.d_min_m, size / 2)
+        spread = 10 * sensor.path_loss_exponent * size / (math.sqrt(12) * math.log(10) * r)
+        return rssi_density(sensor, z, d, math.hypot(sensor.sigma_db, spread))
     if sensor.modality == "fov":
         k = 8 if d < 4 * size else 2
         offsets = [(i + 0.5) / k - 0.5 for i in range(k)]
@@ -214,36 +243,42 @@ def reference_open_posterior(f, sensor, readings):
                if not (0 < n < grid.size_m and 0 < e < grid.size_m)]
     levels = OPEN["noise_levels"]
     field_p = 1 - OPEN["outside_prior"] - OPEN["absent_prior"]
-    u = 1 / 360 if sensor.modality == "bearing" else 0.5
+    u = {"bearing": 1 / 360, "fov": 0.5}.get(sensor.modality)
+    if sensor.modality == "rssi":
+        u = 1 / (sensor.z_max_dbm - sensor.z_min_dbm)
     w = OPEN["outlier_weight"]
+    # Every noise level of every sensor hypothesis (RSSI: a transmit power each).
+    variants = [(lev, h, s) for lev in levels
+                for h, s in enumerate(sensor.noisier(lev).hypotheses())]
     post = {}
-    for lev in levels:
-        s = sensor.noisier(lev)
+    for lev, h, s in variants:
         for idx, (n, e, size) in enumerate(points + outside):
-            prior = (field_p / (len(levels) * len(points)) if idx < len(points)
-                     else OPEN["outside_prior"] / (len(levels) * len(outside)))
+            prior = (field_p / (len(variants) * len(points)) if idx < len(points)
+                     else OPEN["outside_prior"] / (len(variants) * len(outside)))
             lp = math.log(prior)
             for z, pose in readings:
                 lik = scalar_square_likelihood(s, z, pose, n, e, size)
                 lp += math.log((1 - w) * lik + w * u)
-            post[(lev, idx)] = lp
+            post[(lev, h, idx)] = lp
     post["absent"] = math.log(OPEN["absent_prior"]) + len(readings) * math.log(u)
     top = max(post.values())
     total = sum(math.exp(v - top) for v in post.values())
     post = {key: math.exp(v - top) / total for key, v in post.items()}
     cells = np.zeros((grid.n, grid.n))
-    for (_, idx), v in ((key, v) for key, v in post.items() if key != "absent"):
+    for (_, _, idx), v in ((key, v) for key, v in post.items() if key != "absent"):
         if idx < len(points):  # a sub-cell: its cell holds it
             i, j = divmod(idx, grid.n * q)
             cells[i // q, j // q] += v
-    p_out = sum(v for key, v in post.items() if key != "absent" and key[1] >= len(points))
+    p_out = sum(v for key, v in post.items() if key != "absent" and key[2] >= len(points))
     by_level = [sum(v for key, v in post.items() if key != "absent" and key[0] == lev)
                 for lev in levels]
+    by_power = [sum(v for key, v in post.items() if key != "absent" and key[1] == h)
+                for h in range(len(sensor.hypotheses()))]
     return (cells / cells.sum(), p_out, post["absent"],
-            np.array(by_level) / sum(by_level), len(outside))
+            np.array(by_level) / sum(by_level), len(outside), np.array(by_power) / sum(by_power))
 
 
-@pytest.mark.parametrize("sensor", SENSORS, ids=lambda s: s.modality)
+@pytest.mark.parametrize("sensor", OPEN_SENSORS, ids=lambda s: s.modality)
 def test_open_world_update_matches_reference_loop(rng, sensor):
     grid = Grid(size_m=100.0, n=6)
     f = HistogramFilter(grid, sensor, floor=0.0, **OPEN)
@@ -254,12 +289,14 @@ def test_open_world_update_matches_reference_loop(rng, sensor):
         z = sensor.sample(pose, target, rng)
         readings.append((z, pose))
         f.update(z, pose)
-    cells, p_out, p_abs, levels, n_outside = reference_open_posterior(f, sensor, readings)
-    assert f.shape == (2, 36 * 4 + n_outside)
+    cells, p_out, p_abs, levels, n_outside, powers = reference_open_posterior(f, sensor,
+                                                                                readings)
+    assert f.shape == (2 * len(sensor.hypotheses()), 36 * 4 + n_outside)
     assert np.allclose(f.belief, cells, rtol=1e-9, atol=1e-300)
     assert f.p_outside == pytest.approx(p_out, rel=1e-9, abs=1e-300)
     assert f.p_absent == pytest.approx(p_abs, rel=1e-9, abs=1e-300)
     assert np.allclose(f.noise_posterior(), levels, rtol=1e-9)
+    assert np.allclose(f.power_posterior(), powers, rtol=1e-9)
     assert f.p_field + f.p_outside + f.p_absent == pytest.approx(1.0)
 
 
@@ -419,3 +456,110 @@ def test_logsumexp_matches_scipy(rng):
     assert logsumexp(a) == pytest.approx(reference(a), rel=1e-14)
     for axis in (0, 1, (0, 1)):
         assert np.allclose(logsumexp(a, axis=axis), reference(a, axis=axis), rtol=1e-14)
+
+
+# -- RSSI: the transmit power as a persistent hypothesis ---------------------------------------
+
+
+def test_bearing_and_fov_carry_one_row_per_noise_level():
+    for sensor in SENSORS:
+        f = HistogramFilter(Grid(n=6), sensor, noise_levels=(1.0, 2.0))
+        assert sensor.hypotheses() == (sensor,) and f.hypotheses == 1
+        assert f.shape == (2, 36) and f.variants == (sensor, sensor.noisier(2.0))
+        assert f.power_posterior().tolist() == [1.0]
+
+
+def test_rssi_variants_are_noise_levels_times_powers():
+    sensor = RssiSensor(p0_levels=5)
+    f = HistogramFilter(Grid(n=6), sensor, noise_levels=(1.0, 1.5))
+    assert f.shape == (10, 36)
+    assert [v.p0_dbm for v in f.variants] == [-60.0, -47.5, -35.0, -22.5, -10.0] * 2
+    assert [v.sigma_db for v in f.variants] == [4.0] * 5 + [6.0] * 5
+    assert np.allclose(f.power_posterior(), 0.2) and np.allclose(f.noise_posterior(), 0.5)
+    known = HistogramFilter(Grid(n=6), RssiSensor(p0_dbm=-30.0), noise_levels=(1.0, 1.5))
+    assert known.shape == (2, 36) and known.power_posterior().tolist() == [1.0]
+
+
+def test_rssi_density_integrates_to_one_over_the_range():
+    for sensor in (RssiSensor(), RssiSensor(p0_dbm=-10.0), RssiSensor(sigma_db=9.0)):
+        z = np.linspace(sensor.z_min_dbm, sensor.z_max_dbm, 24001)
+        for d in (0.0, 3.0, 40.0, 500.0):
+            dens = np.exp(sensor.log_density(z, np.full(z.shape, sensor.path_loss_db(d))))
+            assert abs(np.trapezoid(dens, z) - 1.0) < 1e-6, (sensor, d)
+    assert RssiSensor().log_uniform() == pytest.approx(-math.log(120.0))
+
+
+def test_rssi_samples_follow_the_model(rng):
+    sensor = RssiSensor(true_p0_dbm=-25.0)
+    z = np.array([sensor.sample(Pose(0.0, 0.0), (30.0, 40.0), rng) for _ in range(20000)])
+    assert z.mean() == pytest.approx(-25.0 - 20 * math.log10(50.0), abs=0.1)
+    assert z.std() == pytest.approx(4.0, abs=0.1)
+    # Near the emitter the mean lies above the range's top: the readings are truncated to it.
+    top = np.array([sensor.sample(Pose(0.0, 0.0), (0.5, 0.0), rng) for _ in range(2000)])
+    assert top.max() <= sensor.z_max_dbm and top.min() >= sensor.z_min_dbm
+    assert RssiSensor().simulated_p0_dbm == -35.0
+
+
+@pytest.mark.parametrize("bad", [-131.0, -9.9, math.nan, math.inf, "x", None, True])
+def test_bad_rssi_rejected_and_belief_kept(bad):
+    f = HistogramFilter(Grid(n=6), RssiSensor())
+    before = f.log_joint.copy()
+    with pytest.raises(ValueError, match="rssi"):
+        f.update(bad, Pose(10.0, 10.0))
+    assert np.array_equal(f.log_joint, before)
+
+
+def test_rssi_square_likelihood_against_the_scalar_model(rng):
+    sensor = RssiSensor(sigma_db=3.0, p0_levels=3)
+    north, east = rng.uniform(0, 50, 40), rng.uniform(0, 50, 40)
+    size = rng.uniform(0.5, 15, 40)
+    pose = Pose(*rng.uniform(0, 50, 2))
+    for z in (-100.0, -55.0, -12.0):
+        got = sensor.log_likelihood_square(z, pose, north, east, size)
+        centre = sensor.log_likelihood_at(z, pose, north, east)
+        for k in range(40):
+            want = scalar_square_likelihood(sensor, z, pose, north[k], east[k], size[k])
+            assert got[k] == pytest.approx(math.log(want), rel=1e-12)
+            want = scalar_likelihood(sensor, z, pose, north[k], east[k])
+            assert centre[k] == pytest.approx(math.log(want), rel=1e-12)
+
+
+def test_the_transmit_power_is_learnt(rng):
+    sensor = RssiSensor()
+    truth = RssiSensor(true_p0_dbm=-25.0)
+    f = HistogramFilter(Grid(), sensor, outside_prior=0.1, absent_prior=0.1, outlier_weight=0.05,
+                        noise_levels=None, subdivision=2, squares=True)
+    target = (80.0, 120.0)
+    for _ in range(80):
+        pose = Pose(*rng.uniform(0, 200, 2))
+        f.update(truth.sample(pose, target, rng), pose)
+    power = f.power_posterior()
+    assert sensor.p0_grid_dbm[int(np.argmax(power))] == -25.0 and power.max() > 0.9
+    e = f.estimate()
+    assert e.status == "located" and math.hypot(e.mean_north_m - 80, e.mean_east_m - 120) < 10
+
+
+def test_uniform_rssi_readings_are_found_absent(rng):
+    sensor = RssiSensor()
+    f = HistogramFilter(Grid(), sensor, outside_prior=0.1, absent_prior=0.1,
+                        outlier_weight=0.05, noise_levels=None)
+    for _ in range(80):
+        f.update(float(rng.uniform(sensor.z_min_dbm, sensor.z_max_dbm)),
+                 Pose(*rng.uniform(0, 200, 2)))
+    e = f.estimate()
+    assert e.status == "absent" and e.p_absent > 0.9, e
+
+
+def test_rssi_state_round_trip_and_set_belief(rng):
+    sensor = RssiSensor(p0_levels=4)
+    f = HistogramFilter(Grid(n=8), sensor, **OPEN)
+    f.update(-70.0, Pose(10.0, 10.0))
+    g = HistogramFilter(Grid(n=8), sensor, **OPEN)
+    g.set_state(f.log_joint, f.log_absent)
+    assert np.array_equal(g.log_joint, f.log_joint)
+    assert np.array_equal(g.power_posterior(), f.power_posterior())
+    b = np.zeros((8, 8))
+    b[2, 5] = 1.0
+    g.set_belief(b)
+    assert g.belief[2, 5] == pytest.approx(1.0)
+    assert np.allclose(g.power_posterior(), 0.25) and np.allclose(g.noise_posterior(), 0.5)

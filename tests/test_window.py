@@ -8,7 +8,7 @@ import pytest
 
 from onboard.belief import HistogramFilter
 from onboard.geometry import Grid
-from onboard.sensors import BearingSensor, FovSensor, Pose
+from onboard.sensors import BearingSensor, FovSensor, Pose, RssiSensor
 from onboard.window import Window, WindowedFilter, Zoom, square_transfer
 
 
@@ -62,7 +62,8 @@ def test_transfer_onto_the_same_squares_is_the_identity():
 
 def trained(modality="bearing", steps=15, seed=1):
     rng = np.random.default_rng(seed)
-    sensor = BearingSensor() if modality == "bearing" else FovSensor()
+    sensor = {"bearing": BearingSensor(), "fov": FovSensor(),
+              "rssi": RssiSensor(p0_levels=5)}[modality]
     f = HistogramFilter(Grid(size_m=200.0, n=8), sensor, outside_prior=0.2, absent_prior=0.2,
                         outlier_weight=0.05, noise_levels=None, subdivision=2, squares=True)
     for _ in range(steps):
@@ -71,7 +72,7 @@ def trained(modality="bearing", steps=15, seed=1):
     return f
 
 
-@pytest.mark.parametrize("modality", ["bearing", "fov"])
+@pytest.mark.parametrize("modality", ["bearing", "fov", "rssi"])
 def test_regridding_keeps_every_total(modality):
     f = trained(modality)
     for grid, corner in [(Grid(size_m=60.0, n=8), (100.0, 40.0)),
@@ -79,8 +80,9 @@ def test_regridding_keeps_every_total(modality):
                          (Grid(size_m=200.0, n=8), (37.0, -12.0))]:
         g = f.regridded(grid, corner)
         assert g.p_absent == pytest.approx(f.p_absent, abs=1e-12)
-        # Each noise level's total is carried as it is.
+        # Each noise level's (and transmit power's) total is carried as it is.
         assert np.allclose(g.noise_posterior(), f.noise_posterior(), atol=1e-12)
+        assert np.allclose(g.power_posterior(), f.power_posterior(), atol=1e-12)
         assert math.exp(np.logaddexp.reduce(g.log_joint.ravel())) + g.p_absent == (
             pytest.approx(1.0, abs=1e-12))
         assert g.grid == grid and g.settings == f.settings
@@ -217,3 +219,27 @@ def test_the_planner_cache_keeps_the_most_recently_used_sides():
         assert cache(side).grid.size_m == side
     assert len(cache._kept) == plans.PLANNERS_KEPT
     assert cache(200.0) is not a  # the oldest went first and is built again
+
+
+def test_an_rssi_search_zooms_in_and_keeps_its_transmit_power():
+    """The windowed filter over RSSI readings: the window follows the belief, and the power
+    learnt before a move is still the one believed after it (checkpoints restore through
+    ``restore``, the same state shape)."""
+    rng = np.random.default_rng(5)
+    sensor, truth = RssiSensor(), RssiSensor(true_p0_dbm=-20.0)
+    area = Window(0.0, 0.0, 400.0)
+    target = (250.0, 130.0)
+    f = WindowedFilter(HistogramFilter(Grid(size_m=400.0, n=12), sensor, outside_prior=0.2,
+                                       absent_prior=0.2, outlier_weight=0.05, subdivision=2,
+                                       squares=True), Zoom(area, min_size_m=40.0, every=5))
+    for _ in range(80):
+        pose = Pose(float(rng.uniform(0, 400)), float(rng.uniform(0, 400)), 0.0)
+        f.update(truth.sample(pose, target, rng), pose)
+    assert f.window_changes > 0 and f.window.size_m < 400.0
+    assert sensor.p0_grid_dbm[int(np.argmax(f.filter.power_posterior()))] == -20.0
+    est = f.estimate()
+    assert est.located and math.dist((est.mean_north_m, est.mean_east_m), target) <= est.radius90_m
+    again = WindowedFilter(HistogramFilter(Grid(size_m=400.0, n=12), sensor,
+                                           **f.filter.settings), Zoom(area, min_size_m=40.0))
+    again.restore(f.window, f.filter.log_joint, f.filter.log_absent)
+    assert np.array_equal(again.filter.power_posterior(), f.filter.power_posterior())
