@@ -1,10 +1,12 @@
+import math
+
 import numpy as np
 import pytest
 
 from onboard.geometry import Grid
 from onboard.infomaps import ExactMaps, as_distribution, reference
 from onboard.infomaps.correlate import OffsetCorrelator
-from onboard.sensors import BearingSensor, FovSensor
+from onboard.sensors import BearingSensor, FovSensor, RssiSensor
 from tests.conftest import random_belief
 
 KINDS = ["dirichlet", "peaked", "sparse"]
@@ -207,3 +209,89 @@ def test_concentrated_beliefs_match_high_precision(rng, eps):
                 return -sum(q * mpmath.log(q) for q in sums[:2] if q > 0) - sums[2]
 
             assert_close(fast_fov[..., k], _mp_reference(b, fov_kernels, fov_mi), rtol=1e-7)
+
+
+# -- RSSI: the received strength, its transmit power marginalised over the prior ----------------
+
+RSSI_SENSORS = {
+    "default": lambda rng: RssiSensor(),
+    "random": lambda rng: RssiSensor(sigma_db=float(rng.uniform(2.0, 9.0)),
+                                     path_loss_exponent=float(rng.uniform(1.6, 3.5)),
+                                     d_min_m=float(rng.uniform(0.5, 5.0)),
+                                     p0_levels=int(rng.integers(2, 9)),
+                                     bins=int(rng.integers(8, 40))),
+    "known-power": lambda rng: RssiSensor(p0_dbm=float(rng.uniform(-60.0, -10.0))),
+}
+
+
+@pytest.mark.parametrize("n", [5, 7, 10])
+@pytest.mark.parametrize("kind", KINDS)
+@pytest.mark.parametrize("name", sorted(RSSI_SENSORS))
+def test_rssi_mi(rng, n, kind, name):
+    grid = Grid(size_m=float(rng.uniform(20.0, 400.0)), n=n)
+    sensor = RSSI_SENSORS[name](rng)
+    b = random_belief(rng, n, kind)
+    want = reference.rssi_mi(b, grid, sensor)
+    assert want.min() > 0
+    assert_close(ExactMaps(grid, sensor).raw(b, "mutual"), want, rtol=1e-10)
+
+
+def test_rssi_kernels_are_the_scalar_outcomes(rng):
+    """The offset kernels against ``reference.rssi_outcome``, every offset of a small grid."""
+    grid = Grid(size_m=90.0, n=6)
+    sensor = RSSI_SENSORS["random"](rng)
+    kernels = sensor.offset_kernels(grid)
+    di, dj = grid.offsets_cells
+    for a in range(2 * grid.n - 1):
+        for c in range(2 * grid.n - 1):
+            d = grid.cell_m * math.hypot(di[a, c], dj[a, c])
+            want = reference.rssi_outcome(sensor, d)
+            assert np.allclose(kernels[:, a, c], want, rtol=1e-12, atol=1e-300)
+
+
+@pytest.mark.parametrize("eps", [1e-9, 1e-25])
+def test_rssi_concentrated_beliefs_match_high_precision(rng, eps):
+    """As for the other maps: with ``1 - eps`` of the mass on one cell the map is of order
+    ``eps`` and must match a 50-digit evaluation of ``H(Z | s) - sum_x b(x) H(Z | x, s)``."""
+    import mpmath
+
+    mpmath.mp.dps = 50
+    n = 7
+    grid = Grid(size_m=70.0, n=n)
+    b = _concentrated(rng, n, eps)
+    sensor = RssiSensor(sigma_db=float(rng.uniform(3.0, 6.0)))
+    kernels = sensor.offset_kernels(grid)
+    # Each kernel row rounded to doubles sums to one only to 1e-16; in 50 digits it must
+    # sum to one exactly, or an order-eps map would drown in it.
+    rows = {}
+    for o1 in range(2 * n - 1):
+        for o2 in range(2 * n - 1):
+            p = [mpmath.mpf(float(v)) for v in kernels[:, o1, o2]]
+            total = sum(p)
+            p = [v / total for v in p]
+            rows[o1, o2] = p + [-sum(v * mpmath.log(v) for v in p if v > 0)]
+
+    def mi(sums):
+        return -sum(p * mpmath.log(p) for p in sums[:-1] if p > 0) - sums[-1]
+
+    want = _mp_reference(b, lambda o1, o2: rows[o1 + n - 1, o2 + n - 1], mi)
+    assert want.max() > 0
+    assert_close(ExactMaps(grid, sensor).raw(b, "mutual"), want, rtol=1e-7)
+    if eps < 1e-12:  # the textbook evaluation gives round-off (or zero), not the map
+        naive = reference.rssi_mi(b, grid, sensor)
+        assert np.abs(naive - want).max() > 0.5 * np.abs(want).max()
+
+
+def test_fisher_rejected_for_rssi():
+    with pytest.raises(ValueError, match="Fisher"):
+        ExactMaps(Grid(n=8), RssiSensor()).raw(np.full((8, 8), 1 / 64), "fisher")
+
+
+def test_rssi_map_favours_the_near_field_of_the_belief(rng):
+    """Path loss changes fastest close to the emitter: a reading from beside a compact belief
+    tells its cells apart better than one from across the field."""
+    grid = Grid(n=14)
+    i, j = np.meshgrid(np.arange(14), np.arange(14), indexing="ij")
+    b = np.exp(-((i - 4.0) ** 2 + (j - 9.0) ** 2) / (2 * 1.5**2))
+    info = ExactMaps(grid, RssiSensor()).raw(b / b.sum(), "mutual")
+    assert info[4, 9] > info[13, 0] * 2

@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 from onboard.geometry import Grid, bearing_deg
-from onboard.infomaps import ExactMaps
+from onboard.infomaps import ExactMaps, reference
 from onboard.infomaps.pointwise import mutual_information_at
-from onboard.sensors import COLOCATED_M, BearingSensor, FovSensor, Pose
+from onboard.sensors import COLOCATED_M, BearingSensor, FovSensor, Pose, RssiSensor
 from tests.conftest import random_belief
 
 SENSORS = {
@@ -18,12 +18,16 @@ SENSORS = {
     "fov": lambda: FovSensor(),
     "fov-asymmetric": lambda: FovSensor(p_front=0.8, p_side=0.45, p_back=0.2, front_deg=50,
                                         back_deg=110),
+    "rssi": lambda: RssiSensor(sigma_db=5.0, p0_levels=6),
 }
 
 
 def _outcome_probs(sensor, pose: Pose, north: float, east: float) -> list[float]:
     """``P(z | t, x)`` of one target cell centre, from docs/conventions.md §2 one cell at a time."""
     colocated = math.hypot(north - pose.north_m, east - pose.east_m) < COLOCATED_M
+    if sensor.modality == "rssi":
+        return reference.rssi_outcome(sensor, math.hypot(north - pose.north_m,
+                                                         east - pose.east_m))
     if sensor.modality == "bearing":
         if colocated:
             return [1.0 / sensor.bins] * sensor.bins
@@ -89,7 +93,7 @@ def test_matches_exact_map_at_cell_centres(rng, name):
     exact = ExactMaps(grid, sensor).raw(belief, "mutual")
     north, east = grid.centres_ne_m
     cells = [tuple(rng.integers(grid.n, size=2)) for _ in range(6)]
-    if sensor.modality == "bearing":
+    if sensor.modality in ("bearing", "rssi"):
         poses = [Pose(float(north[c]), float(east[c]), 0.0) for c in cells]
         want = np.array([exact[c] for c in cells])
     else:

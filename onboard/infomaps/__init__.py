@@ -5,6 +5,7 @@ from onboard.infomaps.maps import (
     BearingMutualInformation,
     ExactMaps,
     FovMutualInformation,
+    RssiMutualInformation,
     as_distribution,
     binary_entropy,
 )
@@ -14,6 +15,7 @@ __all__ = [
     "BearingMutualInformation",
     "ExactMaps",
     "FovMutualInformation",
+    "RssiMutualInformation",
     "as_distribution",
     "binary_entropy",
 ]

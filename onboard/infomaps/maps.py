@@ -5,6 +5,8 @@ All maps are computed at every sensor state from the current belief with offset 
 
 - Bearing MI, shape (n, n), nats: ``I(x) = H(z) - H(z | t)`` over the sensor's bins.
 - FOV MI, shape (n, n, H), nats, indexed ``[i, j, k]`` with heading ``k``.
+- RSSI MI, shape (n, n), nats: as bearing over the received-strength bins, the unknown
+  transmit power marginalised over its prior (``RssiMutualInformation``).
 - Bearing Fisher, shape (n, n): ``det(sum_t b(t) g g^T / sigma^2)`` with
   ``g = [t_e - x_e, x_n - t_n] / r^2`` (metres, sigma in radians); units 1 / (m^4 rad^4).
 
@@ -30,7 +32,7 @@ from scipy.special import entr, xlogy
 
 from onboard.geometry import Grid
 from onboard.infomaps.correlate import OffsetCorrelator
-from onboard.sensors import BearingSensor, FovSensor, Sensor
+from onboard.sensors import BearingSensor, FovSensor, RssiSensor, Sensor
 
 Metric = Literal["mutual", "fisher"]
 
@@ -100,16 +102,17 @@ def cross_terms(q: np.ndarray, p: np.ndarray) -> np.ndarray:
     return xlogy(q, p).sum(axis=0)
 
 
-class BearingMutualInformation:
-    """Bearing MI map: 36 bin-probability correlations plus one conditional-entropy channel."""
+class KernelMutualInformation:
+    """MI map over sensor cells of a sensor whose outcome probabilities ``P(m | offset)``
+    (``kernels``, (M, 2n-1, 2n-1)) depend on the target-minus-sensor offset alone: M
+    bin-probability correlations plus one conditional-entropy channel."""
 
-    def __init__(self, grid: Grid, sensor: BearingSensor):
-        kernels = sensor.offset_kernels(grid)
+    def __init__(self, kernels: np.ndarray):
         # H(z | t) at offset o: sum_m -P(m | o) log P(m | o); it rides along as one more channel.
         cond = _entropy_terms(kernels).sum(axis=0, keepdims=True)
         self._kernels = np.concatenate([kernels, cond])
         self._corr = OffsetCorrelator(self._kernels)
-        self.shape = (grid.n, grid.n)
+        self.shape = (self._corr.n, self._corr.n)
 
     def __call__(self, belief: np.ndarray) -> np.ndarray:
         # I(x) = b_p KL(P_p || p) + sum_{t != p} b(t) KL(P_t || p), the second sum being
@@ -121,6 +124,39 @@ class BearingMutualInformation:
         scaled = b_p * p_peak
         rest = -c[-1] - cross_terms(q, scaled + q)
         return b_p * peak_kl_terms(scaled, p_peak, q, eps) + rest
+
+
+class BearingMutualInformation(KernelMutualInformation):
+    """Bearing MI map: 36 bin-probability correlations plus one conditional-entropy channel."""
+
+    def __init__(self, grid: Grid, sensor: BearingSensor):
+        super().__init__(sensor.offset_kernels(grid))
+
+
+class RssiMutualInformation(KernelMutualInformation):
+    """RSSI MI map, shape (n, n), nats: between the bin ``m`` of the next reading from sensor
+    cell ``s`` and the emitter's cell ``x``, with the transmit power ``P0`` marginalised over
+    its prior levels ``P0_k`` (uniform, ``pi_k = 1 / K``):
+
+        P(m | x, s) = sum_k pi_k P(m | d(x, s), P0_k),   d = c |x - s|  (``d_min_m`` at 0),
+        I(s) = H(Z | s) - sum_x b(x) H(Z | x, s),
+        H(Z | s) = -sum_m p_m log p_m,  p_m = sum_x b(x) P(m | x, s),
+        H(Z | x, s) = -sum_m P(m | x, s) log P(m | x, s),
+
+    ``P(m | d, P0)`` the Gaussian mass of bin ``m`` renormalised over the range
+    (``RssiSensor.bin_probabilities``). Both sums over ``x`` are correlations of the belief with
+    kernels over offsets, computed as for bearing (the peak cell split off).
+
+    What it assumes: ``P0`` at its prior spread (every level equally likely) and the
+    sensor's configured noise, whatever the readings so far say of them. The filter learns
+    ``P0`` and the noise from the readings; the map is given the belief over cells only, so it
+    values a reading as if its power were still unknown (with ``p0_dbm`` set, the one known
+    level). It is the information of one reading about the cell, not about the pair (cell,
+    ``P0``).
+    """
+
+    def __init__(self, grid: Grid, sensor: RssiSensor):
+        super().__init__(sensor.offset_kernels(grid))
 
 
 class FovMutualInformation:
@@ -218,6 +254,8 @@ class ExactMaps:
                 self._impl[metric] = BearingFisherInformation(self.grid, self.sensor)
             elif self.sensor.modality == "bearing":
                 self._impl[metric] = BearingMutualInformation(self.grid, self.sensor)
+            elif self.sensor.modality == "rssi":
+                self._impl[metric] = RssiMutualInformation(self.grid, self.sensor)
             else:
                 self._impl[metric] = FovMutualInformation(self.grid, self.sensor)
         return self._impl[metric]

@@ -28,6 +28,8 @@ def likelihoods_at(poses: list[Pose], grid: Grid, sensor: Sensor) -> np.ndarray:
         lik = sensor.bin_probabilities(beta)  # (P, n, n, Z)
         lik[colocated] = 1.0 / sensor.bins
         return lik
+    if sensor.modality == "rssi":  # the strength's bins, P0 over its prior
+        return sensor.bin_probabilities(np.hypot(north[None] - pn, east[None] - pe))
     yaw = np.array([p.yaw_deg for p in poses])[:, None, None]
     p1 = sensor.p_one(beta, yaw, colocated)
     return np.stack([1.0 - p1, p1], axis=-1)

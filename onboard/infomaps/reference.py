@@ -11,7 +11,7 @@ import math
 import numpy as np
 
 from onboard.geometry import Grid, bearing_deg
-from onboard.sensors import BearingSensor, FovSensor
+from onboard.sensors import BearingSensor, FovSensor, RssiSensor
 
 
 def _cells(grid: Grid):
@@ -84,4 +84,51 @@ def bearing_fisher(belief, grid: Grid, sensor: BearingSensor):
             g = np.array([te - xe, xn - tn]) / r2
             m += belief[a, b] * np.outer(g, g) / s2
         out[i, j] = np.linalg.det(m)
+    return out
+
+
+def rssi_outcome(sensor: RssiSensor, distance_m: float) -> list[float]:
+    """``P(m | d) = sum_k pi_k P(m | d, P0_k)``, ``pi_k = 1 / K``: for each level the Gaussian
+    mass of every bin of the range around ``mu = P0_k - 10 n log10(max(d, d_min))``, divided
+    by the level's mass over the whole range; scalar loops, ``Phi`` from ``math.erfc``."""
+
+    def mass(lo, hi):  # Phi(hi) - Phi(lo), in the tail where erfc keeps its digits
+        if lo > 0:
+            return 0.5 * (math.erfc(lo / math.sqrt(2)) - math.erfc(hi / math.sqrt(2)))
+        return 0.5 * (math.erfc(-hi / math.sqrt(2)) - math.erfc(-lo / math.sqrt(2)))
+
+    s, w = sensor.sigma_db, (sensor.z_max_dbm - sensor.z_min_dbm) / sensor.bins
+    levels = [float(p0) for p0 in sensor.p0s_dbm]
+    loss = 10 * sensor.path_loss_exponent * math.log10(max(distance_m, sensor.d_min_m))
+    out = [0.0] * sensor.bins
+    for p0 in levels:
+        mu = p0 - loss
+        row = [mass((sensor.z_min_dbm + m * w - mu) / s, (sensor.z_min_dbm + (m + 1) * w - mu) / s)
+               for m in range(sensor.bins)]
+        total = sum(row)
+        for m in range(sensor.bins):
+            out[m] += row[m] / total / len(levels)
+    return out
+
+
+def rssi_mi(belief, grid: Grid, sensor: RssiSensor):
+    """``I(s) = H(Z | s) - sum_x b(x) H(Z | x, s)`` with ``P(m | x, s) = rssi_outcome(d(x, s))``;
+    loops over sensor cells, target cells and bins (outcomes kept per distance, which is all
+    they depend on)."""
+    n = grid.n
+    out = np.zeros((n, n))
+    outcomes: dict[float, list[float]] = {}
+    for i, j, xn, xe in _cells(grid):
+        pz = [0.0] * sensor.bins
+        hzt = 0.0
+        for a, b, tn, te in _cells(grid):
+            d = math.hypot(tn - xn, te - xe)
+            if d not in outcomes:
+                outcomes[d] = rssi_outcome(sensor, d)
+            p = outcomes[d]
+            for m in range(sensor.bins):
+                pz[m] += belief[a, b] * p[m]
+            hzt -= belief[a, b] * sum(q * math.log(q) for q in p if q > 0)
+        hz = -sum(q * math.log(q) for q in pz if q > 0)
+        out[i, j] = hz - hzt
     return out
