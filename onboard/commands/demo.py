@@ -47,6 +47,8 @@ def add_arguments(p):
     p.add_argument("--log-dir", help="keep the flight's logs (tlog, checkpoint) here")
     p.add_argument("--png", default="demo.png", help="trajectory picture (default demo.png)")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
+    p.add_argument("--report", metavar="FILE.jsonl",
+                   help="append the summary to this file as one JSON line")
 
 
 def _free_port(kind) -> int:
@@ -258,6 +260,10 @@ def run(args) -> int:
 
         shutil.rmtree(work, ignore_errors=True)
         kept = "logs not kept (--log-dir DIR keeps them)"
+    if args.report:
+        Path(args.report).parent.mkdir(parents=True, exist_ok=True)
+        with open(args.report, "a") as f:
+            f.write(json.dumps({"seed": args.seed, "budget_s": args.budget_s, **result}) + "\n")
     if args.json:
         print(json.dumps(result))
     else:
