@@ -17,9 +17,22 @@ field:
 grid: {n: 28, headings: 36}    # belief cells per side; FOV headings (10 deg apart)
 
 sensor:
-  modality: fov                # fov (forward/aft antennas) or bearing (beam-steered)
+  modality: fov                # fov (forward/aft antennas), bearing (beam-steered) or rssi
+                               # (an omnidirectional antenna's received strength)
   bearing: {sigma_deg: 10.0, bins: 36}
   fov: {p_front: 0.9, p_side: 0.5, p_back: 0.1, front_deg: 60.0, back_deg: 120.0}
+  rssi:                        # z = P0 - 10 n log10(max(d, d_min_m)) + N(0, sigma_db^2), dBm
+    sigma_db: 4.0
+    path_loss_exponent: 2.0    # n
+    d_min_m: 1.0
+    z_min_dbm: -130.0          # readings outside [z_min_dbm, z_max_dbm] are rejected
+    z_max_dbm: -10.0
+    p0_min_dbm: -60.0          # the transmit power P0 (dBm at 1 m) is unknown: uniform over
+    p0_max_dbm: -10.0          # p0_levels levels of this range, learnt by the filter
+    p0_levels: 11
+    p0_dbm: null               # a known transmit power instead (one level)
+    true_p0_dbm: null          # simulation only: the simulated emitter's (null: mid-range)
+    bins: 30                   # received-strength bins of the information map
 
 filter:                        # docs/belief.md
   floor: 1.0e-6                # a reading's likelihood is floored at this times its maximum
@@ -28,7 +41,7 @@ filter:                        # docs/belief.md
   absent_prior: 0.2            # no emitter the sensor model describes (uniform readings)
   outlier_weight: 0.05         # a reading is anything with this probability
   noise_levels: null           # the sensor may be this many times noisier (null: bearing
-                               # [1, 1.5, 2, 3], FOV [1, 1.33])
+                               # [1, 1.5, 2, 3], FOV [1, 1.33], RSSI [1, 1.5, 2])
   outside_band_m: null         # how far the outside ring reaches (null: half the field)
   warn_p: 0.5                  # p_outside or p_absent from which there is no estimate
   subdivision: 3               # squares per cell side
@@ -39,7 +52,8 @@ fourier: {r2_order: 5, se2_order: 17}
 maps:
   provider: network            # network (shipped CNNs) or exact; network falls back to exact,
   metric: mutual               # with a warning, when a checkpoint is missing or mismatched
-                               # mutual, or fisher (bearing only)
+                               # mutual, or fisher (bearing only); RSSI has no
+                               # networks: its maps are exact whatever the provider
   symmetry: d4                 # network maps averaged over the field's 8 symmetries (d4,
                                # 3-5x the inference time, flies better) or once (none)
 planner:

@@ -18,7 +18,7 @@ import yaml
 
 from onboard.belief import check_parameters as check_filter_parameters
 from onboard.geometry import GeoOrigin, Grid
-from onboard.sensors import BearingSensor, FovSensor, Sensor
+from onboard.sensors import BearingSensor, FovSensor, RssiSensor, Sensor
 
 
 class ConfigError(ValueError):
@@ -61,11 +61,12 @@ class GridConfig:
 
 @dataclass(frozen=True)
 class SensorConfig:
-    """Which payload is flown and the parameters of both models."""
+    """Which payload is flown and the parameters of every model."""
 
-    modality: Literal["bearing", "fov"] = "fov"
+    modality: Literal["bearing", "fov", "rssi"] = "fov"
     bearing: BearingSensor = field(default_factory=BearingSensor)
     fov: FovSensor = field(default_factory=FovSensor)
+    rssi: RssiSensor = field(default_factory=RssiSensor)
 
 
 @dataclass(frozen=True)
@@ -329,7 +330,7 @@ class Config:
     mission_id: str = "default"
 
     def __post_init__(self):
-        if self.sensor.modality == "fov" and self.maps.metric == "fisher":
+        if self.sensor.modality != "bearing" and self.maps.metric == "fisher":
             raise ValueError("maps.metric fisher needs sensor.modality bearing")
         try:
             self.zoom()  # its checks, with the field's side
@@ -356,7 +357,10 @@ class Config:
             return self.sensor.bearing
         if modality == "fov":
             return self.sensor.fov
-        raise ConfigError(f"sensor.modality: must be 'bearing' or 'fov', got {modality!r}")
+        if modality == "rssi":
+            return self.sensor.rssi
+        raise ConfigError(f"sensor.modality: must be 'bearing', 'fov' or 'rssi', got "
+                          f"{modality!r}")
 
 
 def _check_scalar(value, typ, path: str):

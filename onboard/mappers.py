@@ -1,8 +1,9 @@
 """Map providers: one interface, exact or network maps, so planners do not know which they get.
 
 A provider turns a belief (n, n) into the information map as a distribution over sensor
-states ((n, n) for bearing, (n, n, H) for FOV) and the Fourier coefficients of that map
-(R^2 cosine ``(K+1, K+1)`` for bearing, SE(2) complex ``(2K+1, 2K+1, K)`` for FOV).
+states ((n, n) for bearing and RSSI, (n, n, H) for FOV) and the Fourier coefficients of that map
+(R^2 cosine ``(K+1, K+1)`` for bearing and RSSI, SE(2) complex ``(2K+1, 2K+1, K)`` for FOV).
+The RSSI sensor has no networks: its maps are always exact (``mapper_for`` says so).
 """
 
 from __future__ import annotations
@@ -21,8 +22,9 @@ log = logging.getLogger(__name__)
 
 
 def basis_for(grid: Grid, sensor: Sensor, r2_order: int = 5, se2_order: int = 17):
-    """The Fourier basis of a modality: cosine on R^2 for bearing, SE(2) for FOV."""
-    if sensor.modality == "bearing":
+    """The Fourier basis of a modality: cosine on R^2 for bearing and RSSI (the headingless
+    sensors), SE(2) for FOV."""
+    if sensor.modality in ("bearing", "rssi"):
         return CosineBasis(grid, r2_order)
     return Se2Basis(grid, se2_order)
 
@@ -96,6 +98,9 @@ class NetworkMapper:
                  folder=None, coefficients: str | None = None, symmetry: str = "d4"):
         from onboard.inference import GraphNetwork, NonFiniteOutput, network_path
 
+        if sensor.modality not in NETWORK_COEFFICIENTS:
+            raise ValueError(f"there are no map networks for the {sensor.modality} sensor "
+                             "(its exact maps need none)")
         if metric == "fisher" and sensor.modality != "bearing":
             raise ValueError(
                 f"metric {metric!r} is not defined for the {sensor.modality} sensor "
@@ -165,11 +170,16 @@ def mapper_for(config, method: str | None = None, modality: str | None = None,
                fallback: bool = False) -> MapProvider:
     """The map provider a configuration describes (``maps.*``, grid, sensor, Fourier orders),
     each of method, modality, metric and symmetry overridable. ``fallback``: network maps
-    that cannot load (missing or mismatched packages) give exact maps, with a warning."""
+    that cannot load (missing or mismatched packages) give exact maps, with a warning. A
+    modality without networks (RSSI) gets exact maps whatever the method, logged as such."""
     grid, sensor = config.grid_geometry, config.sensor_for(modality)
     metric = metric or config.maps.metric
     basis = basis_for(grid, sensor, config.fourier.r2_order, config.fourier.se2_order)
     method = method or config.maps.provider
+    if method == "network" and sensor.modality not in NETWORK_COEFFICIENTS:
+        log.info("%s sensor: exact maps (no network is needed: they take a few ms)",
+                 sensor.modality)
+        return ExactMapper(grid, sensor, metric, basis)
     try:
         return make_mapper(method, grid, sensor, metric, basis,
                            symmetry=symmetry or config.maps.symmetry,

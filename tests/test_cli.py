@@ -11,7 +11,7 @@ from onboard.examples import example_belief
 from onboard.geometry import Grid
 from onboard.infomaps import ExactMaps
 from onboard.mappers import basis_for
-from onboard.sensors import BearingSensor, FovSensor
+from onboard.sensors import BearingSensor, FovSensor, RssiSensor
 
 
 def onboard(*args, timeout=120):
@@ -29,6 +29,7 @@ def onboard(*args, timeout=120):
         ("bearing", "mutual", (28, 28), (6, 6), np.float64),
         ("bearing", "fisher", (28, 28), (6, 6), np.float64),
         ("fov", "mutual", (28, 28, 36), (35, 35, 17), np.complex128),
+        ("rssi", "mutual", (28, 28), (6, 6), np.float64),
     ],
 )
 def test_map_contract(tmp_path, rng, modality, metric, shape, coef_shape, dtype):
@@ -42,7 +43,7 @@ def test_map_contract(tmp_path, rng, modality, metric, shape, coef_shape, dtype)
     phi = np.load(tmp_path / "m.npy")
     assert phi.shape == shape and abs(phi.sum() - 1) < 1e-12 and phi.min() >= 0
     grid = Grid()
-    sensor = BearingSensor() if modality == "bearing" else FovSensor()
+    sensor = {"bearing": BearingSensor(), "fov": FovSensor(), "rssi": RssiSensor()}[modality]
     assert np.allclose(phi, ExactMaps(grid, sensor).distribution(belief, metric), atol=1e-15)
     coef = np.load(tmp_path / "c.npy")
     assert coef.shape == coef_shape and coef.dtype == dtype

@@ -66,3 +66,34 @@ def test_bad_area_settings_name_the_section():
         build(Config, {"area": {"every": 2.5}})
     assert build(Config, {"area": {"follow": True}}).zoom().area.size_m == 200.0
     assert Config().zoom() is None
+
+
+def test_the_rssi_sensor_is_configured_and_checked():
+    cfg = build(Config, {"sensor": {"modality": "rssi", "rssi": {"sigma_db": 6.0,
+                                                                 "p0_levels": 5}}})
+    sensor = cfg.sensor_for()
+    assert sensor.modality == "rssi" and sensor.sigma_db == 6.0 and len(sensor.hypotheses()) == 5
+    known = build(Config, {"sensor": {"rssi": {"p0_dbm": -30}}}).sensor_for("rssi")
+    assert known.hypotheses() == (known,)
+    for data, message in [
+        ({"sensor": {"rssi": {"sigma_db": 0}}}, "sensor.rssi: rssi sigma_db must be"),
+        ({"sensor": {"rssi": {"z_min_dbm": -5.0}}}, "sensor.rssi: rssi range needs"),
+        ({"sensor": {"rssi": {"p0_levels": 1.5}}}, "sensor.rssi.p0_levels: must be an integer"),
+        ({"sensor": {"rssi": {"gain": 1}}}, "sensor.rssi.gain: unknown key"),
+        ({"sensor": {"modality": "rssi"}, "maps": {"metric": "fisher"}}, "fisher needs"),
+    ]:
+        with pytest.raises(ConfigError, match=message):
+            build(Config, data)
+
+
+def test_rssi_maps_are_exact_whatever_the_provider(caplog):
+    from onboard.mappers import ExactMapper, NetworkMapper, mapper_for
+
+    cfg = build(Config, {"sensor": {"modality": "rssi"}})
+    assert cfg.maps.provider == "network"
+    with caplog.at_level("INFO", logger="onboard.mappers"):
+        mapper = mapper_for(cfg)
+    assert isinstance(mapper, ExactMapper) and "no network is needed" in caplog.text
+    assert mapper.basis.__class__.__name__ == "CosineBasis"
+    with pytest.raises(ValueError, match="no map networks for the rssi sensor"):
+        NetworkMapper(cfg.grid_geometry, cfg.sensor_for(), "mutual")

@@ -67,6 +67,7 @@ def core_stages(config):
 
     grid = config.grid_geometry
     bearing, fov = config.sensor_for("bearing"), config.sensor_for("fov")
+    rssi = config.sensor_for("rssi")
 
     def filter_setup(sensor, z):
         def setup():
@@ -107,9 +108,11 @@ def core_stages(config):
     return {
         "filter.bearing": (filter_setup(bearing, 123.0), filter_step),
         "filter.fov": (filter_setup(fov, 1), filter_step),
+        "filter.rssi": (filter_setup(rssi, -70.0), filter_step),
         "map.bearing.mutual.exact": (map_setup(bearing, "mutual"), map_step),
         "map.bearing.fisher.exact": (map_setup(bearing, "fisher"), map_step),
         "map.fov.mutual.exact": (map_setup(fov, "mutual"), map_step),
+        "map.rssi.mutual.exact": (map_setup(rssi, "mutual"), map_step),
         "coef.r2": (coef_setup(bearing, "mutual"), lambda inp: inp[0].coefficients(inp[1])),
         "coef.se2": (coef_setup(fov, "mutual"), lambda inp: inp[0].coefficients(inp[1])),
     }
@@ -234,7 +237,7 @@ def cycle_stages(config):
     from onboard.window import WindowedFilter
 
     stages = {}
-    for modality, area_m in itertools.product(("bearing", "fov"), (None, CYCLE_AREA_M)):
+    for modality, area_m in itertools.product(("bearing", "fov", "rssi"), (None, CYCLE_AREA_M)):
 
         def setup(modality=modality, area_m=area_m):
             cfg = dataclasses.replace(

@@ -16,6 +16,10 @@ planning time per replan (map coefficients included).
 - ``outside``: the emitter 30 to 80 m beyond a random edge of the field;
 - ``absent``: no emitter, every reading uniform.
 
+With the RSSI sensor the emitter's transmit power is drawn per search uniformly over the
+prior's range ``[p0_min_dbm, p0_max_dbm]`` (between the filter's levels, as a real one is),
+whatever the scenario.
+
 Each row then adds ``coverage90`` (the fraction of readings after the first 10 s at which the
 truth lies inside the reported 90 % disc; a reading with no disc counts as a miss; null for
 ``absent``), ``p_outside_final_median``, ``p_absent_final_median``, ``outside_by_60s`` and
@@ -52,7 +56,8 @@ ROWS = (("lawnmower", "none"), ("greedy", "exact"), ("ergodic", "exact"), ("ergo
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--searches", type=int, default=50, help="simulated searches per row (50)")
     p.add_argument("--seed", type=int, default=0, help="seed of emitters, starts and noise (0)")
-    p.add_argument("--modality", choices=("bearing", "fov"), help="one modality (default both)")
+    p.add_argument("--modality", choices=("bearing", "fov", "rssi"),
+                   help="one modality (default bearing and fov)")
     p.add_argument("--steps", type=int, default=150, help="budget in 1 s steps at 5 m/s (150)")
     p.add_argument(
         "--metric",
@@ -177,10 +182,20 @@ def scenario(grid, seed: int, index: int):
     return target, random_start(grid, rng)
 
 
+def emitter_power_dbm(sensor, seed: int, index: int) -> float:
+    """The RSSI emitter's transmit power in search ``index``: uniform over the sensor's prior
+    range, the same for every row and scenario."""
+    import numpy as np
+
+    rng = np.random.default_rng([seed, index, 3])
+    return float(rng.uniform(sensor.p0_min_dbm, sensor.p0_max_dbm))
+
+
 def world(name: str, grid, sensor, seed: int, index: int):
     """``(target, start, measure)`` of search ``index`` in scenario ``name``; ``measure`` is
     None when the model's sensor is the truth. Starts (and in-field emitters) are those of
     ``scenario``, whatever the scenario."""
+    import dataclasses
     import math
 
     import numpy as np
@@ -188,8 +203,10 @@ def world(name: str, grid, sensor, seed: int, index: int):
     from onboard.sensors import BearingSensor, FovSensor
 
     target, start = scenario(grid, seed, index)
-    uniform = ((lambda r: float(r.uniform(0.0, 360.0))) if sensor.modality == "bearing"
-               else (lambda r: int(r.integers(2))))  # fmt: skip
+    uniform = {"bearing": lambda r: float(r.uniform(0.0, 360.0)),
+               "fov": lambda r: int(r.integers(2)),
+               "rssi": lambda r: float(r.uniform(sensor.z_min_dbm, sensor.z_max_dbm)),
+               }[sensor.modality]  # fmt: skip
     if name == "outside":
         r = np.random.default_rng([seed, index, 2])
         edge, along, beyond = int(r.integers(4)), r.uniform(0, grid.size_m), r.uniform(30, 80)
@@ -199,6 +216,8 @@ def world(name: str, grid, sensor, seed: int, index: int):
         return (math.nan, math.nan), start, lambda pose, r: uniform(r)
     truth = {"sigma20": BearingSensor(sigma_deg=20.0),
              "fov-mismatch": FovSensor(p_front=0.8, p_side=0.5, p_back=0.2)}.get(name, sensor)
+    if sensor.modality == "rssi":  # the emitter's power, unknown to the filter
+        truth = dataclasses.replace(truth, true_p0_dbm=emitter_power_dbm(sensor, seed, index))
     if name == "outliers10":
         return target, start, lambda pose, r: (uniform(r) if r.random() < 0.1
                                                else truth.sample(pose, target, r))

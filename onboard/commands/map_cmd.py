@@ -13,12 +13,13 @@ HELP = "compute an information map (and its Fourier coefficients) from a belief"
 
 def add_arguments(p):
     p.add_argument("--belief", help="belief .npy, shape (n, n); default: a built-in example")
-    p.add_argument("--modality", choices=["bearing", "fov"], required=True)
+    p.add_argument("--modality", choices=["bearing", "fov", "rssi"], required=True)
     p.add_argument("--metric", choices=["mutual", "fisher"], required=True)
     p.add_argument("--out", required=True, help="output .npy for the map (sums to 1)")
     p.add_argument(
         "--coefficients-out",
-        help="output .npy for the coefficients: bearing real (K+1, K+1) [k1 north, k2 east]; "
+        help="output .npy for the coefficients: bearing and RSSI real (K+1, K+1) [k1 north, "
+        "k2 east]; "
         "FOV complex (2K+1, 2K+1, K) [q+K, l+K, s-1] (docs/commands.md, 'Coefficient layout')",
     )
     p.add_argument("--method", choices=["exact", "network"], default="exact")
@@ -57,7 +58,7 @@ def run(args) -> int:
     from onboard.config import ConfigError, load_config
     from onboard.examples import example_belief
 
-    if args.modality == "fov" and args.metric == "fisher":
+    if args.modality != "bearing" and args.metric == "fisher":
         return _fail(
             "Fisher information is defined for the bearing sensor only (use --metric mutual)"
         )

@@ -74,7 +74,8 @@ def barrier(positions: np.ndarray, lo: float, hi: float, step_m: float):
 
 
 class ErgodicPlanner:
-    """Ergodic MPC for either modality; the basis of the map provider decides R^2 or SE(2)."""
+    """Ergodic MPC for any modality; the basis of the map provider decides R^2 (bearing, RSSI)
+    or SE(2) (FOV)."""
 
     name = "ergodic"
 
@@ -135,7 +136,8 @@ class ErgodicPlanner:
                 raise ValueError("the FOV sensor needs a map provider with an SE(2) basis")
             self._table = radial_table(basis)
         elif not isinstance(basis, CosineBasis):
-            raise ValueError("the bearing sensor needs a map provider with an R^2 cosine basis")
+            raise ValueError(f"the {sensor.modality} sensor needs a map provider with an R^2 "
+                             "cosine basis")
         self.fov = sensor.modality == "fov"
         self.reset()
 

@@ -154,3 +154,34 @@ def test_an_area_of_a_kilometre_is_searched_with_a_grid_that_follows_the_belief(
     text = (tmp_path / "search.md").read_text()
     assert "--area-m 1000 --start centre" in text
     assert (tmp_path / "trajectories_bearing.png").stat().st_size > 1000
+
+
+def test_rssi_rows_exact_and_no_network(capsys):
+    """RSSI flies on exact maps; it has no networks, so its network row is null (a note)."""
+    (table,) = run_json(capsys, "--modality", "rssi", "--rows", "greedy/exact", "--rows",
+                        "ergodic/exact", "--rows", "ergodic/network")
+    assert table["modality"] == "rssi"
+    greedy, ergodic, network = table["rows"]
+    for r in (greedy, ergodic):
+        assert all(isinstance(r[k], float) for k in NUMBERS), r
+    assert network["error_m_median"] is None and network["plan_ms_median"] is None
+
+
+def test_rssi_worlds_draw_the_transmit_power_per_search():
+    import numpy as np
+
+    from onboard.geometry import Grid
+    from onboard.sensors import Pose, RssiSensor
+
+    g, sensor = Grid(), RssiSensor()
+    powers = [es.emitter_power_dbm(sensor, 0, i) for i in range(8)]
+    assert all(sensor.p0_min_dbm <= p <= sensor.p0_max_dbm for p in powers)
+    assert len(set(powers)) == 8 and powers == [es.emitter_power_dbm(sensor, 0, i)
+                                                for i in range(8)]
+    target, start, measure = es.world("nominal", g, sensor, 0, 2)
+    pose = Pose(target[0] + 10.0, target[1])  # 10 m away: 20 dB below the power at 1 m
+    rng = np.random.default_rng(0)
+    z = np.array([measure(pose, rng) for _ in range(4000)])
+    assert z.mean() == pytest.approx(powers[2] - 20.0, abs=0.3)
+    _, _, absent = es.world("absent", g, sensor, 0, 2)
+    assert sensor.z_min_dbm <= absent(start, rng) <= sensor.z_max_dbm

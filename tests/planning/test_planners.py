@@ -8,12 +8,12 @@ import pytest
 from onboard.geometry import Grid, wrap_deg
 from onboard.mappers import ExactMapper
 from onboard.planning import DEFAULT_PLANNER, LawnmowerPlanner, make_planner
-from onboard.sensors import BearingSensor, FovSensor, Pose
+from onboard.sensors import BearingSensor, FovSensor, Pose, RssiSensor
 from onboard.simulate import Kinematics, simulate_search
 from tests.conftest import random_belief
 
 GRID = Grid(size_m=200.0, n=14, headings=36)
-SENSORS = {"bearing": BearingSensor(), "fov": FovSensor()}
+SENSORS = {"bearing": BearingSensor(), "fov": FovSensor(), "rssi": RssiSensor()}
 KIN = Kinematics()
 
 
@@ -84,7 +84,7 @@ def test_ergodic_plan_respects_limits_and_field(modality, turn, rng):
                 assert abs(wrap_deg(math.degrees(b - a))) <= turn + 1e-6
 
 
-@pytest.mark.parametrize("modality", ["bearing", "fov"])
+@pytest.mark.parametrize("modality", ["bearing", "fov", "rssi"])
 def test_ergodic_in_the_loop_stays_in_field_and_uses_any_provider(modality, rng):
     sensor = SENSORS[modality]
     maps = FixedMaps(ExactMapper(GRID, sensor, "mutual"), random_belief(rng, GRID.n, "peaked"))
@@ -167,3 +167,18 @@ def test_factory_and_defaults():
         make_planner("spiral", GRID, SENSORS["fov"])
     with pytest.raises(ValueError, match="map provider"):
         make_planner("ergodic", GRID, SENSORS["fov"])
+
+
+@pytest.mark.parametrize("name", ["greedy", "ergodic", "lawnmower"])
+def test_every_planner_flies_an_rssi_search(name):
+    """RSSI: the R^2 basis, no heading; each planner flies full steps inside the field and the
+    closed-world filter (with its transmit-power hypotheses) closes in on the emitter."""
+    sensor = RssiSensor(true_p0_dbm=-40.0)
+    mapper = ExactMapper(GRID, sensor, "mutual")
+    planner = make_planner(name, GRID, sensor, mapper, **({"max_fun": 10} if name == "ergodic"
+                                                          else {}))
+    res = simulate_search(GRID, sensor, planner, (120.0, 70.0), Pose(20.0, 20.0, 0.0), 40,
+                          np.random.default_rng(2), replan_every=planner.replan_every)
+    pos = np.array([[p.north_m, p.east_m] for p in res.poses])
+    assert pos.min() >= 0.0 and pos.max() <= GRID.size_m
+    assert res.errors_m()[-1] < res.errors_m()[0]
