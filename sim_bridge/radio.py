@@ -4,6 +4,8 @@ The payload measures from the vehicle's *true* pose (not the EKF's) with the sam
 objects the service uses (``onboard.sensors``):
 
 - bearing: ``BearingSensor.sample`` gives the bearing in degrees;
+- RSSI: ``RssiSensor.sample`` gives the received strength in dBm, the emitter transmitting the
+  sensor's ``simulated_p0_dbm`` (its ``true_p0_dbm``, or the middle of the prior range);
 - FOV: ``FovSensor.sample`` draws ``z`` with exactly the configured 0.9 / 0.5 / 0.1
   probabilities, and ``FovStrengthModel`` then turns ``z`` into forward/aft strengths in dBm
   whose order is ``z`` (forward > aft iff ``z = 1``), so ``measurement_from_strengths`` on the
@@ -33,11 +35,12 @@ from onboard.radio.wire import (
     BearingReading,
     FovReading,
     Reading,
+    RssiReading,
     check_channel,
     debug_vect_fields,
     encode_json,
 )
-from onboard.sensors import BearingSensor, FovSensor, Pose, Sensor
+from onboard.sensors import BearingSensor, FovSensor, Pose, RssiSensor, Sensor
 from sim_bridge.faults import RadioImpairment, garbage_radio_datagram
 from sim_bridge.links import loopback_sender
 from sim_bridge.mav import Encoder, mavlink
@@ -222,6 +225,13 @@ class RadioPayload:
             elif corrupt == "outlier":
                 z = float(self._rng.uniform(0.0, 360.0))
             return BearingReading(time_boot_ms, z, emitter.channel)
+        if isinstance(self.sensor, RssiSensor):
+            z = self.sensor.sample(pose, target, self._rng)
+            if corrupt == "nan":
+                z = math.nan
+            elif corrupt == "outlier":
+                z = float(self._rng.uniform(self.sensor.z_min_dbm, self.sensor.z_max_dbm))
+            return RssiReading(time_boot_ms, z, emitter.channel)
         assert isinstance(self.sensor, FovSensor)
         z = self.sensor.sample(pose, target, self._rng)
         self.last_z = z

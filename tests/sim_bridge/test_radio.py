@@ -9,8 +9,8 @@ import pytest
 from conftest import Client, tcp_url
 
 from onboard.geometry import GeoOrigin, wrap_deg
-from onboard.radio.wire import PAYLOAD_COMPONENT_ID, FovReading, decode_json
-from onboard.sensors import BearingSensor, FovSensor
+from onboard.radio.wire import PAYLOAD_COMPONENT_ID, FovReading, RssiReading, decode_json
+from onboard.sensors import BearingSensor, FovSensor, RssiSensor
 from sim_bridge.bridge import RadioConfig
 from sim_bridge.faults import RadioFaultConfig, RadioImpairment
 from sim_bridge.mav import mavlink
@@ -37,6 +37,19 @@ def test_bearing_readings_match_sensor_model():
     assert abs(err.std() - 10.0) < 0.6
     assert np.all((z >= 0) & (z < 360))
 
+
+
+def test_rssi_readings_match_sensor_model():
+    sensor = RssiSensor(true_p0_dbm=-30.0)
+    p = payload(sensor)
+    n = 4000
+    readings = [p.measure(i, 0.0, 20.0, 40.0, 0.0) for i in range(n)]
+    assert all(isinstance(r, RssiReading) and r.channel == 0 for r in readings)
+    z = np.array([r.rssi_dbm for r in readings])
+    mean = -30.0 - 20.0 * math.log10(100.0)  # 100 m from the emitter at (100, 100)
+    assert abs(z.mean() - mean) < 4.5 * 4.0 / math.sqrt(n)
+    assert abs(z.std() - 4.0) < 0.3
+    assert np.all((z >= sensor.z_min_dbm) & (z <= sensor.z_max_dbm))
 
 @pytest.mark.parametrize(("yaw_deg", "p_expected"), [(0.0, 0.9), (90.0, 0.5), (180.0, 0.1)],
                          ids=["front", "side", "back"])
