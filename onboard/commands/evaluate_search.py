@@ -63,7 +63,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "--metric",
         default="mutual",
         choices=("mutual", "fisher"),
-        help="information map for the bearing sensor (FOV: always mutual)",
+        help="information map for the bearing sensor (FOV, RSSI: always mutual)",
     )
     p.add_argument("--processes", type=int, default=2, help="worker processes (2)")
     p.add_argument("--config", help="YAML configuration (field, grid, sensors, maps.symmetry)")
