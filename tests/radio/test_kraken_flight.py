@@ -28,9 +28,10 @@ def test_two_emitters_through_an_emulated_krakensdr_and_the_replay(tmp_path):
     radio = BridgeRadio(sensor=BearingSensor(), rate_hz=2.0, output="kraken",
                         kraken=KrakenEmulatorConfig(http=("127.0.0.1", 0),
                                                     array_offset_deg=OFFSET_DEG))  # fmt: skip
-    bridge = make_bridge(None, start=False, emitter=emitters[0], more_emitters=(emitters[1],),
+    bridge = make_bridge(None, speedup=5.0, start=False, emitter=emitters[0],
+                         more_emitters=(emitters[1],),
                          radio=radio)  # fmt: skip
-    inputs = [{"kind": "kraken_http", "url": bridge.radio_out.url, "period_s": 0.02,
+    inputs = [{"kind": "kraken_http", "url": bridge.radio_out.url, "period_s": 0.05,
                "clock": "utc", "array_offset_deg": OFFSET_DEG}]
     config = service_config(bridge, None, tmp_path, radio={"inputs": inputs,
                                                            "channel": SEARCHED[2]})
