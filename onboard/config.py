@@ -152,7 +152,10 @@ class MavlinkConfig:
     """``connection``: a pymavlink connection string (tcp:HOST:PORT, udpin:..., /dev/ttyX,...)."""
 
     connection: str = "tcp:127.0.0.1:5760"
-    system_id: int = 1  # the vehicle's; our component id is 191 (onboard computer)
+    system_id: int = 1  # the vehicle's
+    # Ours: 191 (MAV_COMP_ID_ONBOARD_COMPUTER) unless another program on the companion (mavros,
+    # say) already uses it; 192-194 are the other onboard-computer ids.
+    component_id: int = 191
     # The vehicle is system_id's autopilot (component 1) and no other: other systems'
     # heartbeats, positions and readings are ignored and counted. true: the first autopilot
     # heard is the vehicle, whatever its id (logged as a warning).
@@ -166,15 +169,15 @@ class MavlinkConfig:
         _positive(self, "heartbeat_hz", "position_hz", "attitude_hz")
         if not 1 <= self.system_id <= 255:
             raise ValueError(f"system_id must be in [1, 255], got {self.system_id!r}")
-
-
-INPUT_KINDS = ("kraken_http", "kraken_post", "json_udp", "named_value_float")
+        if not 2 <= self.component_id <= 255:
+            raise ValueError(f"component_id must be in [2, 255] (1 is the autopilot's), got "
+                             f"{self.component_id!r}")
 
 
 @dataclass(frozen=True)
 class RadioInput:
     """One front end (docs/radios.md): ``kind`` says which format, the rest how to reach it and
-    how to read it. Keys a kind does not use must keep their defaults."""
+    how to read it. A key that its kind does not use is refused."""
 
     kind: Literal["kraken_http", "kraken_post", "json_udp", "named_value_float"]
     url: str = ""  # kraken_http: the page to poll, e.g. http://127.0.0.1:8081/DOA_value.html
@@ -190,6 +193,13 @@ class RadioInput:
     quantity: Literal["rssi_dbm", "bearing_deg", "relative_bearing_deg"] = "rssi_dbm"
 
     def __post_init__(self):
+        kraken = {"array_offset_deg", "min_confidence", "min_power_db"}
+        uses = {"kraken_http": {"url", "period_s"} | kraken, "kraken_post": {"listen"} | kraken,
+                "json_udp": {"listen"}, "named_value_float": {"name", "quantity"}}[self.kind]
+        for f in dataclasses.fields(self):
+            if f.name not in uses | {"kind", "clock", "clock_offset_ms", "channel"} and (
+                    getattr(self, f.name) != f.default):
+                raise ValueError(f"a {self.kind} input does not use {f.name}")
         need = {"kraken_http": "url", "kraken_post": "listen", "json_udp": "listen",
                 "named_value_float": "name"}[self.kind]
         if not getattr(self, need):

@@ -42,6 +42,7 @@ class Conditions:
     # The vehicle's own state is believable (not far outside the search area, say).
     plausible: bool = True
     planner_ok: bool = True  # the planner is not failing plan after plan
+    paused: bool = False  # the operator paused the search (a command to the service)
 
     def blockers(self) -> list[str]:
         out = []
@@ -58,6 +59,8 @@ class Conditions:
             out.append("vehicle far outside the field")
         if not self.planner_ok:
             out.append("planner failing")
+        if self.paused:
+            out.append("paused by the operator")
         return out
 
 

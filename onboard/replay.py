@@ -112,7 +112,7 @@ def replay(
     files = [Path(p) for p in paths]
     result = ReplayResult(pipeline, files)
     drive(pipeline, tlog_events(files, realtime, max_sleep_s),
-          after=_Recorder(result, (config.mavlink.system_id, 191)))
+          after=_Recorder(result, (config.mavlink.system_id, config.mavlink.component_id)))
     return result
 
 

@@ -32,7 +32,7 @@ from onboard.mavlink import signing
 from onboard.mavlink.codec import mavlink
 from onboard.mavlink.link import MavlinkLink
 from onboard.mavlink.tlog import TlogWriter
-from onboard.pipeline import Pipeline, timed_plan
+from onboard.pipeline import Pipeline, params, timed_plan
 from onboard.pipeline.plans import PlannerCache
 from onboard.radio import inputs as radio_inputs
 from onboard.radio.udp import UdpRadioSource
@@ -127,9 +127,17 @@ class Service:
     """
 
     def __init__(self, config: Config, log_dir: str | Path | None = None, resume: bool = True):
-        self.config = config
         self.log_dir = Path(log_dir or config.logging.log_dir) / config.mission_id
         self.log_dir.mkdir(parents=True, exist_ok=True)
+        # Parameters a ground station set in an earlier run of the mission, on top of the file.
+        self._saved_params = params.load_saved(self.log_dir)
+        config, skipped = params.apply_saved(config, self._saved_params)
+        for reason in skipped:
+            log.warning("a saved parameter is not applied: %s", reason)
+        if self._saved_params:
+            log.info("parameters set from the ground station: %s (%s)", self._saved_params,
+                     self.log_dir / params.SAVED)  # fmt: skip
+        self.config = config
         # The configuration flown, beside the tlog: ``onboard replay`` reads it by default.
         plain = json.loads(json.dumps(asdict(config)))  # tuples as lists, for safe_dump
         (self.log_dir / "config.yaml").write_text(yaml.safe_dump(plain, sort_keys=False))
@@ -155,6 +163,7 @@ class Service:
                 config.mavlink.connection,
                 on_message=lambda msg, t: self._put(("mav", msg, t)),
                 source_system=config.mavlink.system_id,
+                source_component=config.mavlink.component_id,
                 heartbeat_hz=config.mavlink.heartbeat_hz,
                 setup=self._signing_setup(),
             )
@@ -174,6 +183,8 @@ class Service:
             config, send=self._send, tlog=self.tlog,
             plan_submit=lambda b, p, size: self._planning.submit(_plan_in_worker, b, p, size),
         )  # fmt: skip
+        self.pipeline.params.changed = dict(self._saved_params)
+        self.pipeline.params.persist = lambda values: params.save(self.log_dir, values)
         if not resume and (self.log_dir / checkpoint.NAME).exists():
             aside = checkpoint.set_aside(self.log_dir / checkpoint.NAME, "fresh")
             log.info("fresh start: previous checkpoint renamed to %s", aside.name)

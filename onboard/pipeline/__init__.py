@@ -31,11 +31,13 @@ from onboard.belief import Estimate
 from onboard.config import Config
 from onboard.engagement import State
 from onboard.mavlink.codec import is_bad_signature, mavlink
+from onboard.pipeline import commands
 from onboard.pipeline.authority import Authority
 from onboard.pipeline.commanding import Commander
 from onboard.pipeline.feedback import Feedback
 from onboard.pipeline.ingest import Ingest, Measurement
 from onboard.pipeline.output import Output
+from onboard.pipeline.params import Param, ParamServer
 from onboard.pipeline.plans import TARGET_LEAD_S, Plans, timed_plan
 from onboard.pipeline.telemetry import MISSING_GRACE_S, TelemetryRequests
 from onboard.planning.base import Planner
@@ -69,7 +71,7 @@ class Pipeline:
                                       future_ms=int(config.radio.future_s * 1000),
                                       system_id=None if m.any_system else m.system_id,
                                       max_speed_mps=config.safety.max_speed_mps)  # fmt: skip
-        self.out = Output(config.mavlink.system_id, send)
+        self.out = Output(config.mavlink.system_id, send, config.mavlink.component_id)
         self.ingest = Ingest(config, self.vehicle, self.out.mav, self.rejects)
         self.plans = Plans(config, planner, plan_submit, self.rejects)
         self.authority = Authority(config, self.vehicle, self.out.statustext,
@@ -77,6 +79,23 @@ class Pipeline:
         self.commander = Commander(config, self.vehicle, self.authority, self.plans, self.out)
         self.telemetry = TelemetryRequests(config, self.vehicle, self.out)
         self.feedback = Feedback(config, self.out)
+        self.params = ParamServer(lambda: self.config, apply=self._reconfigure,
+                                  engaged=lambda: self.engagement.commanding,
+                                  emit=self.out.emit, mav=self.out.mav,
+                                  say=self.out.statustext)  # fmt: skip
+
+    def _reconfigure(self, config: Config, param: Param) -> None:
+        """A parameter that applies now: every part reads the new configuration from here on."""
+        self.config = config
+        for part in (self.ingest, self.plans, self.authority, self.commander, self.telemetry,
+                     self.feedback):
+            part.config = config
+        if param.key == "radio.channel":
+            channel = config.radio.channel
+            if channel is None:  # the first heard from now on, this one until then
+                self.ingest._auto_select = not self.ingest.applied
+            else:
+                self.ingest.select(channel)
 
     # -- inputs ----------------------------------------------------------------------------
 
@@ -95,7 +114,11 @@ class Pipeline:
         if kind == "NAMED_VALUE_FLOAT" and msg.get_srcComponent() != self.out.mav.srcComponent:
             self.ingest.named_value(msg)
         if kind in ("COMMAND_LONG", "COMMAND_INT") and self._for_us(msg):
-            self._unsupported(msg)
+            self._command(msg)
+            return
+        if kind.startswith("PARAM_") and self._for_us(msg, any_component=(
+                kind == "PARAM_REQUEST_LIST")):
+            self.params.handle(msg)
             return
         foreign = self.vehicle.foreign
         if not self.vehicle.is_autopilot(msg):
@@ -121,17 +144,21 @@ class Pipeline:
         if understood == "GLOBAL_POSITION_INT":
             self.ingest.retry_pending()
 
-    def _for_us(self, msg) -> bool:
-        return (msg.target_system, msg.target_component) == (
-            self.out.mav.srcSystem, self.out.mav.srcComponent)
+    def _for_us(self, msg, any_component: bool = False) -> bool:
+        """Addressed to this component (or to every component, where ``any_component``)."""
+        target = getattr(msg, "target_system", None), getattr(msg, "target_component", None)
+        ours = self.out.mav.srcSystem, self.out.mav.srcComponent
+        return target == ours or (any_component and target in (
+            (ours[0], mavlink.MAV_COMP_ID_ALL), (0, mavlink.MAV_COMP_ID_ALL)))
 
-    def _unsupported(self, msg) -> None:
-        """The service takes no commands yet: every one addressed to it is answered, so that a
+    def _command(self, msg) -> None:
+        """A command to the service (``onboard.pipeline.commands``), always answered, so that a
         ground station does not wait or retry."""
-        self.rejects["mavlink.command_unsupported"] += 1
+        result = commands.handle(self, msg)
+        if result == mavlink.MAV_RESULT_UNSUPPORTED:
+            self.rejects["mavlink.command_unsupported"] += 1
         self.out.emit(self.out.mav.command_ack_encode(
-            msg.command, mavlink.MAV_RESULT_UNSUPPORTED, 0, 0, msg.get_srcSystem(),
-            msg.get_srcComponent()))  # fmt: skip
+            msg.command, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent()))
 
     def _clock_reset(self) -> None:
         """The autopilot's clock moved for good (it rebooted, or jumped): the pose history is

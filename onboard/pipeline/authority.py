@@ -34,6 +34,19 @@ class Authority:
         self._blockers_said: tuple[str, ...] = ()
         self._last_reason = ""
         self._next_reminder_ms: int | None = None
+        self.paused = False  # by the operator's command, until the start command
+
+    def pause(self) -> None:
+        """The operator pauses the search: the service stops commanding (disengages) and does
+        not engage until ``start``."""
+        self.paused = True
+
+    def start(self) -> None:
+        """The operator starts (or resumes) the search: the command is the operator's consent,
+        so a disengaged service needs no re-selection of the guided mode to engage again."""
+        self.paused = False
+        if self.engagement.state == State.DISENGAGED:
+            self.engagement.latch_cleared = True
 
     def conditions(self, local_s: float) -> Conditions:
         st = self.vehicle.status
@@ -52,6 +65,7 @@ class Authority:
             health=self.vehicle.health_problems(local_s, safety.health_timeout_s * 1000),
             plausible=self._near_the_field(),
             planner_ok=self._planner_ok(),
+            paused=self.paused,
         )
 
     def _near_the_field(self) -> bool:

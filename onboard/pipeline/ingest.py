@@ -102,6 +102,12 @@ class Ingest:
         self._auto_select = False
         self.belief  # noqa: B018
 
+    def reset(self, channel: int) -> None:
+        """``channel``'s belief back to the prior (on the configured area)."""
+        if channel in self.beliefs:
+            self.beliefs[channel] = self._new_belief()
+            log.info("channel %d: belief reset to the prior", channel)
+
     def _belief_for(self, channel: int) -> WindowedFilter | None:
         """The belief a reading on ``channel`` updates; None when no more channels fit."""
         if self._auto_select:

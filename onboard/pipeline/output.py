@@ -12,9 +12,9 @@ class Output:
     """Encodes as the service's component and hands messages to ``send`` (the link's queue;
     None sends nothing, as in a replay). Everything the pipeline emits goes through here."""
 
-    def __init__(self, system_id: int, send: Callable[..., None] | None):
-        self.mav = mavlink.MAVLink(None, srcSystem=system_id,
-                                   srcComponent=mavlink.MAV_COMP_ID_ONBOARD_COMPUTER)  # fmt: skip
+    def __init__(self, system_id: int, send: Callable[..., None] | None,
+                 component_id: int = mavlink.MAV_COMP_ID_ONBOARD_COMPUTER):
+        self.mav = mavlink.MAVLink(None, srcSystem=system_id, srcComponent=component_id)
         self._send = send
 
     def emit(self, msg) -> None:
