@@ -111,8 +111,10 @@ class Pipeline:
         if kind == "DEBUG_VECT":
             self.ingest.debug_vect(msg)
             return
-        if kind == "NAMED_VALUE_FLOAT" and msg.get_srcComponent() != self.out.mav.srcComponent:
-            self.ingest.named_value(msg)
+        if kind == "NAMED_VALUE_FLOAT":  # a reading where an input names it; nothing else
+            if msg.get_srcComponent() != self.out.mav.srcComponent:
+                self.ingest.named_value(msg)
+            return
         if kind in ("COMMAND_LONG", "COMMAND_INT") and self._for_us(msg):
             self._command(msg)
             return

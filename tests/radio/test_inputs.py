@@ -6,6 +6,7 @@ import json
 import math
 import os
 
+import numpy as np
 import pytest
 
 os.environ["MAVLINK20"] = "1"
@@ -223,3 +224,25 @@ def test_a_kraken_line_becomes_a_bearing_from_north_at_its_own_time():
     assert f.p.rejects["kraken_http.low_confidence"] == 1
     f.p.on_radio(0, b"<doa><bearing>1</bearing></doa>\n\xff\xfe", 1004.2)
     assert f.p.rejects["kraken_http.not_csv"] == 2 and len(f.p.measurements) == 1
+
+
+def test_received_strength_from_a_lua_script_narrows_the_belief():
+    from onboard.sensors import Pose
+
+    cfg = build(Config, {"sensor": {"modality": "rssi"}, "radio": {"inputs": [
+        {"kind": "named_value_float", "name": "RSSI", "quantity": "rssi_dbm"}]}})
+    f = Flight(cfg)
+    f.fly(0, 9000)
+    sensor = cfg.sensor_for()
+    rng = np.random.default_rng(3)
+    lua = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    for k in range(40):
+        t = 4500 + 100 * k  # within the 5 s of poses behind the newest
+        north, east, yaw = f.pose(t)
+        z = sensor.sample(Pose(north, east, yaw), (150.0, 60.0), rng)
+        f.p.on_mavlink(real(lua.named_value_float_encode(t, b"RSSI", z), lua), 1000 + t / 1000)
+    f.p.on_datagram(datagram(time_boot_ms=8000, rssi_dbm=float("nan")), 1009.2)
+    f.p.on_datagram(datagram(time_boot_ms=8000, bearing_deg=1.0), 1009.2)
+    assert f.p.applied == 40
+    assert f.p.rejects["reading.out_of_range"] == 1 and f.p.rejects["reading.wrong_modality"] == 1
+    assert f.p.estimate().entropy_nats < f.p.ingest._new_belief().estimate().entropy_nats - 1.0
