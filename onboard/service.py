@@ -27,6 +27,7 @@ import yaml
 
 from onboard import checkpoint
 from onboard.config import Config
+from onboard.geo_export import MissionView, export
 from onboard.loop import LiveEvents, drive
 from onboard.mavlink import signing
 from onboard.mavlink.codec import mavlink
@@ -56,6 +57,9 @@ def build_planner(config: Config, mapper):
         name = planning.DEFAULT_PLANNER[config.sensor.modality]
     return planning.make_planner(name, config.grid_geometry, config.sensor_for(), mapper)
 
+
+# Wall seconds between writes of the mission's mission.kml and mission.geojson.
+EXPORT_PERIOD_S = 10.0
 
 _WORKER: dict = {}
 
@@ -200,6 +204,8 @@ class Service:
             )
             log.info("radio input: udp %s:%d", *self.radio.address)
         self.sources: list = []  # the front ends' threads, started with the link
+        self._next_export_s = -np.inf
+        self._export_failed = False
 
     def _start_inputs(self) -> None:
         """A thread for each front end of ``radio.inputs`` that needs one; an input that cannot
@@ -261,6 +267,20 @@ class Service:
             self._take_link_rejects()
             self.checkpointer.maybe(time.monotonic(), self.pipeline, self._signing_timestamp())
             self._report_disk_faults()
+            self._maybe_export(time.monotonic())
+
+    def _maybe_export(self, now_s: float, force: bool = False) -> None:
+        """The mission on a map (``onboard.geo_export``) in its folder, every
+        ``EXPORT_PERIOD_S`` of wall time and at the end; a disk that refuses is logged once."""
+        if not force and now_s < self._next_export_s:
+            return
+        self._next_export_s = now_s + EXPORT_PERIOD_S
+        try:
+            export(MissionView.of(self.pipeline), self.log_dir)
+        except OSError as e:
+            if not self._export_failed:
+                log.error("mission.kml / mission.geojson not written: %s", e)
+            self._export_failed = True
 
     def _take_link_rejects(self) -> None:
         """What the link thread could not parse or verify it counts instead of queueing; the
@@ -311,6 +331,7 @@ class Service:
             if self.tlog is not None:
                 self.tlog.close()
             self.checkpointer.write(p, self._signing_timestamp())
+            self._maybe_export(time.monotonic(), force=True)
             summary = self.summary()
             np.save(self.log_dir / "belief.npy", self.pipeline.filter.belief)
             (self.log_dir / "summary.json").write_text(json.dumps(summary, indent=1))

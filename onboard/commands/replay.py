@@ -26,6 +26,9 @@ def add_arguments(p):
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     p.add_argument("--report", metavar="DIR", help="write PNG plots and summary.md here")
     p.add_argument("--realtime", action="store_true", help="pace by the logged times")
+    p.add_argument("--export", metavar="DIR",
+                   help="write DIR/mission.kml and DIR/mission.geojson (estimate, 50/90 %% "
+                        "credible regions, track)")
     p.add_argument("--emitter-ned", type=_ne, metavar="N,E",
                    help="the true emitter (north, east from the field corner, m): adds the error")
 
@@ -56,6 +59,11 @@ def run(args) -> int:
               f"({result.bad_data} undecodable): not a telemetry log", file=sys.stderr)
         return 2
     summary = result.summary(args.emitter_ned)
+    if args.export:
+        from onboard.geo_export import MissionView, export
+
+        for path in export(MissionView.of(result.pipeline), args.export):
+            log.info("wrote %s", path)
     if args.report:
         for path in write_report(result, args.report, args.emitter_ned):
             log.info("wrote %s", path)

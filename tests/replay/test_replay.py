@@ -136,7 +136,6 @@ def test_replay_accepts_a_mavproxy_tlog(tmp_path):
     assert live["measurements"] >= 20, live
     config = load_config(tmp_path / "proxied" / "config.yaml")
     r = replay([proxy_log], config)
-    e = r.pipeline.estimate()
     # MAVProxy saw the same stream from the bridge (in practice the estimates agree exactly).
     # It joined and left the link at other moments than the service: the readings are compared
     # where both were listening.
@@ -145,5 +144,31 @@ def test_replay_accepts_a_mavproxy_tlog(tmp_path):
     lo, hi = max(live_ms[0], replay_ms[0]), min(live_ms[-1], replay_ms[-1])
     both = [sum(lo <= t <= hi for t in ms) for ms in (live_ms, replay_ms)]
     assert hi - lo >= 15_000 and abs(both[0] - both[1]) <= 1, (lo, hi, both)
-    assert np.hypot(e.mean_north_m - live["estimate_ned"][0],
-                    e.mean_east_m - live["estimate_ned"][1]) < 3.0  # fmt: skip
+    # The estimates after the last reading both applied: the log goes on past the service's
+    # stop for as long as the bridge took to stop (a second of wall time is 10 s of flight).
+    last = max(t for t in live_ms if lo <= t <= hi and t in set(replay_ms))
+    (a,) = [m.estimate for m in service.pipeline.measurements if m.time_boot_ms == last]
+    (b,) = [m.estimate for m in r.pipeline.measurements if m.time_boot_ms == last]
+    assert np.hypot(a.mean_north_m - b.mean_north_m, a.mean_east_m - b.mean_east_m) < 3.0
+
+
+def test_the_mission_is_on_a_map_in_its_folder_and_from_the_replay(flight, tmp_path):
+    import math
+    import xml.etree.ElementTree as ET
+
+    from onboard.geo_export import KML_NS
+
+    origin = load_config(config_beside(flight["tlog"])).field.origin
+    n, e = flight["summary"]["estimate_ned"]
+    for folder in (flight["dir"], tmp_path / "export"):
+        if folder != flight["dir"]:
+            assert onboard_main(["replay", str(flight["tlog"]), "--export", str(folder)]) == 0
+        doc = json.loads((folder / "mission.geojson").read_text())
+        (est,) = [f for f in doc["features"] if f["properties"]["role"] == "estimate"]
+        lon, lat = est["geometry"]["coordinates"]
+        got_n, got_e, _ = origin.geodetic_to_ned(lat, lon)
+        assert math.hypot(got_n - n, got_e - e) < 0.1
+        track = [f for f in doc["features"] if f["properties"]["role"] == "track"]
+        assert len(track[0]["geometry"]["coordinates"]) == flight["summary"]["measurements"]
+        root = ET.parse(folder / "mission.kml").getroot()
+        assert root.tag == f"{{{KML_NS}}}kml" and root.findall(f".//{{{KML_NS}}}Polygon")
