@@ -322,6 +322,21 @@ class LoggingConfig:
 
 
 @dataclass(frozen=True)
+class WebConfig:
+    """The live view (docs/gcs.md#the-live-view): ``listen`` HOST:PORT (empty: none). It binds
+    to loopback unless told otherwise: reach it through an SSH tunnel, or name the companion's
+    own address on a trusted network."""
+
+    listen: str = "127.0.0.1:8090"
+
+    def __post_init__(self):
+        if self.listen:
+            from onboard.radio.udp import parse_host_port
+
+            parse_host_port(self.listen)
+
+
+@dataclass(frozen=True)
 class Config:
     field: FieldConfig = dataclasses.field(default_factory=FieldConfig)
     grid: GridConfig = dataclasses.field(default_factory=GridConfig)
@@ -337,6 +352,7 @@ class Config:
     safety: SafetyConfig = dataclasses.field(default_factory=SafetyConfig)
     autonomy: AutonomyConfig = dataclasses.field(default_factory=AutonomyConfig)
     logging: LoggingConfig = dataclasses.field(default_factory=LoggingConfig)
+    web: WebConfig = dataclasses.field(default_factory=WebConfig)
     mission_id: str = "default"
 
     def __post_init__(self):

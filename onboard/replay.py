@@ -105,14 +105,24 @@ def replay(
     config: Config,
     realtime: bool = False,
     max_sleep_s: float = 5.0,
+    view=None,
 ) -> ReplayResult:
     """Run the pipeline over one or more tlogs, in the order given (a resumed flight's files
-    in sequence); ``realtime`` paces the messages by their logged times (gaps capped)."""
+    in sequence); ``realtime`` paces the messages by their logged times (gaps capped);
+    ``view`` (a ``LiveView``) is shown the pipeline once a second of log time."""
     pipeline = Pipeline(config)  # nothing to send to: what it would send is dropped
     files = [Path(p) for p in paths]
     result = ReplayResult(pipeline, files)
-    drive(pipeline, tlog_events(files, realtime, max_sleep_s),
-          after=_Recorder(result, (config.mavlink.system_id, config.mavlink.component_id)))
+    recorder = _Recorder(result, (config.mavlink.system_id, config.mavlink.component_id))
+
+    def after(kind: str, payload, t: float) -> None:
+        recorder(kind, payload, t)
+        if view is not None and kind == "tick":
+            view.publish(pipeline, t, source="replay")
+
+    drive(pipeline, tlog_events(files, realtime, max_sleep_s), after=after)
+    if view is not None:
+        view.publish(pipeline, math.inf, source="replay", force=True)
     return result
 
 

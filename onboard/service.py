@@ -37,6 +37,7 @@ from onboard.pipeline import Pipeline, params, timed_plan
 from onboard.pipeline.plans import PlannerCache
 from onboard.radio import inputs as radio_inputs
 from onboard.radio.udp import UdpRadioSource
+from onboard.webview import LiveView
 
 log = logging.getLogger("onboard.service")
 
@@ -206,6 +207,13 @@ class Service:
         self.sources: list = []  # the front ends' threads, started with the link
         self._next_export_s = -np.inf
         self._export_failed = False
+        self.view = None
+        if config.web.listen:
+            try:
+                self.view = LiveView(config.web.listen)
+                log.info("live view: %s", self.view.url)
+            except OSError as e:  # its port taken: the search flies without it
+                log.error("live view on %s did not start: %s", config.web.listen, e)
 
     def _start_inputs(self) -> None:
         """A thread for each front end of ``radio.inputs`` that needs one; an input that cannot
@@ -268,6 +276,15 @@ class Service:
             self.checkpointer.maybe(time.monotonic(), self.pipeline, self._signing_timestamp())
             self._report_disk_faults()
             self._maybe_export(time.monotonic())
+            self._publish(time.monotonic())
+
+    def _publish(self, now_s: float, force: bool = False) -> None:
+        if self.view is None:
+            return
+        try:
+            self.view.publish(self.pipeline, now_s, force=force)
+        except ValueError as e:  # a number JSON cannot carry: say it, keep flying
+            log.warning("live view not updated: %s", e)
 
     def _maybe_export(self, now_s: float, force: bool = False) -> None:
         """The mission on a map (``onboard.geo_export``) in its folder, every
@@ -311,6 +328,8 @@ class Service:
         if self.radio is not None:
             self.radio.start()
         self._start_inputs()
+        if self.view is not None:
+            self.view.start()
         deadline = None if duration_s is None else time.monotonic() + duration_s
         p = self.pipeline
         try:
@@ -321,6 +340,8 @@ class Service:
                 self.radio.stop()
             for source in self.sources:
                 source.stop()
+            if self.view is not None:
+                self.view.stop()
             self.link.join(timeout=2)
             self._take_link_rejects()
             try:

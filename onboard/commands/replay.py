@@ -26,6 +26,9 @@ def add_arguments(p):
     p.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     p.add_argument("--report", metavar="DIR", help="write PNG plots and summary.md here")
     p.add_argument("--realtime", action="store_true", help="pace by the logged times")
+    p.add_argument("--serve", metavar="HOST:PORT", nargs="?", const="127.0.0.1:8090",
+                   help="show the replay on the live view's page (default 127.0.0.1:8090), "
+                        "paced by the logged times, and keep serving it until Ctrl-C")
     p.add_argument("--export", metavar="DIR",
                    help="write DIR/mission.kml and DIR/mission.geojson (estimate, 50/90 %% "
                         "credible regions, track)")
@@ -36,6 +39,7 @@ def add_arguments(p):
 def run(args) -> int:
     import json
     import logging
+    import time
 
     from onboard.config import ConfigError, load_config
     from onboard.replay import config_beside, replay, write_report
@@ -49,8 +53,18 @@ def run(args) -> int:
         return 2
     log.info("replaying %d log(s) with %s", len(args.logs),
              f"configuration {config_path}" if config_path else "the built-in configuration")
+    view = None
+    if args.serve:
+        from onboard.webview import LiveView
+
+        try:
+            view = LiveView(args.serve).start()
+        except (OSError, ValueError) as e:
+            print(f"onboard replay: error: cannot serve on {args.serve}: {e}", file=sys.stderr)
+            return 2
+        print(f"live view: {view.url}", file=sys.stderr, flush=True)
     try:
-        result = replay(args.logs, config, realtime=args.realtime)
+        result = replay(args.logs, config, realtime=args.realtime or view is not None, view=view)
     except (FileNotFoundError, OSError) as e:
         print(f"onboard replay: error: {e}", file=sys.stderr)
         return 2
@@ -78,4 +92,14 @@ def run(args) -> int:
             + (f", {flight:.0f} s after engagement" if flight is not None else "")
             + f"; rejects {summary['rejects'] or 'none'}"
         )
+    if view is not None:
+        print(f"the replay has ended; still serving {view.url} (Ctrl-C stops)",
+              file=sys.stderr, flush=True)
+        try:
+            while True:
+                time.sleep(3600)
+        except KeyboardInterrupt:
+            pass
+        finally:
+            view.stop()
     return 0
