@@ -275,7 +275,9 @@ class HistogramFilter:
     (module docstring). ``log_joint`` has shape ``(variants, points)``: a row per noise level
     and sensor hypothesis (``variants``, level-major), a column per place, the field's squares
     (``subdivision`` a cell side, row-major over the field) then the outside points;
-    ``log_absent`` is the absent hypothesis. Together they log-sum-exp to zero."""
+    ``log_absent`` is the absent hypothesis. Together they log-sum-exp to zero. ``levels``:
+    the noise levels; ``hypotheses``: how many sensor hypotheses each level carries;
+    ``variants``: the sensor of each row."""
 
     def __init__(
         self,

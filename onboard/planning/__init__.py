@@ -20,8 +20,9 @@ PLANNERS = {
 # Best measured median time to a 10 m 90 % radius, `onboard evaluate-search --searches 50
 # --seed 0` (150 s budget; reports/search/search.md): bearing ergodic 20 s with exact and 19.5 s
 # with (D4-averaged) network maps, vs greedy 21 s and lawnmower 46.5 s; FOV ergodic 46 s with
-# exact maps, 45 s with network maps, vs greedy 53 s and lawnmower 150 s (never). RSSI: ergodic
-# over its exact maps (docs/belief.md, "Received strength").
+# exact maps, 45 s with network maps, vs greedy 53 s and lawnmower 150 s (never). RSSI (exact
+# maps only, --searches 20): ergodic 48.5 s, greedy 46.5 s at nine times the planning time,
+# lawnmower 101.5 s (docs/belief.md, "Received strength").
 DEFAULT_PLANNER = {"bearing": "ergodic", "fov": "ergodic", "rssi": "ergodic"}
 
 
