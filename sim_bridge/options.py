@@ -7,7 +7,7 @@ import argparse
 from dataclasses import replace
 
 from onboard.radio.wire import CHANNEL_LIMIT
-from onboard.sensors import BearingSensor, FovSensor
+from onboard.sensors import BearingSensor, FovSensor, RssiSensor
 from sim_bridge.faults import FaultConfig, Interval, ModeChange, load_faults_yaml
 from sim_bridge.kraken import DEFAULT_HTTP as DEFAULT_KRAKEN_HTTP
 from sim_bridge.kraken import KrakenEmulatorConfig
@@ -84,11 +84,14 @@ def radio_output(a) -> str:
 def add_radio_options(p: argparse.ArgumentParser) -> None:
     """Payload, emitter and radio-fault options shared by both commands."""
     g = p.add_argument_group("radio payload and emitter")
-    g.add_argument("--radio", choices=("fov", "bearing", "kraken", "none"), default="fov",
-                   help="payload modality: two-antenna FOV (forward/aft dBm) or beam-steered "
-                        "bearing; kraken: the bearing payload as an emulated KrakenSDR serving "
-                        "/DOA_value.html on --kraken-http (--radio-out is then unused); "
-                        "'none' for no payload (default fov)")
+    g.add_argument("--radio", choices=("fov", "bearing", "rssi", "kraken", "none"),
+                   default="fov",
+                   help="payload modality: two-antenna FOV (forward/aft dBm), beam-steered "
+                        "bearing, or an omnidirectional antenna's received strength (rssi: "
+                        "path loss from --tx-power-dbm less 40 dB at 1 m, "
+                        "--path-loss-exponent, --shadowing-db); kraken: the bearing payload as "
+                        "an emulated KrakenSDR serving /DOA_value.html on --kraken-http "
+                        "(--radio-out is then unused); 'none' for no payload (default fov)")
     g.add_argument("--radio-rate-hz", type=float, default=1.0,
                    help="readings per second of simulated time (default 1)")
     g.add_argument("--radio-out", choices=("udp", "mavlink"), default="udp",
@@ -148,6 +151,10 @@ def sensor(a):
         return None
     if a.radio in ("bearing", "kraken"):
         return BearingSensor(sigma_deg=a.bearing_sigma_deg)
+    if a.radio == "rssi":
+        # The strength model's reference loss (40 dB at 1 m) gives the power at 1 m.
+        return RssiSensor(sigma_db=a.shadowing_db, path_loss_exponent=a.path_loss_exponent,
+                          true_p0_dbm=a.tx_power_dbm - FovStrengthModel().ref_loss_db)
     return FovSensor(a.fov_p[0], a.fov_p[1], a.fov_p[2], a.fov_limits_deg[0], a.fov_limits_deg[1])
 
 

@@ -30,7 +30,7 @@ HELP = "fly a simulated search end to end (bridge + service on loopback) and sum
 
 
 def add_arguments(p):
-    p.add_argument("--modality", choices=["fov", "bearing"], default=None,
+    p.add_argument("--modality", choices=["fov", "bearing", "rssi"], default=None,
                    help="payload (default fov; bearing with --radio kraken)")
     p.add_argument("--radio", choices=["native", "kraken"], default="native",
                    help="native: the project's UDP JSON; kraken: an emulated KrakenSDR polled "

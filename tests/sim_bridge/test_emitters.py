@@ -144,3 +144,12 @@ def test_kraken_emulator_in_the_bridge_serves_both_channels(make_bridge):
             t_s = (item.epoch_ms - sim_utc_ms(0.0)) / 1000.0
             assert t_s > 0 and math.isclose(t_s, round(t_s), abs_tol=1e-6)
     assert bridge.autopilot.true_pose()[2] == pytest.approx(yaw)  # it never turned
+
+
+def test_an_rssi_payload_from_the_strength_options():
+    from onboard.sensors import RssiSensor
+
+    c = parse("--radio", "rssi", "--tx-power-dbm", "5", "--path-loss-exponent", "2.5",
+              "--shadowing-db", "2")
+    assert c.radio.sensor == RssiSensor(sigma_db=2.0, path_loss_exponent=2.5,
+                                        true_p0_dbm=5.0 - 40.0)
