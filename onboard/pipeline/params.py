@@ -53,6 +53,7 @@ class Param:
     applies: str
     doc: str
     integer: bool = False
+    boolean: bool = False
     choices: tuple[str, ...] = ()
     none_as: float | None = None
 
@@ -71,10 +72,12 @@ class Param:
             return None
         if not self.lo <= x <= self.hi:
             raise ValueError(f"out of range [{self.lo:g}, {self.hi:g}]")
-        if self.integer or self.choices:
+        if self.integer or self.boolean or self.choices:
             if x != int(x):
                 raise ValueError("must be a whole number")
             x = int(x)
+        if self.boolean:
+            return bool(x)
         if self.choices:
             return self.choices[x]
         return x
@@ -99,13 +102,13 @@ PARAMS: tuple[Param, ...] = (
     Param("RDF_MAPS", "maps.provider", 0, 1, RESTART, "maps: 0 network, 1 exact",
           choices=("network", "exact")),
     Param("RDF_AUTO_MODE", "autonomy.set_mode", 0, 1, NOW_IDLE,
-          "1: the service selects the guided mode itself", integer=True),
+          "1: the service selects the guided mode itself", boolean=True),
     Param("RDF_AUTO_ARM", "autonomy.arm", 0, 1, NOW_IDLE, "1: the service arms itself",
-          integer=True),
+          boolean=True),
     Param("RDF_AUTO_TKOFF", "autonomy.takeoff", 0, 1, NOW_IDLE,
-          "1: the service takes off itself", integer=True),
+          "1: the service takes off itself", boolean=True),
     Param("RDF_REENGAGE", "autonomy.reengage_after_restart", 0, 1, NOW,
-          "1: after a restart, command again without the guided mode re-selected", integer=True),
+          "1: after a restart, command again without the guided mode re-selected", boolean=True),
     Param("RDF_TARGET_HZ", "rates.target_hz", 10, 50, NOW, "position targets, Hz"),
     Param("RDF_FEEDBACK_HZ", "rates.feedback_hz", 0.1, 10, NOW, "NAMED_VALUE progress, Hz"),
     Param("RDF_TEXT_S", "rates.statustext_period_s", 1, 600, NOW,

@@ -76,6 +76,12 @@ def test_a_live_setting_applies_to_every_part_at_once():
         assert part.config.rates.statustext_period_s == 3.0
     s.set("RDF_CHANNEL", 434100)
     assert s.p.ingest.selected == 434100
+    s.set("RDF_AUTO_ARM", 1.0)
+    assert s.p.commander.config.autonomy.arm is True
+    s.set("RDF_AUTO_ARM", 0.0)
+    assert s.p.commander.config.autonomy.arm is False
+    s.set("RDF_CHANNEL", -1)
+    assert s.p.config.radio.channel is None
 
 
 @pytest.mark.parametrize("name,value,reason", [
@@ -164,3 +170,14 @@ def test_another_component_id_answers_as_itself():
     first = s.ask(GCS.param_request_list_encode(1, 194))[0]
     packed = mavlink.MAVLink(None).parse_char(bytearray(first.pack(s.p.out.mav)))
     assert packed.get_srcComponent() == 194
+
+
+@pytest.mark.parametrize("param", PARAMS, ids=lambda p: p.name)
+def test_every_parameter_takes_back_its_own_value(param):
+    s = Station()
+    value = s.p.params.values[param.name]
+    assert s.p.params.set(param.name, value) is None
+    assert s.p.params.values[param.name] == value
+    if param.choices:  # and every one of its choices
+        for i in range(len(param.choices)):
+            assert s.p.params.set(param.name, float(i)) is None
