@@ -72,7 +72,8 @@ area:                          # docs/area.md
 mavlink:
   connection: tcp:127.0.0.1:5760   # e.g. udpin:127.0.0.1:14555 behind mavlink-router,
                                    # or /dev/ttyAMA0,921600 for a direct serial link
-  system_id: 1                 # the vehicle's; the service is component 191
+  system_id: 1                 # the vehicle's
+  component_id: 191            # the service's; 192-194 beside mavros (docs/gcs.md)
   any_system: false            # true: the first autopilot heard is the vehicle, whatever its id
   heartbeat_hz: 1.0
   position_hz: 10.0            # GLOBAL_POSITION_INT rate asked of the autopilot
@@ -86,6 +87,13 @@ radio:
   future_s: 1.0                # readings this far ahead of the newest pose: rejected
   pending_max: 64              # readings waiting for the pose after them
   min_interval_ms: 20          # readings of one source closer than this (their own time): dropped
+  channel: null                # the channel searched (kHz or tag id); null: the first heard
+  max_channels: 8              # one belief per channel heard, at most this many
+  timesync_period_s: 1.0       # TIMESYNC round trips: the companion clock (docs/radios.md)
+  inputs: []                   # front ends, e.g. (docs/radios.md):
+  #  - {kind: kraken_http, url: "http://127.0.0.1:8081/DOA_value.html", array_offset_deg: 0.0,
+  #     min_confidence: 5.0, clock: companion}
+  #  - {kind: named_value_float, name: RSSI, quantity: rssi_dbm}
 
 rates:
   target_hz: 10.0
@@ -108,6 +116,9 @@ autonomy:                      # all off: the operator arms, takes off and selec
   arm: false
   takeoff: false
   reengage_after_restart: false  # after a restart, wait for the operator to select GUIDED again
+
+web:
+  listen: 127.0.0.1:8090       # the live view (docs/gcs.md); "" for none
 
 logging:
   log_dir: logs

@@ -181,3 +181,21 @@ def test_every_parameter_takes_back_its_own_value(param):
     if param.choices:  # and every one of its choices
         for i in range(len(param.choices)):
             assert s.p.params.set(param.name, float(i)) is None
+
+
+def test_the_docs_and_the_qgc_actions_file_name_what_the_service_answers():
+    import json
+    from pathlib import Path
+
+    from onboard.pipeline import commands
+
+    root = Path(__file__).resolve().parents[2]
+    doc = (root / "docs" / "gcs.md").read_text()
+    for p in PARAMS:
+        assert f"| `{p.name}` | `{p.key}` |" in doc, p.name
+    actions = json.loads((root / "deploy" / "qgc-actions.json").read_text())
+    assert actions["fileType"] == "MavlinkActions" and actions["version"] == 1
+    assert [a["mavCmd"] for a in actions["actions"]] == [
+        commands.START, commands.PAUSE, commands.RESET, commands.SELECT_CHANNEL]
+    assert all(a["compId"] == 191 and a["label"] and a["description"]
+               for a in actions["actions"])
