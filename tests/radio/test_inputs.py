@@ -250,3 +250,23 @@ def test_received_strength_from_a_lua_script_is_applied():
     assert f.p.estimate().p_absent < 1e-6
     grid = f.p.ingest.belief.grid
     assert f.p.filter.belief[grid.cell_of(150.0, 60.0)] > 2.0 / grid.n**2
+
+
+def test_a_kraken_pro_post_becomes_a_bearing_from_north():
+    # The "Kraken Pro" JSON POST (onboard/radio/kraken.py): radioBearing counter-clockwise
+    # from the array's zero, tStamp the frame's end in epoch ms.
+    inp = {"kind": "kraken_post", "listen": "127.0.0.1:0", "clock": "utc"}
+    f = Flight(config(inputs=[inp]))
+    f.fly(0, 4000)
+    body = json.dumps({"station_id": "NOCALL", "tStamp": UTC0_MS + 3050, "gps_timestamp": 0,
+                       "latitude": "0.0", "longitude": "0.0", "gpsBearing": "0.0",
+                       "speed": "0.0", "radioBearing": "123.0", "conf": "19.37",
+                       "power": "-44.7", "freq": 433920000, "antType": "UCA", "latency": 100,
+                       "processing_time": 31, "doaArray": "0.00,0.41,1.73,",
+                       "adc_overdrive": 0, "num_corr_sources": "1", "snr_db": 21.5}).encode()
+    f.p.on_radio(0, body, 1004.1)
+    f.p.on_radio(0, b"radiobearing=oops&time=1", 1004.1)
+    (m,) = f.p.measurements
+    assert (m.time_boot_ms, m.channel) == (3000, 433920)
+    assert m.z == pytest.approx((360.0 - 123.0 + 30.0) % 360.0, abs=1e-3)  # yaw 30 at 3 s
+    assert sum(v for k, v in f.p.rejects.items() if k.startswith("kraken_post.")) == 1
