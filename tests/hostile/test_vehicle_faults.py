@@ -70,14 +70,14 @@ def test_nan_attitude_is_refused_before_it_reaches_a_pose():
     assert p.vehicle.latest_pose().yaw_deg == yaw_before and math.isfinite(yaw_before)
 
 
-def test_commands_to_the_service_are_answered_unsupported():
+def test_a_command_the_service_does_not_know_is_answered_unsupported():
     p, v = make()
     v.heartbeat()
     gcs = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
-    m = gcs.command_long_encode(1, 191, mavlink.MAV_CMD_USER_1, 0, 0, 0, 0, 0, 0, 0, 0)
+    m = gcs.command_long_encode(1, 191, mavlink.MAV_CMD_USER_5, 0, 0, 0, 0, 0, 0, 0, 0)
     p.on_mavlink(mavlink.MAVLink(None).parse_char(bytearray(m.pack(gcs))), v.t_ms / 1e3)
     acks = [m for m, _ in v.sent if m.get_type() == "COMMAND_ACK"]
-    assert len(acks) == 1 and acks[0].command == mavlink.MAV_CMD_USER_1
+    assert len(acks) == 1 and acks[0].command == mavlink.MAV_CMD_USER_5
     assert acks[0].result == mavlink.MAV_RESULT_UNSUPPORTED
     assert (acks[0].target_system, acks[0].target_component) == (255, 190)
 
