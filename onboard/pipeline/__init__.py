@@ -201,11 +201,12 @@ class Pipeline:
         self.commander.tick(now, local_s, self.ingest.belief)
         self.feedback.tick(now, self.estimate, self.applied, self.rejects, self._channels)
 
-    def _channels(self) -> tuple[int, dict[int, Estimate]]:
-        """The channel searched and the estimate of every channel with readings."""
+    def _channels(self) -> tuple[int, dict[int, Callable[[], Estimate]]]:
+        """The channel searched and, for every other channel with readings, its estimate (a
+        function: computed only where it is said)."""
         ingest = self.ingest
-        return ingest.selected, {c: b.estimate() for c, b in sorted(ingest.beliefs.items())
-                                 if b.filter.updates}  # fmt: skip
+        return ingest.selected, {c: b.estimate for c, b in sorted(ingest.beliefs.items())
+                                 if b.filter.updates and c != ingest.selected}  # fmt: skip
 
     def channel_summaries(self) -> dict[str, dict]:
         """Every channel's estimate, by channel (strings: JSON keys), for the summaries."""

@@ -33,9 +33,9 @@ class Feedback:
         self._warned: set[str] = set()
 
     def tick(self, now: int, estimate: Callable[[], Estimate], readings: int,
-             rejects: Counter, channels: Callable[[], tuple[int, dict[int, Estimate]]]
-             | None = None) -> None:
-        """``channels()``: the channel searched and every channel's estimate."""
+             rejects: Counter, channels: Callable[[], tuple[int, dict]] | None = None) -> None:
+        """``channels()``: the channel searched and, by every other channel with readings, the
+        function that gives its estimate."""
         rates = self.config.rates
         if now < self._next_values_ms and now < self._next_text_ms:
             return
@@ -60,19 +60,16 @@ class Feedback:
             origin = self.config.field.origin
             self.out.statustext(e.short(origin))
             _, others = self._channels(channels)
-            for channel, other in others.items():
+            for channel, other_estimate in others.items():
+                other = other_estimate()
                 self.out.statustext(f"ch{channel} {other.short(origin)}")
                 log.info("channel %d: %s", channel, other.describe(origin))
             log.info("estimate %s, entropy %.2f nats, %d readings, rejects %s", e.describe(origin),
                      e.entropy_nats, readings, dict(rejects) or "none")  # fmt: skip
 
     @staticmethod
-    def _channels(channels) -> tuple[int, dict[int, Estimate]]:
-        """The channel searched and the others' estimates."""
-        if channels is None:
-            return 0, {}
-        selected, estimates = channels()
-        return selected, {c: e for c, e in estimates.items() if c != selected}
+    def _channels(channels) -> tuple[int, dict]:
+        return (0, {}) if channels is None else channels()
 
     def _warn(self, e: Estimate) -> None:
         level = self.config.filter.warn_p

@@ -172,3 +172,22 @@ def test_the_mission_is_on_a_map_in_its_folder_and_from_the_replay(flight, tmp_p
         assert len(track[0]["geometry"]["coordinates"]) == flight["summary"]["measurements"]
         root = ET.parse(folder / "mission.kml").getroot()
         assert root.tag == f"{{{KML_NS}}}kml" and root.findall(f".//{{{KML_NS}}}Polygon")
+
+
+def test_a_replay_is_shown_on_the_live_page(flight):
+    import urllib.request
+
+    from onboard.webview import LiveView
+
+    view = LiveView("127.0.0.1:0").start()
+    try:
+        r = replay([flight["tlog"]], load_config(config_beside(flight["tlog"])), view=view)
+        opener = urllib.request.build_opener(urllib.request.ProxyHandler({}))
+        with opener.open(view.url + "state.json", timeout=5) as answer:
+            state = json.loads(answer.read())
+    finally:
+        view.stop()
+    # Once a second of log time while it ran, and the end once more.
+    assert state["source"] == "replay" and state["seq"] >= r.flight_s
+    assert state["readings"] == flight["summary"]["measurements"]
+    assert state["estimate"]["north_m"] == flight["summary"]["estimate_ned"][0]
