@@ -73,6 +73,9 @@ def test_signed_flight_and_a_strangers_unsigned_commands_do_nothing(tmp_path, ke
         try:
             assert wait_until(lambda: service.pipeline.engagement.state.value == "engaged", 40)
             assert bridge.autopilot.in_guided
+            # Flying the search (its first plan made and streaming) before the stranger speaks:
+            # on a loaded machine the first plan can take longer than the stranger's second.
+            assert wait_until(lambda: service.pipeline.targets_sent > 10, 30)
             stranger = _stranger(bridge)
             lat, lon, _ = ORIGIN.ned_to_geodetic(190.0, 190.0)
             t_end = bridge.now_s + 5.0
