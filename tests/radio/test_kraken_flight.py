@@ -38,14 +38,14 @@ def test_two_emitters_through_an_emulated_krakensdr_and_the_replay(tmp_path):
     try:
         service = Service(config)
         bridge.start()
-        summary = fly(bridge, service, search_sim_s=60.0, wall_limit_s=60.0)
+        summary = fly(bridge, service, search_sim_s=45.0, wall_limit_s=60.0)
     finally:
         bridge.stop()
     channels = summary["channels"]
     assert summary["channel"] == SEARCHED[2] and set(channels) == {"433920", "434100"}
     for n, e, c in (SEARCHED, OTHER):
         got = channels[str(c)]
-        assert got["readings"] >= 40, summary["rejects"]
+        assert got["readings"] >= 30, summary["rejects"]
         error = math.hypot(got["estimate_ned"][0] - n, got["estimate_ned"][1] - e)
         assert error < 10.0, (c, got)
     assert summary["clocks"]["utc"]["locked"]

@@ -60,7 +60,9 @@ def _start(tmp_path, modality="bearing", speedup=10.0, bridge_overrides=None, **
     "modality,search_s,limit_m", [("bearing", 100.0, 10.0), ("fov", 150.0, 15.0)]
 )
 def test_localises_the_emitter(tmp_path, modality, search_s, limit_m):
-    bridge, service = _start(tmp_path, modality, maps={"provider": "network"})
+    # At 5x a wall millisecond of loop latency is 5 ms of vehicle time, not 10: the stream's
+    # rate is judged on vehicle time without the test suite's own load deciding it.
+    bridge, service = _start(tmp_path, modality, speedup=5.0, maps={"provider": "network"})
     run = Running(service)
     try:
         assert wait_until(lambda: service.pipeline.engagement.state.value == "engaged", 60)
