@@ -80,3 +80,50 @@ def test_radio_only_asks_for_telemetry_and_paces_in_vehicle_time(make_bridge, ra
     gaps = [b - a for a, b in zip(t_ms, t_ms[1:], strict=False)]
     assert all(950 <= g <= 1300 for g in gaps), gaps  # 1 Hz of vehicle time
     assert abs(t_ms[-1] / 1000 - sim_s) < 5.0  # stamped in the vehicle's clock
+
+
+def test_radio_only_as_a_krakensdr_stamps_in_this_computers_clock(make_bridge):
+    """``sim-bridge radio --radio kraken`` serves the emulated KrakenSDR's page beside a
+    vehicle it only listens to: its lines carry the emitter's channel, are stamped in this
+    computer's clock (as a Kraken on the companion computer stamps) and give bearings from
+    the array."""
+    import socket
+    import threading
+    import time
+
+    from onboard.radio.kraken import KrakenHttpPoller, KrakenSettings, decode_csv
+    from onboard.radio.wire import EpochStamped
+
+    bridge = make_bridge(radio=RadioConfig(sensor=None))
+    addr = [a for k, a in bridge.hub.addresses() if k == "tcp_listen"][0]
+    port = free_port(socket.SOCK_STREAM)
+    proc = subprocess.Popen([*CLI, "radio", "--mavlink", f"tcp:{addr[0]}:{addr[1]}",
+                             "--radio", "kraken", "--kraken-http", f"127.0.0.1:{port}",
+                             "--emitter-ned", "120,80@433920", "--field-origin",
+                             "-35.3641,149.1642", "--duration", "30", "--seed", "1"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    bodies, enough = [], threading.Event()
+
+    def on_body(body: bytes, _t: float) -> None:
+        if body:
+            bodies.append(body)
+        if len(bodies) >= 5:
+            enough.set()
+
+    poller = KrakenHttpPoller(f"http://127.0.0.1:{port}/DOA_value.html", on_body, period_s=0.05)
+    poller.start()
+    try:
+        assert enough.wait(30.0), (poller.polls, poller.errors)
+    finally:
+        poller.stop()
+        poller.join(5.0)
+        proc.terminate()
+        out, err = proc.communicate(timeout=5)
+    items = [i for b in bodies for i in decode_csv(b, KrakenSettings())]
+    assert all(isinstance(i, EpochStamped) for i in items), items
+    assert {i.reading.channel for i in items} == {433920}
+    assert all(abs(i.epoch_ms / 1000.0 - time.time()) < 60.0 for i in items)
+    assert all(i.reading.relative and 0 <= i.reading.bearing_deg < 360 for i in items)
+    stamps = [i.epoch_ms for i in items]
+    assert stamps == sorted(stamps) and len(set(stamps)) == len(stamps)
+    assert "radio kraken -> http://127.0.0.1" in out, err
