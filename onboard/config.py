@@ -18,6 +18,7 @@ import yaml
 
 from onboard.belief import check_parameters as check_filter_parameters
 from onboard.geometry import GeoOrigin, Grid
+from onboard.radio.udp import parse_host_port
 from onboard.sensors import BearingSensor, FovSensor, RssiSensor, Sensor
 
 
@@ -207,8 +208,6 @@ class RadioInput:
         if self.kind == "kraken_http" and not self.url.startswith(("http://", "https://")):
             raise ValueError(f"url must start with http:// or https://, got {self.url!r}")
         if self.kind in ("kraken_post", "json_udp"):
-            from onboard.radio.udp import parse_host_port
-
             parse_host_port(self.listen)
         if len(self.name) > 10:
             raise ValueError(f"name must be at most 10 characters, got {self.name!r}")
@@ -331,8 +330,6 @@ class WebConfig:
 
     def __post_init__(self):
         if self.listen:
-            from onboard.radio.udp import parse_host_port
-
             parse_host_port(self.listen)
 
 

@@ -19,6 +19,7 @@ same ``GeoOrigin`` the service flies with.
 
 from __future__ import annotations
 
+import functools
 import json
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass
@@ -85,11 +86,17 @@ class MissionView:
     def of(cls, pipeline) -> MissionView:
         """The view of a pipeline now."""
         ingest = pipeline.ingest
-        others = {c: b.estimate() for c, b in sorted(ingest.beliefs.items())
-                  if c != ingest.selected and b.filter.updates}  # fmt: skip
-        return cls(pipeline.config.field.origin, pipeline.estimate(), ingest.selected,
-                   ingest.belief.belief, ingest.belief.window, pipeline.trajectory_ne(), others,
+        selected, others = pipeline.channels()
+        return cls(pipeline.config.field.origin, pipeline.estimate(), selected,
+                   ingest.belief.belief, ingest.belief.window, pipeline.trajectory_ne(),
+                   {c: estimate() for c, estimate in others.items()},
                    pipeline.config.mission_id)  # fmt: skip
+
+    @functools.cached_property
+    def regions(self) -> dict[float, list[np.ndarray]]:
+        """The outline rings of each credible region, by level (made once for both files)."""
+        return {level: region_rings(credible_cells(self.belief, level), self.window)
+                for level in LEVELS}  # fmt: skip
 
     def lon_lat(self, north, east) -> np.ndarray:
         """(k, 2) of [lon, lat] degrees."""
@@ -117,8 +124,7 @@ def geojson(view: MissionView) -> dict:
         features.append({"type": "Feature",
                          "geometry": {"type": "Point", "coordinates": _point(view, e)},
                          "properties": _estimate_properties(e, channel, "channel_estimate")})
-    for level in LEVELS:
-        rings = region_rings(credible_cells(view.belief, level), view.window)
+    for level, rings in view.regions.items():
         polygons = [[_right_handed(view.lon_lat(r[:, 0], r[:, 1])).tolist()] for r in rings]
         features.append({"type": "Feature",
                          "geometry": {"type": "MultiPolygon", "coordinates": polygons},
@@ -175,11 +181,11 @@ def kml(view: MissionView) -> str:
         pt = ET.SubElement(pm, f"{{{KML_NS}}}Point")
         ET.SubElement(pt, f"{{{KML_NS}}}coordinates").text = coords(
             view.lon_lat(e.mean_north_m, e.mean_east_m))
-    for level in LEVELS:
+    for level, rings in view.regions.items():
         pm = placemark(f"{level:.0%} credible region", f"region{round(level * 100)}",
                        {"role": "credible_region", "level": level, "channel": view.channel})
         multi = ET.SubElement(pm, f"{{{KML_NS}}}MultiGeometry")
-        for ring in region_rings(credible_cells(view.belief, level), view.window):
+        for ring in rings:
             poly = ET.SubElement(multi, f"{{{KML_NS}}}Polygon")
             outer = ET.SubElement(ET.SubElement(poly, f"{{{KML_NS}}}outerBoundaryIs"),
                                   f"{{{KML_NS}}}LinearRing")  # fmt: skip

@@ -207,13 +207,7 @@ class Service:
         self.sources: list = []  # the front ends' threads, started with the link
         self._next_export_s = -np.inf
         self._export_failed = False
-        self.view = None
-        if config.web.listen:
-            try:
-                self.view = LiveView(config.web.listen)
-                log.info("live view: %s", self.view.url)
-            except OSError as e:  # its port taken: the search flies without it
-                log.error("live view on %s did not start: %s", config.web.listen, e)
+        self.view = None  # the live view, bound when the service runs
 
     def _start_inputs(self) -> None:
         """A thread for each front end of ``radio.inputs`` that needs one; an input that cannot
@@ -278,6 +272,16 @@ class Service:
             self._maybe_export(time.monotonic())
             self._publish(time.monotonic())
 
+    def _start_view(self) -> None:
+        listen = self.config.web.listen
+        if not listen:
+            return
+        try:
+            self.view = LiveView(listen).start()
+            log.info("live view: %s", self.view.url)
+        except OSError as e:  # its port taken: the search flies without it
+            log.error("live view on %s did not start: %s", listen, e)
+
     def _publish(self, now_s: float, force: bool = False) -> None:
         if self.view is None:
             return
@@ -328,8 +332,7 @@ class Service:
         if self.radio is not None:
             self.radio.start()
         self._start_inputs()
-        if self.view is not None:
-            self.view.start()
+        self._start_view()
         deadline = None if duration_s is None else time.monotonic() + duration_s
         p = self.pipeline
         try:

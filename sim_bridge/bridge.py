@@ -19,7 +19,7 @@ import numpy as np
 
 from onboard.geometry import GeoOrigin
 from onboard.mavlink import signing
-from onboard.sensors import BearingSensor, FovSensor
+from onboard.sensors import BearingSensor, FovSensor, RssiSensor
 from sim_bridge.autopilot import Autopilot, AutopilotConfig
 from sim_bridge.clock import ClockConfig, SimClock, sim_utc_ms
 from sim_bridge.commands import CommandHandler
@@ -74,7 +74,7 @@ class RadioConfig:
     """Payload: ``sensor`` (None = no payload), reading rate (Hz), output ``udp``/``mavlink``/
     ``kraken`` (an emulated KrakenSDR serving HTTP, ``kraken``; bearing sensor only)."""
 
-    sensor: BearingSensor | FovSensor | None = field(default_factory=FovSensor)
+    sensor: BearingSensor | FovSensor | RssiSensor | None = field(default_factory=FovSensor)
     rate_hz: float = 1.0
     output: str = "udp"
     udp_target: tuple[str, int] = DEFAULT_RADIO_UDP

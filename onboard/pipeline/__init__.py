@@ -199,11 +199,11 @@ class Pipeline:
         if transition is not None and transition.new == State.ENGAGED:
             self.commander.engaged(now)
         self.commander.tick(now, local_s, self.ingest.belief)
-        self.feedback.tick(now, self.estimate, self.applied, self.rejects, self._channels)
+        self.feedback.tick(now, self.estimate, self.applied, self.rejects, self.channels)
 
-    def _channels(self) -> tuple[int, dict[int, Callable[[], Estimate]]]:
+    def channels(self) -> tuple[int, dict[int, Callable[[], Estimate]]]:
         """The channel searched and, for every other channel with readings, its estimate (a
-        function: computed only where it is said)."""
+        function: computed only where it is used)."""
         ingest = self.ingest
         return ingest.selected, {c: b.estimate for c, b in sorted(ingest.beliefs.items())
                                  if b.filter.updates and c != ingest.selected}  # fmt: skip

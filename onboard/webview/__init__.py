@@ -5,7 +5,7 @@
 scale: 0 for a cell at 1e-6 of the peak or less, 255 at the peak), the window, the 90 % credible
 region's outline, the track, the estimate, the engagement state and the counters. The page
 fetches the state once a second and draws it on a canvas; nothing else runs in the browser and
-nothing but the snapshot crosses the network, so a Raspberry Pi serves it at a few kB a second.
+nothing but the snapshot crosses the network (3 to 12 kB a second, the track being most of it).
 
 The snapshot is made in the pipeline's own loop (``publish``), at most once a second of the
 caller's clock, and handed to the server thread whole: the server never touches the pipeline.
