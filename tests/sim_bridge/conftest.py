@@ -155,3 +155,29 @@ def client_of():
     yield connect
     for c in clients:
         c.close()
+
+
+def kraken_bodies(url: str, count: int, period_s: float = 0.02, timeout_s: float = 30.0):
+    """The first ``count`` non-empty bodies of an (emulated) KrakenSDR page, polled by the
+    service's own poller; fails after ``timeout_s`` of wall time."""
+    import threading
+
+    from onboard.radio.kraken import KrakenHttpPoller
+
+    bodies, enough = [], threading.Event()
+
+    def on_body(body: bytes, _t: float) -> None:
+        if body:  # the page is empty until the first frame
+            bodies.append(body)
+        if len(bodies) >= count:
+            enough.set()
+
+    poller = KrakenHttpPoller(url, on_body, period_s=period_s)
+    poller.start()
+    try:
+        assert enough.wait(timeout_s), (poller.polls, poller.errors)
+    finally:
+        poller.stop()
+        poller.join(5.0)
+    return bodies
+

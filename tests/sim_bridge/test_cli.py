@@ -5,7 +5,7 @@ from __future__ import annotations
 import subprocess
 import sys
 
-from conftest import free_port
+from conftest import free_port, kraken_bodies
 
 from onboard.radio.wire import decode_json
 from sim_bridge.bridge import RadioConfig
@@ -88,10 +88,9 @@ def test_radio_only_as_a_krakensdr_stamps_in_this_computers_clock(make_bridge):
     computer's clock (as a Kraken on the companion computer stamps) and give bearings from
     the array."""
     import socket
-    import threading
     import time
 
-    from onboard.radio.kraken import KrakenHttpPoller, KrakenSettings, decode_csv
+    from onboard.radio.kraken import KrakenSettings, decode_csv
     from onboard.radio.wire import EpochStamped
 
     bridge = make_bridge(radio=RadioConfig(sensor=None))
@@ -102,21 +101,9 @@ def test_radio_only_as_a_krakensdr_stamps_in_this_computers_clock(make_bridge):
                              "--emitter-ned", "120,80@433920", "--field-origin",
                              "-35.3641,149.1642", "--duration", "30", "--seed", "1"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    bodies, enough = [], threading.Event()
-
-    def on_body(body: bytes, _t: float) -> None:
-        if body:
-            bodies.append(body)
-        if len(bodies) >= 5:
-            enough.set()
-
-    poller = KrakenHttpPoller(f"http://127.0.0.1:{port}/DOA_value.html", on_body, period_s=0.05)
-    poller.start()
     try:
-        assert enough.wait(30.0), (poller.polls, poller.errors)
+        bodies = kraken_bodies(f"http://127.0.0.1:{port}/DOA_value.html", 5, period_s=0.05)
     finally:
-        poller.stop()
-        poller.join(5.0)
         proc.terminate()
         out, err = proc.communicate(timeout=5)
     items = [i for b in bodies for i in decode_csv(b, KrakenSettings())]

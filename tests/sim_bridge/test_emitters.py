@@ -4,13 +4,13 @@ from __future__ import annotations
 
 import argparse
 import math
-import threading
 
 import pytest
+from conftest import kraken_bodies
 
 from onboard.commands.args import join_negative_values
 from onboard.geometry import bearing_deg, wrap_deg
-from onboard.radio.kraken import KrakenHttpPoller, KrakenSettings, decode_csv
+from onboard.radio.kraken import KrakenSettings, decode_csv
 from onboard.radio.wire import BearingReading, EpochStamped, decode_json
 from onboard.sensors import BearingSensor
 from sim_bridge.autopilot import AutopilotConfig
@@ -113,22 +113,7 @@ def test_kraken_emulator_in_the_bridge_serves_both_channels(make_bridge):
         radio=RadioConfig(sensor=BearingSensor(sigma_deg=2.0), output="kraken",
                           kraken=KrakenEmulatorConfig(http=("127.0.0.1", 0),
                                                       array_offset_deg=offset)))
-    bodies = []
-    enough = threading.Event()
-
-    def on_body(body, t):
-        if body:  # the page is empty until the first frame
-            bodies.append(body)
-        if len(bodies) >= 4:
-            enough.set()
-
-    poller = KrakenHttpPoller(bridge.radio_out.url, on_body, period_s=0.02)
-    poller.start()
-    try:
-        assert enough.wait(30.0), (poller.polls, poller.errors)
-    finally:
-        poller.stop()
-        poller.join(5.0)
+    bodies = kraken_bodies(bridge.radio_out.url, 4)
     settings = KrakenSettings(array_offset_deg=offset, clock="utc")
     items = [i for body in bodies for i in decode_csv(body, settings)]
     assert all(isinstance(i, EpochStamped) and i.clock == "utc" for i in items)
