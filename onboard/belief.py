@@ -56,6 +56,32 @@ MERGE_ABOVE = 1000
 
 
 @dataclass(frozen=True)
+class OpenBelief:
+    """What the maps and planners see of a belief with outside and absent hypotheses:
+    ``cells`` (n, n), where the emitter is given that it is in the field (sums to 1), and the
+    probabilities of the field (``p_field``), of each outside point (``outside``, at
+    ``outside_north_m``, ``outside_east_m`` in the grid's frame) and of no emitter
+    (``p_absent``); the last three sum to 1 with ``outside``'s total."""
+
+    cells: np.ndarray
+    p_field: float
+    outside: np.ndarray
+    outside_north_m: np.ndarray
+    outside_east_m: np.ndarray
+    p_absent: float
+
+    @property
+    def open_mass(self) -> float:
+        """The probability that the emitter is not in the field."""
+        return float(self.outside.sum()) + self.p_absent
+
+
+def field_cells(belief) -> np.ndarray:
+    """The cells (n, n) of a belief given as an array or as an ``OpenBelief``."""
+    return belief.cells if isinstance(belief, OpenBelief) else belief
+
+
+@dataclass(frozen=True)
 class Estimate:
     """Summary of a belief. Metres in the local NED frame; entropy in nats.
 
@@ -426,6 +452,15 @@ class HistogramFilter:
         log_fine = self._point_log_mass()[: self.cells].reshape(n, q, n, q)
         b = np.exp(log_normalise(logsumexp(log_fine, axis=(1, 3))))
         return b / b.sum()
+
+    def open_belief(self) -> OpenBelief:
+        """The belief as the maps and planners see it, with the outside and absent
+        hypotheses."""
+        mass = np.exp(self._point_log_mass())
+        return OpenBelief(cells=self.belief, p_field=float(mass[: self.cells].sum()),
+                          outside=mass[self.cells:], p_absent=self.p_absent,
+                          outside_north_m=self.points_north_m[self.cells:],
+                          outside_east_m=self.points_east_m[self.cells:])  # fmt: skip
 
     @property
     def p_absent(self) -> float:

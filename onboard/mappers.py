@@ -4,6 +4,12 @@ A provider turns a belief (n, n) into the information map as a distribution over
 states ((n, n) for bearing and RSSI, (n, n, H) for FOV) and the Fourier coefficients of that map
 (R^2 cosine ``(K+1, K+1)`` for bearing and RSSI, SE(2) complex ``(2K+1, 2K+1, K)`` for FOV).
 The RSSI sensor has no networks: its maps are always exact (``mapper_for`` says so).
+
+A belief may also come as an ``OpenBelief`` (the filter's outside and absent hypotheses
+beside the cells). The FOV map is then the exact map over every hypothesis
+(``onboard.infomaps.open_world``) while those hypotheses hold ``OPEN_WORLD_MIN`` or more; the
+networks were trained on cells alone, so a network provider computes that map exactly too. Below
+it, and for the other sensors, the maps are of the cells.
 """
 
 from __future__ import annotations
@@ -13,12 +19,18 @@ from typing import Protocol
 
 import numpy as np
 
+from onboard.belief import OpenBelief, field_cells
 from onboard.fourier import CosineBasis, Se2Basis
 from onboard.geometry import Grid
-from onboard.infomaps import ExactMaps
+from onboard.infomaps import ExactMaps, as_distribution
+from onboard.infomaps.open_world import FovOpenWorldInformation
 from onboard.sensors import Sensor
 
 log = logging.getLogger(__name__)
+
+# The probability outside the field (outside points and no emitter together) from which a FOV
+# map is of every hypothesis, not of the cells alone.
+OPEN_WORLD_MIN = 1e-3
 
 
 def basis_for(grid: Grid, sensor: Sensor, r2_order: int = 5, se2_order: int = 17):
@@ -57,12 +69,28 @@ class ExactMapper:
                 "(Fisher information needs the bearing sensor)"
             )
         self.basis = basis if basis is not None else basis_for(grid, sensor)
+        self._open: dict = {}  # open-world maps by outside geometry
 
-    def map(self, belief: np.ndarray) -> np.ndarray:
-        return self._maps.distribution(belief, self.metric)
+    def open_world(self, belief) -> bool:
+        """Whether ``belief``'s map is the map over every hypothesis (module docstring)."""
+        return (isinstance(belief, OpenBelief) and self.sensor.modality == "fov"
+                and self.metric == "mutual" and belief.open_mass >= OPEN_WORLD_MIN)
 
-    def coefficients(self, belief: np.ndarray) -> np.ndarray:
+    def map(self, belief) -> np.ndarray:
+        if self.open_world(belief):
+            return as_distribution(self._open_world_map(belief))
+        return self._maps.distribution(field_cells(belief), self.metric)
+
+    def coefficients(self, belief) -> np.ndarray:
         return self.basis.coefficients(self.map(belief))
+
+    def _open_world_map(self, belief: OpenBelief) -> np.ndarray:
+        key = (belief.outside_north_m.tobytes(), belief.outside_east_m.tobytes())
+        if key not in self._open:
+            self._open = {key: FovOpenWorldInformation(self.grid, self.sensor,
+                                                       belief.outside_north_m,
+                                                       belief.outside_east_m)}  # fmt: skip
+        return self._open[key](belief.cells * belief.p_field, belief.outside, belief.p_absent)
 
 
 # Where NetworkMapper's coefficients come from, per modality: the coefficient network, or the
@@ -121,7 +149,7 @@ class NetworkMapper:
                              f"{self.coefficient_source!r}")
         self._non_finite = NonFiniteOutput
         self.fallbacks = 0  # beliefs computed exactly because a network's output was not
-        self._exact: ExactMapper | None = None  # finite (made at the first)
+        self._exact: ExactMapper | None = None  # finite, and open-world FOV maps
         self._coef = None  # the coefficient network, loaded only when it is used
         if self.coefficient_source == "network":
             self._coef = GraphNetwork(network_path(m, k, "coef", folder), grid, sensor, k,
@@ -129,27 +157,38 @@ class NetworkMapper:
         log.info("%s / %s networks: %s", m, k, ", ".join(
             net.source for net in (self._map, self._coef) if net is not None))
 
-    def map(self, belief: np.ndarray) -> np.ndarray:
+    def map(self, belief) -> np.ndarray:
+        if self.exact.open_world(belief):
+            return self.exact.map(belief)
+        cells = field_cells(belief)
         try:
-            return self._map.map(belief)
+            return self._map.map(cells)
         except self._non_finite as err:
-            return self._exact_fallback(err).map(belief)
+            return self._exact_fallback(err).map(cells)
 
-    def coefficients(self, belief: np.ndarray) -> np.ndarray:
+    def coefficients(self, belief) -> np.ndarray:
+        if self.exact.open_world(belief):
+            return self.exact.coefficients(belief)
+        cells = field_cells(belief)
         try:
             if self.coefficient_source == "projected":
-                return self.basis.coefficients(self._map.map(belief))
-            return self._coef.coefficients(belief)
+                return self.basis.coefficients(self._map.map(cells))
+            return self._coef.coefficients(cells)
         except self._non_finite as err:
-            return self._exact_fallback(err).coefficients(belief)
+            return self._exact_fallback(err).coefficients(cells)
+
+    @property
+    def exact(self) -> ExactMapper:
+        """The exact provider beside the networks (made when first needed)."""
+        if self._exact is None:
+            self._exact = ExactMapper(self.grid, self.sensor, self.metric, self.basis)
+        return self._exact
 
     def _exact_fallback(self, err: Exception) -> ExactMapper:
         self.fallbacks += 1
         log.warning("%s; using the exact computation for this belief (%d so far)", err,
                     self.fallbacks)
-        if self._exact is None:
-            self._exact = ExactMapper(self.grid, self.sensor, self.metric, self.basis)
-        return self._exact
+        return self.exact
 
 
 def make_mapper(method: str, grid: Grid, sensor: Sensor, metric: str, basis=None,

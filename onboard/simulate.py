@@ -151,7 +151,7 @@ def _fly(belief: WindowedFilter, area: Window, planner_for, follow: bool, sensor
         if since_plan >= replan_every or not queue:
             t0 = time.perf_counter()
             planner = planner_for(belief.grid if follow else area_grid)
-            planned = planner.plan(belief.belief, window.to_grid(pose))
+            planned = planner.plan(belief.open_belief(), window.to_grid(pose))
             result.plan_ms.append((time.perf_counter() - t0) * 1e3)
             queue = [window.moved_from_grid(w) for w in planned]
             since_plan = 0

@@ -232,6 +232,10 @@ class WindowedFilter:
     def belief(self) -> np.ndarray:
         return self.filter.belief
 
+    def open_belief(self):
+        """``HistogramFilter.open_belief`` of the window's grid."""
+        return self.filter.open_belief()
+
     def update(self, z, pose: Pose) -> bool:
         """Apply a reading taken at ``pose`` (search frame); True when the window then moved."""
         self.filter.update(z, self.window.to_grid(pose))

@@ -130,7 +130,7 @@ class Plans:
         if self.submit is None:
             try:
                 planner = self._planners(window.size_m)
-                plan, took_ms = timed_plan(planner, belief.belief, window.to_grid(pose))
+                plan, took_ms = timed_plan(planner, belief.open_belief(), window.to_grid(pose))
             except Exception:
                 self._failed()
                 return
@@ -140,7 +140,7 @@ class Plans:
             self.errors_in_a_row = 0
             return
         try:
-            self._future = self.submit(belief.belief, window.to_grid(pose), window.size_m)
+            self._future = self.submit(belief.open_belief(), window.to_grid(pose), window.size_m)
         except Exception as e:  # a dead planning worker: keep flying the last plan
             self.rejects["planner.unavailable"] += 1
             if self.rejects["planner.unavailable"] == 1:

@@ -21,7 +21,10 @@ class Waypoint:
 
 
 class Planner(Protocol):
-    """``plan`` returns waypoints in time order; ``t_s`` of the first is one step ahead."""
+    """``plan`` returns waypoints in time order; ``t_s`` of the first is one step ahead.
+    ``belief``: the field's cells (n, n), or an ``onboard.belief.OpenBelief`` with the outside
+    and absent hypotheses beside them (the map providers use them; ``field_cells`` gives the
+    cells of either)."""
 
     name: str
 

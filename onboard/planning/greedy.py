@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from onboard.belief import field_cells
 from onboard.geometry import Grid
 from onboard.infomaps.pointwise import mutual_information_at
 from onboard.planning.base import Waypoint
@@ -51,6 +52,6 @@ class GreedyPlanner:
         candidates = step_actions(pose, self.grid, self.sensor, self.step_m)
         if not candidates:  # only if the step is larger than the field
             return [Waypoint(pose.north_m, pose.east_m, pose.yaw_deg, self.step_s)]
-        mi = mutual_information_at(belief, candidates, self.grid, self.sensor)
+        mi = mutual_information_at(field_cells(belief), candidates, self.grid, self.sensor)
         best = candidates[int(np.argmax(mi))]
         return [Waypoint(best.north_m, best.east_m, best.yaw_deg, self.step_s)]
