@@ -25,7 +25,8 @@ wrong one beside the emitter. The maps and planners see the sub-cells summed to 
 With all of these off (the defaults of the class) it is the paper's filter. Each update's
 likelihood is also floored at ``floor`` times its largest value over the located hypotheses, so
 one wild reading cannot lock a hypothesis at zero. The information maps and planners see
-``belief``: the cells' probabilities given that the emitter is in the field.
+``open_belief()``: the cells' probabilities given that the emitter is in the field
+(``belief``), with the outside points' and no emitter's beside them.
 """
 
 from __future__ import annotations

@@ -61,8 +61,10 @@ def _inputs(config, modality: str, metric: str):
 def core_stages(config):
     """Filter updates, exact maps and coefficients."""
     from onboard.belief import HistogramFilter
+    import numpy as np
+
     from onboard.infomaps import ExactMaps
-    from onboard.mappers import basis_for
+    from onboard.mappers import ExactMapper, basis_for
     from onboard.sensors import Pose
 
     grid = config.grid_geometry
@@ -96,6 +98,18 @@ def core_stages(config):
         maps, belief, metric = inp
         maps.distribution(belief, metric)
 
+    def open_world_setup():  # a FOV belief in doubt whether the emitter is in the field
+        f = HistogramFilter.from_config(config.filter, grid, fov)
+        rng = np.random.default_rng(0)
+        for _ in range(10):
+            f.update(int(rng.integers(2)), Pose(*rng.uniform(0, grid.size_m, 2), 40.0))
+        mapper = ExactMapper(grid, fov, "mutual")
+        belief = f.open_belief()
+        if not mapper.open_world(belief):
+            raise RuntimeError("the filter holds no outside or absent hypotheses")
+        mapper.map(belief)  # the geometry, outside the timing
+        return mapper, belief
+
     def coef_setup(sensor, metric):
         def setup():
             inp = _inputs(config, sensor.modality, metric)
@@ -112,6 +126,7 @@ def core_stages(config):
         "map.bearing.mutual.exact": (map_setup(bearing, "mutual"), map_step),
         "map.bearing.fisher.exact": (map_setup(bearing, "fisher"), map_step),
         "map.fov.mutual.exact": (map_setup(fov, "mutual"), map_step),
+        "map.fov.open_world.exact": (open_world_setup, lambda inp: inp[0].map(inp[1])),
         "map.rssi.mutual.exact": (map_setup(rssi, "mutual"), map_step),
         "coef.r2": (coef_setup(bearing, "mutual"), lambda inp: inp[0].coefficients(inp[1])),
         "coef.se2": (coef_setup(fov, "mutual"), lambda inp: inp[0].coefficients(inp[1])),
@@ -262,7 +277,7 @@ def cycle_stages(config):
         def cycle(inp):
             cfg, f, planner, sensor, target, pose, rng, enc = inp
             f.update(sensor.sample(pose, target, rng), pose)
-            wp = planner.plan(f.belief, f.window.to_grid(pose))[0]
+            wp = planner.plan(f.open_belief(), f.window.to_grid(pose))[0]
             lat, lon, _ = cfg.field.origin.ned_to_geodetic(wp.north_m + f.window.north_m,
                                                            wp.east_m + f.window.east_m)
             codec.encode_position_target_global(
