@@ -60,9 +60,9 @@ def _inputs(config, modality: str, metric: str):
 
 def core_stages(config):
     """Filter updates, exact maps and coefficients."""
-    from onboard.belief import HistogramFilter
     import numpy as np
 
+    from onboard.belief import HistogramFilter
     from onboard.infomaps import ExactMaps
     from onboard.mappers import ExactMapper, basis_for
     from onboard.sensors import Pose
