@@ -42,8 +42,11 @@ filter:                        # docs/belief.md
   outlier_weight: 0.05         # a reading is anything with this probability
   noise_levels: null           # the sensor may be this many times noisier (null: bearing
                                # [1, 1.5, 2, 3], FOV [1, 1.33], RSSI [1, 1.5, 2])
+  noise_weights: null          # each level's prior weight (null: alike; with the default
+                               # levels, FOV [0.8, 0.2])
   outside_band_m: null         # how far the outside ring reaches (null: half the field)
   warn_p: 0.5                  # p_outside or p_absent from which there is no estimate
+  fix_p: 0.01                  # an estimate needs p_outside + p_absent at most this
   subdivision: 3               # squares per cell side
   squares: true                # readings as from each whole square, not its centre
 

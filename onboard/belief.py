@@ -8,8 +8,9 @@ normalised. A real search leaves that closed world, so the filter can carry more
 - **absent**: no emitter the model describes: every reading is uniform (``log_uniform``);
 - **noise levels**: the sensor may be noisier than configured; each located hypothesis is
   carried once per level of ``noise_levels`` (``Sensor.noisier``; None: the modality's
-  ``DEFAULT_NOISE_LEVELS``) and the levels are marginalised, so the posterior learns how noisy
-  the readings are;
+  ``DEFAULT_NOISE_LEVELS``), each with the prior weight of ``noise_weights`` (None: alike, or
+  the modality's ``DEFAULT_NOISE_WEIGHTS`` with its default levels), and the levels are
+  marginalised, so the posterior learns how noisy the readings are;
 - **sensor hypotheses**: an unknown that every reading shares (RSSI's transmit power ``P0``)
   is carried the same way, once per variant of ``Sensor.hypotheses()``; the variants are the
   product (noise level x hypothesis), level-major, so ``log_joint`` has ``levels x
@@ -47,6 +48,9 @@ LOG_RANGE = 700.0
 # gets a narrower range than the bearing sensor (1.33 takes 0.9 / 0.1 to 0.8 / 0.2).
 DEFAULT_NOISE_LEVELS = {"bearing": (1.0, 1.5, 2.0, 3.0), "fov": (1.0, 1.33),
                         "rssi": (1.0, 1.5, 2.0)}
+# The prior weight of each default level (None: alike). FOV leans on the modelled contrast: at
+# 1.33 the readings are nearly a fair coin, so an even prior lets noise pass for an emitter.
+DEFAULT_NOISE_WEIGHTS = {"bearing": None, "fov": (0.8, 0.2), "rssi": None}
 # Points per side of each square when the 90 % radius is measured (each hypothesis's probability
 # spread evenly over its square): at least 4, more while the squares that carry the
 # probability are few, up to RADIUS_POINTS points in all.
@@ -90,7 +94,8 @@ class Estimate:
     ``map_*``: the field's most likely cell; ``radius90_m``: the radius of the disc around the
     mean holding 90 % of all probability, or None when no disc does (too much is on "absent");
     ``p_outside``, ``p_absent``: the probabilities of those hypotheses; ``status``: ``located``
-    (a 90 % disc and neither beyond ``warn_p``), ``outside``, ``absent`` or ``unresolved``.
+    (a 90 % disc, ``p_outside + p_absent`` at most ``fix_p``), ``outside`` or ``absent`` (either
+    at least ``warn_p``), or ``unresolved``.
     """
 
     mean_north_m: float
@@ -266,7 +271,7 @@ def outside_points(grid: Grid, band_m: float) -> tuple[np.ndarray, np.ndarray, f
 
 def check_parameters(*, floor, diffusion, outside_prior, absent_prior, outlier_weight,
                      noise_levels, outside_band_m, warn_p, subdivision,
-                     squares=False) -> None:
+                     squares=False, noise_weights=None, fix_p=1.0) -> None:
     """Raise ValueError naming the first filter parameter out of its range."""
     if not 0.0 <= floor < 1.0:
         raise ValueError(f"floor must be in [0, 1), got {floor!r}")
@@ -280,10 +285,19 @@ def check_parameters(*, floor, diffusion, outside_prior, absent_prior, outlier_w
     if noise_levels is not None and (
             not noise_levels or any(not (math.isfinite(v) and v >= 1.0) for v in noise_levels)):
         raise ValueError(f"noise_levels must be a list of numbers >= 1, got {noise_levels!r}")
+    if noise_weights is not None and (
+            not noise_weights or any(not (math.isfinite(v) and v > 0) for v in noise_weights)):
+        raise ValueError(f"noise_weights must be a list of numbers > 0, got {noise_weights!r}")
+    if noise_weights is not None and noise_levels is not None and (
+            len(noise_weights) != len(noise_levels)):
+        raise ValueError(f"noise_weights needs one weight per noise level ({len(noise_levels)}), "
+                         f"got {noise_weights!r}")
     if outside_band_m is not None and not (math.isfinite(outside_band_m) and outside_band_m > 0):
         raise ValueError(f"outside_band_m must be > 0, got {outside_band_m!r}")
     if not 0.0 < warn_p <= 1.0:
         raise ValueError(f"warn_p must be in (0, 1], got {warn_p!r}")
+    if not 0.0 < fix_p <= 1.0:
+        raise ValueError(f"fix_p must be in (0, 1], got {fix_p!r}")
     if isinstance(subdivision, bool) or not isinstance(subdivision, int) or not (
             1 <= subdivision <= 8):
         raise ValueError(f"subdivision must be an integer in [1, 8], got {subdivision!r}")
@@ -321,24 +335,38 @@ class HistogramFilter:
         warn_p: float = 0.5,
         subdivision: int = 1,
         squares: bool = False,
+        noise_weights: tuple[float, ...] | None = None,
+        fix_p: float = 1.0,
     ):
         check_parameters(floor=floor, diffusion=diffusion, outside_prior=outside_prior,
                          absent_prior=absent_prior, outlier_weight=outlier_weight,
                          noise_levels=noise_levels, outside_band_m=outside_band_m,
-                         warn_p=warn_p, subdivision=subdivision, squares=squares)  # fmt: skip
+                         warn_p=warn_p, subdivision=subdivision, squares=squares,
+                         noise_weights=noise_weights, fix_p=fix_p)  # fmt: skip
         self.grid = grid
         self.sensor = sensor
         self.settings = dict(floor=floor, diffusion=diffusion, outside_prior=outside_prior,
                              absent_prior=absent_prior, outlier_weight=outlier_weight,
                              noise_levels=noise_levels, outside_band_m=outside_band_m,
-                             warn_p=warn_p, subdivision=subdivision, squares=squares)
+                             warn_p=warn_p, subdivision=subdivision, squares=squares,
+                             noise_weights=noise_weights, fix_p=fix_p)  # fmt: skip
         self._log_floor = math.log(floor) if floor > 0 else -math.inf
         self.diffusion = diffusion
         self.outlier_weight = outlier_weight
         self.warn_p = warn_p
+        self.fix_p = fix_p
         if noise_levels is None:
             noise_levels = DEFAULT_NOISE_LEVELS[sensor.modality]
+            if noise_weights is None:
+                noise_weights = DEFAULT_NOISE_WEIGHTS[sensor.modality]
         self.levels = tuple(float(v) for v in noise_levels)
+        if noise_weights is None:
+            noise_weights = (1.0,) * len(self.levels)
+        if len(noise_weights) != len(self.levels):
+            raise ValueError(f"noise_weights needs one weight per noise level {self.levels}, "
+                             f"got {noise_weights!r}")
+        # The prior probability of each level: the weights normalised.
+        self.level_prior = np.asarray(noise_weights, dtype=np.float64) / math.fsum(noise_weights)
         self.hypotheses = len(sensor.hypotheses())
         self.variants = tuple(h for v in self.levels
                               for h in (sensor if v == 1.0 else sensor.noisier(v)).hypotheses())
@@ -354,15 +382,15 @@ class HistogramFilter:
             north, east = np.concatenate([north, on]), np.concatenate([east, oe])
             sizes = np.concatenate([sizes, np.full(on.size, spacing)])
         self.points_north_m, self.points_east_m, self.point_size_m = north, east, sizes
-        # The prior: field, outside and absent as configured, uniform within each, variants
-        # alike.
+        # The prior: field, outside and absent as configured, uniform within each; each noise
+        # level weighted by ``level_prior``, the sensor hypotheses of a level alike.
         field_p = 1.0 - outside_prior - absent_prior
-        k = len(self.variants)
-        prior = np.empty(north.size)
-        prior[: self.cells] = math.log(field_p / (k * self.cells))
+        place = np.empty(north.size)
+        place[: self.cells] = math.log(field_p / self.cells)
         if north.size > self.cells:
-            prior[self.cells:] = math.log(outside_prior / (k * (north.size - self.cells)))
-        self._log_prior = np.broadcast_to(prior, (k, north.size)).copy()
+            place[self.cells:] = math.log(outside_prior / (north.size - self.cells))
+        variant = np.repeat(np.log(self.level_prior / self.hypotheses), self.hypotheses)
+        self._log_prior = variant[:, None] + place[None, :]
         self._log_prior_absent = math.log(absent_prior) if absent_prior > 0 else -math.inf
         self.updates = 0
         self.reset()
@@ -374,7 +402,8 @@ class HistogramFilter:
                    outside_prior=config.outside_prior, absent_prior=config.absent_prior,
                    outlier_weight=config.outlier_weight, noise_levels=config.noise_levels,
                    outside_band_m=config.outside_band_m, warn_p=config.warn_p,
-                   subdivision=config.subdivision, squares=config.squares)  # fmt: skip
+                   subdivision=config.subdivision, squares=config.squares,
+                   noise_weights=config.noise_weights, fix_p=config.fix_p)  # fmt: skip
 
     # -- state ----------------------------------------------------------------------------------
 
@@ -563,7 +592,7 @@ class HistogramFilter:
             status = "outside"
         elif p_absent >= self.warn_p:
             status = "absent"
-        elif radius is None:
+        elif radius is None or p_outside + p_absent > self.fix_p:
             status = "unresolved"
         else:
             status = "located"

@@ -82,8 +82,10 @@ class FilterConfig:
     absent_prior: float = 0.2
     outlier_weight: float = 0.05
     noise_levels: tuple[float, ...] | None = None  # None: the modality's default
+    noise_weights: tuple[float, ...] | None = None  # each level's prior weight; None: default
     outside_band_m: float | None = None  # how far past the field outside reaches; half of it
     warn_p: float = 0.5  # p_outside or p_absent at which there is no estimate and a warning
+    fix_p: float = 0.01  # an estimate needs p_outside + p_absent at most this
     subdivision: int = 3  # the belief's squares per cell side
     squares: bool = True  # each hypothesis's readings as from its whole square, not its centre
 
@@ -355,6 +357,14 @@ class Config:
     def __post_init__(self):
         if self.sensor.modality != "bearing" and self.maps.metric == "fisher":
             raise ValueError("maps.metric fisher needs sensor.modality bearing")
+        f = self.filter
+        if f.noise_weights is not None and f.noise_levels is None:
+            from onboard.belief import DEFAULT_NOISE_LEVELS
+
+            levels = DEFAULT_NOISE_LEVELS[self.sensor.modality]
+            if len(f.noise_weights) != len(levels):
+                raise ValueError(f"filter.noise_weights needs one weight per noise level of "
+                                 f"{self.sensor.modality} {levels}: set noise_levels too")
         try:
             self.zoom()  # its checks, with the field's side
         except ValueError as e:

@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from onboard.belief import (
+    DEFAULT_NOISE_WEIGHTS,
     HistogramFilter,
     entropy_nats,
     estimate,
@@ -352,6 +353,21 @@ def test_radius90_is_within_a_32nd_of_a_square_of_the_continuous_one(rng):
         assert abs(radius90(north, east, 10.0, mass, centre) - fine) <= 10.0 / 32
 
 
+def test_a_fix_waits_until_the_open_hypotheses_are_below_fix_p():
+    """A 90 % disc with 5 % still on no emitter is no estimate under fix_p 0.01; with the
+    open mass below fix_p (or fix_p 1) it is."""
+    grid = Grid(n=8)
+    kw = dict(outside_prior=0.1, absent_prior=0.1)
+    for p_absent, fix_p, want in ((0.05, 0.01, "unresolved"), (0.05, 1.0, "located"),
+                                  (0.005, 0.01, "located")):
+        f = HistogramFilter(grid, BearingSensor(), fix_p=fix_p, **kw)
+        joint = np.full(f.shape, -60.0)
+        joint[0, 3 * grid.n + 4] = math.log1p(-p_absent)  # one square; the rest ~1e-23
+        f.set_state(joint, math.log(p_absent))
+        e = f.estimate()
+        assert e.radius90_m is not None and e.status == want, (p_absent, fix_p, e)
+
+
 def test_an_emitter_beyond_the_edge_is_found_outside(rng):
     grid = Grid()
     sensor = BearingSensor()
@@ -389,6 +405,37 @@ def test_a_noisier_sensor_is_learnt(rng):
     assert int(np.argmax(f.noise_posterior())) == 1
 
 
+def test_noise_weights_set_each_levels_prior():
+    """Each level's prior is its weight normalised; places stay uniform within the field and
+    the ring; outside and absent keep theirs. RSSI's powers share their level's weight."""
+    grid = Grid(n=6)
+    for sensor, levels, weights in ((BearingSensor(), (1.0, 2.0, 3.0), (3.0, 2.0, 1.0)),
+                                    (RssiSensor(), (1.0, 1.5), (0.7, 0.3))):
+        f = HistogramFilter(grid, sensor, outside_prior=0.15, absent_prior=0.1,
+                            noise_levels=levels, noise_weights=weights)
+        prior = np.exp(f._log_prior)
+        w = np.asarray(weights) / sum(weights)
+        rows = np.repeat(w / f.hypotheses, f.hypotheses)
+        for row, want in zip(prior, rows, strict=True):
+            assert np.allclose(row[: f.cells], 0.75 * want / f.cells)
+            assert np.allclose(row[f.cells:], 0.15 * want / (row.size - f.cells))
+        assert np.isclose(np.exp(f._log_prior_absent), 0.1)
+        assert np.allclose(f.noise_posterior(), w)
+        assert np.isclose(prior.sum() + 0.1, 1.0)
+
+
+def test_default_noise_weights_follow_the_modality():
+    """Default levels come with the modality's default weights; levels given without weights
+    are alike."""
+    grid = Grid(n=6)
+    fov = HistogramFilter(grid, FovSensor(), noise_levels=None)
+    assert np.allclose(fov.noise_posterior(), DEFAULT_NOISE_WEIGHTS["fov"])
+    bearing = HistogramFilter(grid, BearingSensor(), noise_levels=None)
+    assert np.allclose(bearing.noise_posterior(), 0.25)
+    even = HistogramFilter(grid, FovSensor(), noise_levels=(1.0, 1.33))
+    assert np.allclose(even.noise_posterior(), 0.5)
+
+
 def test_state_round_trip_and_checks(rng):
     grid = Grid(n=8)
     f = HistogramFilter(grid, BearingSensor(), **OPEN)
@@ -407,8 +454,13 @@ def test_state_round_trip_and_checks(rng):
     (dict(outlier_weight=1.0), "outlier_weight"),
     (dict(noise_levels=(0.5,)), "noise_levels"),
     (dict(noise_levels=()), "noise_levels"),
+    (dict(noise_levels=(1.0, 2.0), noise_weights=(1.0,)), "one weight per noise level"),
+    (dict(noise_levels=None, noise_weights=(1.0, 1.0)), "one weight per noise level"),
+    (dict(noise_weights=(0.0,)), "noise_weights"),
+    (dict(noise_weights=(float("nan"),)), "noise_weights"),
     (dict(outside_prior=0.1, outside_band_m=-1.0), "outside_band_m"),
     (dict(warn_p=0.0), "warn_p"),
+    (dict(fix_p=0.0), "fix_p"),
 ])
 def test_bad_parameters_are_named(bad, msg):
     with pytest.raises(ValueError, match=msg):

@@ -86,6 +86,20 @@ def test_the_rssi_sensor_is_configured_and_checked():
             build(Config, data)
 
 
+def test_noise_weights_are_checked_against_the_levels():
+    cfg = build(Config, {"filter": {"noise_levels": [1, 2, 3], "noise_weights": [3, 2, 1]}})
+    assert cfg.filter.noise_weights == (3, 2, 1)
+    assert build(Config, {"filter": {"noise_weights": [0.5, 0.5]}}).filter.noise_weights
+    for data, message in [
+        ({"filter": {"noise_weights": [1, 1, 1]}}, "one weight per noise level of fov"),
+        ({"filter": {"noise_levels": [1, 2], "noise_weights": [1]}}, "one weight per noise"),
+        ({"filter": {"noise_weights": [1, -1]}}, "noise_weights must be"),
+        ({"filter": {"noise_weights": "heavy"}}, "filter.noise_weights"),
+    ]:
+        with pytest.raises(ConfigError, match=message):
+            build(Config, data)
+
+
 def test_rssi_maps_are_exact_whatever_the_provider(caplog):
     from onboard.mappers import ExactMapper, NetworkMapper, mapper_for
 
