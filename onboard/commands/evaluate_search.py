@@ -66,7 +66,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="information map for the bearing sensor (FOV, RSSI: always mutual)",
     )
     p.add_argument("--processes", type=int, default=2, help="worker processes (2)")
-    p.add_argument("--config", help="YAML configuration (field, grid, sensors, maps.symmetry)")
+    p.add_argument("--config",
+                   help="YAML configuration (field, grid, sensors, filter, maps.symmetry)")
     p.add_argument("--json", action="store_true", help="print JSON, one object per modality")
     p.add_argument("--scenario", action="append", choices=SCENARIOS, metavar="S",
                    help="a world unlike the model: " + ", ".join(SCENARIOS)
