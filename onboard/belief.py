@@ -311,6 +311,27 @@ def _normalised(log_joint: np.ndarray, log_absent: float) -> tuple[np.ndarray, f
     return log_joint - total, float(log_absent - total)
 
 
+def _log_prior(field_p: float, cells: int, outside_p: float, outside: int,
+               level_prior: np.ndarray, hypotheses: int) -> np.ndarray:
+    """The located hypotheses' log prior (variants, cells + outside): ``field_p`` and
+    ``outside_p`` spread evenly over their points, each level's share ``level_prior`` spread
+    evenly over its ``hypotheses``. Levels alike give every variant the same share, computed
+    in one division as the uniform prior always was."""
+    if np.all(level_prior == level_prior[0]):
+        k = level_prior.size * hypotheses
+        row = np.empty(cells + outside)
+        row[:cells] = math.log(field_p / (k * cells))
+        if outside:
+            row[cells:] = math.log(outside_p / (k * outside))
+        return np.tile(row, (k, 1))
+    place = np.empty(cells + outside)
+    place[:cells] = math.log(field_p / cells)
+    if outside:
+        place[cells:] = math.log(outside_p / outside)
+    variant = np.repeat(np.log(level_prior / hypotheses), hypotheses)
+    return variant[:, None] + place[None, :]
+
+
 class HistogramFilter:
     """Bayes filter for one sensor over the field and the optional open-world hypotheses
     (module docstring). ``log_joint`` has shape ``(variants, points)``: a row per noise level
@@ -385,12 +406,8 @@ class HistogramFilter:
         # The prior: field, outside and absent as configured, uniform within each; each noise
         # level weighted by ``level_prior``, the sensor hypotheses of a level alike.
         field_p = 1.0 - outside_prior - absent_prior
-        place = np.empty(north.size)
-        place[: self.cells] = math.log(field_p / self.cells)
-        if north.size > self.cells:
-            place[self.cells:] = math.log(outside_prior / (north.size - self.cells))
-        variant = np.repeat(np.log(self.level_prior / self.hypotheses), self.hypotheses)
-        self._log_prior = variant[:, None] + place[None, :]
+        self._log_prior = _log_prior(field_p, self.cells, outside_prior, north.size - self.cells,
+                                     self.level_prior, self.hypotheses)
         self._log_prior_absent = math.log(absent_prior) if absent_prior > 0 else -math.inf
         self.updates = 0
         self.reset()

@@ -434,6 +434,9 @@ def test_default_noise_weights_follow_the_modality():
     assert np.allclose(bearing.noise_posterior(), 0.25)
     even = HistogramFilter(grid, FovSensor(), noise_levels=(1.0, 1.33))
     assert np.allclose(even.noise_posterior(), 0.5)
+    # Levels alike: the uniform prior bit for bit (the filters of one noise level unchanged).
+    for f in (bearing, even, HistogramFilter(grid, RssiSensor())):
+        assert np.all(f._log_prior == math.log(1.0 / (len(f.variants) * f.cells)))
 
 
 def test_state_round_trip_and_checks(rng):
