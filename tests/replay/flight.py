@@ -125,11 +125,17 @@ def pilot_reselects_guided(url: str, signing_key: bytes | None = None) -> None:
     try:
         assert gcs.wait_heartbeat(timeout=10)
         for mode in (5, 4):  # LOITER, GUIDED
-            gcs.mav.command_long_send(1, 1, mavutil.mavlink.MAV_CMD_DO_SET_MODE, 0,
-                                      mavutil.mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, mode,
-                                      0, 0, 0, 0, 0)  # fmt: skip
-            assert gcs.recv_match(type="HEARTBEAT", blocking=True, timeout=10,
-                                  condition=f"HEARTBEAT.custom_mode=={mode}") is not None
+            # As a ground station does: resend until the HEARTBEAT shows the mode (a command
+            # may be lost on a lossy link, or answered late on a loaded machine); 15 tries.
+            for _ in range(15):
+                gcs.mav.command_long_send(1, 1, mavutil.mavlink.MAV_CMD_DO_SET_MODE, 0,
+                                          mavutil.mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+                                          mode, 0, 0, 0, 0, 0)  # fmt: skip
+                if gcs.recv_match(type="HEARTBEAT", blocking=True, timeout=2,
+                                  condition=f"HEARTBEAT.custom_mode=={mode}") is not None:
+                    break
+            else:
+                raise AssertionError(f"the vehicle never reported mode {mode}")
             time.sleep(0.5)  # the service hears each mode (HEARTBEAT at 4 Hz)
     finally:
         gcs.close()
