@@ -288,10 +288,6 @@ def check_parameters(*, floor, diffusion, outside_prior, absent_prior, outlier_w
     if noise_weights is not None and (
             not noise_weights or any(not (math.isfinite(v) and v > 0) for v in noise_weights)):
         raise ValueError(f"noise_weights must be a list of numbers > 0, got {noise_weights!r}")
-    if noise_weights is not None and noise_levels is not None and (
-            len(noise_weights) != len(noise_levels)):
-        raise ValueError(f"noise_weights needs one weight per noise level ({len(noise_levels)}), "
-                         f"got {noise_weights!r}")
     if outside_band_m is not None and not (math.isfinite(outside_band_m) and outside_band_m > 0):
         raise ValueError(f"outside_band_m must be > 0, got {outside_band_m!r}")
     if not 0.0 < warn_p <= 1.0:

@@ -358,13 +358,13 @@ class Config:
         if self.sensor.modality != "bearing" and self.maps.metric == "fisher":
             raise ValueError("maps.metric fisher needs sensor.modality bearing")
         f = self.filter
-        if f.noise_weights is not None and f.noise_levels is None:
+        if f.noise_weights is not None:
             from onboard.belief import DEFAULT_NOISE_LEVELS
 
-            levels = DEFAULT_NOISE_LEVELS[self.sensor.modality]
+            levels = f.noise_levels or DEFAULT_NOISE_LEVELS[self.sensor.modality]
             if len(f.noise_weights) != len(levels):
                 raise ValueError(f"filter.noise_weights needs one weight per noise level of "
-                                 f"{self.sensor.modality} {levels}: set noise_levels too")
+                                 f"{self.sensor.modality} {tuple(levels)}")
         try:
             self.zoom()  # its checks, with the field's side
         except ValueError as e:
