@@ -13,6 +13,7 @@ import math
 import sys
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -43,6 +44,7 @@ DEFAULT_CONNECT = ("udpout:127.0.0.1:14550",)
 DEFAULT_RADIO_UDP = ("127.0.0.1", 14580)
 # The longest MAVLink 2 frame: header, 255 payload bytes, CRC and signature.
 MAX_FRAME_BYTES = 280
+REPLAY_AGE_S = 1.0  # how old a genuine frame a forger replays is, at least (s)
 
 
 @dataclass(frozen=True)
@@ -175,7 +177,9 @@ class Bridge:
         self._mode_changes = sorted(config.faults.pilot.mode_changes, key=lambda m: m.t_s)
         self._clock_restarts = sorted(config.faults.autopilot.clock_restarts)
         self._forgeries = sorted(config.faults.link.forgeries)
-        self._last_position_frame: bytes | None = None  # what a forger replays
+        # Genuine GLOBAL_POSITION_INT frames of the last seconds, (time, bytes): what a forger
+        # replays (``_forge``).
+        self._position_frames: deque[tuple[float, bytes]] = deque(maxlen=64)
         self.forged_sent = 0
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -229,13 +233,30 @@ class Bridge:
         frame = forger.global_position_int_encode(
             self.autopilot.time_boot_ms, int(lat * 1e7), int(lon * 1e7),
             int(ap.home.alt_m * 1000) + 30_000, 30_000, 0, 0, 0, 0).pack(forger)
-        frames = [frame] + ([self._last_position_frame] if self._last_position_frame else [])
+        frames = [frame]
+        replay = self._replay_frame()
+        if replay is not None:
+            frames.append(replay)
         # Link garbage before may end in what reads as the start of a long frame, which would
         # swallow these whole: a frame's length of zeros completes it (as bad data) first.
         self.hub.inject(bytes(MAX_FRAME_BYTES))
         for data in frames:
             self.hub.inject(data)
             self.forged_sent += 1
+
+    def _replay_frame(self) -> bytes | None:
+        """The newest genuine position frame sent at least ``REPLAY_AGE_S`` ago (the oldest one
+        kept, early in a flight).
+
+        Not the very last: a lossy link may have dropped that one, and a frame the receiver never
+        saw is, to it, a late genuine frame and no replay. The frames sent since (of the position
+        stream and of every other message in the autopilot's signing stream) have moved the
+        stream's timestamp past an older one's.
+        """
+        if not self._position_frames:
+            return None
+        old = [f for t, f in self._position_frames if t <= self.now_s - REPLAY_AGE_S]
+        return old[-1] if old else self._position_frames[0][1]
 
     def _radio_step(self, t: float) -> None:
         if self.payload is None:
@@ -286,7 +307,7 @@ class Bridge:
                     msg = self.autopilot.build(name)
                     built[name] = None if msg is None else self.encoder.pack(msg)
                     if name == "GLOBAL_POSITION_INT" and built[name] is not None:
-                        self._last_position_frame = built[name]
+                        self._position_frames.append((t, built[name]))
                 if built[name] is not None:
                     self.hub.send_to_link(link, built[name], t)
         self._radio_step(t)

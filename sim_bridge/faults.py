@@ -69,8 +69,8 @@ class LinkFaultConfig:
 
     ``forgeries``: simulated times at which a stranger on the link sends, toward every peer,
     two frames in the autopilot's name: a GLOBAL_POSITION_INT 10 km away signed with a wrong
-    key and a timestamp three hours ahead, then a replay of the autopilot's last genuine
-    GLOBAL_POSITION_INT, byte for byte.
+    key and a timestamp three hours ahead, then a replay, byte for byte, of a genuine
+    GLOBAL_POSITION_INT the autopilot sent a second or more before.
     """
 
     loss_pct: float = 0.0

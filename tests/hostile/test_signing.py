@@ -218,8 +218,8 @@ def test_a_forged_frame_does_not_lock_out_the_genuine_stream():
 def test_forged_and_replayed_frames_on_a_live_link_are_refused():
     """The simulator's ``link.forgeries`` fault, over TCP: a stranger sends a position 10 km
     away in the autopilot's name, signed with a wrong key and a timestamp three hours ahead,
-    then replays the autopilot's last genuine position frame. Both are refused, and genuine
-    positions keep coming."""
+    then replays a genuine position frame the autopilot sent a second before. Both are
+    refused, and genuine positions keep coming."""
     from sim_bridge.faults import FaultConfig, LinkFaultConfig
 
     bridge = make_bridge(None, speedup=5.0, signing_key=KEY,
@@ -242,6 +242,33 @@ def test_forged_and_replayed_frames_on_a_live_link_are_refused():
         assert link.bad_signature == 2, link.bad_signature
         home_lat = positions[0]
         assert all(abs(lat - home_lat) < 0.01 for lat in positions)  # 10 km is 0.09 deg
+    finally:
+        link.stop()
+        link.join(2)
+        bridge.stop()
+
+
+def test_a_replay_on_a_lossy_link_is_of_a_frame_the_receiver_has_seen_superseded():
+    """On a link that loses frames, the autopilot's very last position frame may never have
+    arrived; replayed, it would be a late genuine frame to the receiver and rightly accepted.
+    The forger replays an older one, so every replay is a replay: ten forgeries on a link
+    losing a third of its frames are all refused, twice ten frames."""
+    from sim_bridge.faults import FaultConfig, LinkFaultConfig
+
+    times = tuple(3.0 + 0.7 * k for k in range(10))
+    bridge = make_bridge(None, speedup=5.0, signing_key=KEY, faults=FaultConfig(
+        link=LinkFaultConfig(loss_pct=33.0, forgeries=times)))  # fmt: skip
+    link = MavlinkLink(tcp_url(bridge), heartbeat_hz=1.0, on_message=lambda m, t: None,
+                       setup=lambda conn: signing.apply(
+                           conn.mav, KEY, signing.initial_timestamp(None, time.time())))
+    link.start()
+    try:
+        for _ in range(3):  # the request itself may be lost
+            link.send(link.mav.command_long_encode(
+                1, 1, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
+                mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 100_000, 0, 0, 0, 0, 0))
+        assert wait_until(lambda: bridge.forged_sent == 2 * len(times), 30.0), bridge.forged_sent
+        assert wait_until(lambda: link.bad_signature == 2 * len(times), 5.0), link.bad_signature
     finally:
         link.stop()
         link.join(2)
