@@ -172,13 +172,24 @@ def test_factory_and_defaults():
 @pytest.mark.parametrize("name", ["greedy", "ergodic", "lawnmower"])
 def test_every_planner_flies_an_rssi_search(name):
     """RSSI: the R^2 basis, no heading; each planner flies full steps inside the field and the
-    closed-world filter (with its transmit-power hypotheses) closes in on the emitter."""
+    closed-world filter (with its transmit-power hypotheses) closes in on the emitter.
+
+    Forty RSSI readings leave a broad belief whose mean can lie anywhere in it, so closing in is
+    judged on the probability within 30 m of the emitter, on three seeds: above its uniform
+    share after every search, and four times that share in the median search."""
     sensor = RssiSensor(true_p0_dbm=-40.0)
     mapper = ExactMapper(GRID, sensor, "mutual")
-    planner = make_planner(name, GRID, sensor, mapper, **({"max_fun": 10} if name == "ergodic"
-                                                          else {}))
-    res = simulate_search(GRID, sensor, planner, (120.0, 70.0), Pose(20.0, 20.0, 0.0), 40,
-                          np.random.default_rng(2), replan_every=planner.replan_every)
-    pos = np.array([[p.north_m, p.east_m] for p in res.poses])
-    assert pos.min() >= 0.0 and pos.max() <= GRID.size_m
-    assert res.errors_m()[-1] < res.errors_m()[0]
+    target = (120.0, 70.0)
+    north, east = GRID.centres_ne_m
+    near = np.hypot(north - target[0], east - target[1]) <= 30.0
+    masses = []
+    for seed in range(3):
+        planner = make_planner(name, GRID, sensor, mapper,
+                               **({"max_fun": 10} if name == "ergodic" else {}))  # fmt: skip
+        res = simulate_search(GRID, sensor, planner, target, Pose(20.0, 20.0, 0.0), 40,
+                              np.random.default_rng(seed), replan_every=planner.replan_every)
+        pos = np.array([[p.north_m, p.east_m] for p in res.poses])
+        assert pos.min() >= 0.0 and pos.max() <= GRID.size_m
+        masses.append(float(res.final_belief[near].sum()))
+    share = float(near.mean())
+    assert min(masses) > share and np.median(masses) > 4.0 * share, (masses, share)
