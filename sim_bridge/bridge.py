@@ -177,9 +177,9 @@ class Bridge:
         self._mode_changes = sorted(config.faults.pilot.mode_changes, key=lambda m: m.t_s)
         self._clock_restarts = sorted(config.faults.autopilot.clock_restarts)
         self._forgeries = sorted(config.faults.link.forgeries)
-        # Genuine GLOBAL_POSITION_INT frames of the last seconds, (time, bytes): what a forger
-        # replays (``_forge``).
-        self._position_frames: deque[tuple[float, bytes]] = deque(maxlen=64)
+        # Genuine GLOBAL_POSITION_INT frames, (time, bytes), from the newest one at least
+        # REPLAY_AGE_S old (the first) on: what a forger replays (``_forge``).
+        self._position_frames: deque[tuple[float, bytes]] = deque()
         self.forged_sent = 0
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -234,9 +234,8 @@ class Bridge:
             self.autopilot.time_boot_ms, int(lat * 1e7), int(lon * 1e7),
             int(ap.home.alt_m * 1000) + 30_000, 30_000, 0, 0, 0, 0).pack(forger)
         frames = [frame]
-        replay = self._replay_frame()
-        if replay is not None:
-            frames.append(replay)
+        if self._position_frames:
+            frames.append(self._position_frames[0][1])
         # Link garbage before may end in what reads as the start of a long frame, which would
         # swallow these whole: a frame's length of zeros completes it (as bad data) first.
         self.hub.inject(bytes(MAX_FRAME_BYTES))
@@ -244,19 +243,19 @@ class Bridge:
             self.hub.inject(data)
             self.forged_sent += 1
 
-    def _replay_frame(self) -> bytes | None:
-        """The newest genuine position frame sent at least ``REPLAY_AGE_S`` ago (the oldest one
-        kept, early in a flight).
+    def _keep_position_frame(self, t: float, frame: bytes) -> None:
+        """Keep a genuine position frame for a forger to replay, and drop those before the
+        newest one at least ``REPLAY_AGE_S`` old (the forger replays that one).
 
         Not the very last: a lossy link may have dropped that one, and a frame the receiver never
         saw is, to it, a late genuine frame and no replay. The frames sent since (of the position
         stream and of every other message in the autopilot's signing stream) have moved the
-        stream's timestamp past an older one's.
+        stream's timestamp past an older one's. Early in a flight the oldest is replayed.
         """
-        if not self._position_frames:
-            return None
-        old = [f for t, f in self._position_frames if t <= self.now_s - REPLAY_AGE_S]
-        return old[-1] if old else self._position_frames[0][1]
+        frames = self._position_frames
+        frames.append((t, frame))
+        while len(frames) > 1 and frames[1][0] <= t - REPLAY_AGE_S:
+            frames.popleft()
 
     def _radio_step(self, t: float) -> None:
         if self.payload is None:
@@ -307,7 +306,7 @@ class Bridge:
                     msg = self.autopilot.build(name)
                     built[name] = None if msg is None else self.encoder.pack(msg)
                     if name == "GLOBAL_POSITION_INT" and built[name] is not None:
-                        self._position_frames.append((t, built[name]))
+                        self._keep_position_frame(t, built[name])
                 if built[name] is not None:
                     self.hub.send_to_link(link, built[name], t)
         self._radio_step(t)
