@@ -308,24 +308,19 @@ def _normalised(log_joint: np.ndarray, log_absent: float) -> tuple[np.ndarray, f
 
 
 def _log_prior(field_p: float, cells: int, outside_p: float, outside: int,
-               level_prior: np.ndarray, hypotheses: int) -> np.ndarray:
+               weights: np.ndarray, hypotheses: int) -> np.ndarray:
     """The located hypotheses' log prior (variants, cells + outside): ``field_p`` and
-    ``outside_p`` spread evenly over their points, each level's share ``level_prior`` spread
-    evenly over its ``hypotheses``. Levels alike give every variant the same share, computed
-    in one division as the uniform prior always was."""
-    if np.all(level_prior == level_prior[0]):
-        k = level_prior.size * hypotheses
-        row = np.empty(cells + outside)
-        row[:cells] = math.log(field_p / (k * cells))
-        if outside:
-            row[cells:] = math.log(outside_p / (k * outside))
-        return np.tile(row, (k, 1))
-    place = np.empty(cells + outside)
-    place[:cells] = math.log(field_p / cells)
+    ``outside_p`` spread evenly over their points and over every variant, then each level
+    scaled by ``L w / sum(w)`` for its weight ``w`` among ``L`` levels, the sensor hypotheses of
+    a level alike. With weights alike that scale is exactly 1, so the prior is the uniform one
+    bit for bit."""
+    k = weights.size * hypotheses
+    row = np.empty(cells + outside)
+    row[:cells] = math.log(field_p / (k * cells))
     if outside:
-        place[cells:] = math.log(outside_p / outside)
-    variant = np.repeat(np.log(level_prior / hypotheses), hypotheses)
-    return variant[:, None] + place[None, :]
+        row[cells:] = math.log(outside_p / (k * outside))
+    scale = np.log(weights * weights.size / math.fsum(weights))
+    return np.repeat(scale, hypotheses)[:, None] + row[None, :]
 
 
 class HistogramFilter:
@@ -382,8 +377,7 @@ class HistogramFilter:
         if len(noise_weights) != len(self.levels):
             raise ValueError(f"noise_weights needs one weight per noise level {self.levels}, "
                              f"got {noise_weights!r}")
-        # The prior probability of each level: the weights normalised.
-        self.level_prior = np.asarray(noise_weights, dtype=np.float64) / math.fsum(noise_weights)
+        weights = np.asarray(noise_weights, dtype=np.float64)
         self.hypotheses = len(sensor.hypotheses())
         self.variants = tuple(h for v in self.levels
                               for h in (sensor if v == 1.0 else sensor.noisier(v)).hypotheses())
@@ -400,10 +394,10 @@ class HistogramFilter:
             sizes = np.concatenate([sizes, np.full(on.size, spacing)])
         self.points_north_m, self.points_east_m, self.point_size_m = north, east, sizes
         # The prior: field, outside and absent as configured, uniform within each; each noise
-        # level weighted by ``level_prior``, the sensor hypotheses of a level alike.
+        # level weighted by ``noise_weights``, the sensor hypotheses of a level alike.
         field_p = 1.0 - outside_prior - absent_prior
         self._log_prior = _log_prior(field_p, self.cells, outside_prior, north.size - self.cells,
-                                     self.level_prior, self.hypotheses)
+                                     weights, self.hypotheses)
         self._log_prior_absent = math.log(absent_prior) if absent_prior > 0 else -math.inf
         self.updates = 0
         self.reset()

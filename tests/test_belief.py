@@ -435,7 +435,9 @@ def test_default_noise_weights_follow_the_modality():
     even = HistogramFilter(grid, FovSensor(), noise_levels=(1.0, 1.33))
     assert np.allclose(even.noise_posterior(), 0.5)
     # Levels alike: the uniform prior bit for bit (the filters of one noise level unchanged).
-    for f in (bearing, even, HistogramFilter(grid, RssiSensor())):
+    alike = HistogramFilter(grid, BearingSensor(), noise_levels=(1.0, 2.0, 3.0),
+                            noise_weights=(2.5, 2.5, 2.5))
+    for f in (bearing, even, alike, HistogramFilter(grid, RssiSensor())):
         assert np.all(f._log_prior == math.log(1.0 / (len(f.variants) * f.cells)))
 
 
