@@ -301,6 +301,22 @@ def check_parameters(*, floor, diffusion, outside_prior, absent_prior, outlier_w
         raise ValueError(f"squares must be true or false, got {squares!r}")
 
 
+def noise_prior(modality: str, levels, weights) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """The noise levels a filter carries and their prior weights: with ``levels`` None the
+    modality's defaults (and, with ``weights`` None too, its default weights); with ``weights``
+    None the levels alike. ValueError when there is not one weight per level."""
+    if levels is None:
+        levels = DEFAULT_NOISE_LEVELS[modality]
+        if weights is None:
+            weights = DEFAULT_NOISE_WEIGHTS[modality]
+    levels = tuple(float(v) for v in levels)
+    weights = (1.0,) * len(levels) if weights is None else tuple(float(w) for w in weights)
+    if len(weights) != len(levels):
+        raise ValueError(f"noise_weights needs one weight per noise level of {modality} "
+                         f"{levels}, got {weights!r}")
+    return levels, weights
+
+
 def _normalised(log_joint: np.ndarray, log_absent: float) -> tuple[np.ndarray, float]:
     """Shift the located hypotheses and absent together so that they log-sum-exp to zero."""
     total = np.logaddexp(logsumexp(log_joint), log_absent)
@@ -367,16 +383,7 @@ class HistogramFilter:
         self.outlier_weight = outlier_weight
         self.warn_p = warn_p
         self.fix_p = fix_p
-        if noise_levels is None:
-            noise_levels = DEFAULT_NOISE_LEVELS[sensor.modality]
-            if noise_weights is None:
-                noise_weights = DEFAULT_NOISE_WEIGHTS[sensor.modality]
-        self.levels = tuple(float(v) for v in noise_levels)
-        if noise_weights is None:
-            noise_weights = (1.0,) * len(self.levels)
-        if len(noise_weights) != len(self.levels):
-            raise ValueError(f"noise_weights needs one weight per noise level {self.levels}, "
-                             f"got {noise_weights!r}")
+        self.levels, noise_weights = noise_prior(sensor.modality, noise_levels, noise_weights)
         weights = np.asarray(noise_weights, dtype=np.float64)
         self.hypotheses = len(sensor.hypotheses())
         self.variants = tuple(h for v in self.levels

@@ -17,6 +17,7 @@ from typing import Literal
 import yaml
 
 from onboard.belief import check_parameters as check_filter_parameters
+from onboard.belief import noise_prior
 from onboard.geometry import GeoOrigin, Grid
 from onboard.radio.udp import parse_host_port
 from onboard.sensors import BearingSensor, FovSensor, RssiSensor, Sensor
@@ -357,14 +358,10 @@ class Config:
     def __post_init__(self):
         if self.sensor.modality != "bearing" and self.maps.metric == "fisher":
             raise ValueError("maps.metric fisher needs sensor.modality bearing")
-        f = self.filter
-        if f.noise_weights is not None:
-            from onboard.belief import DEFAULT_NOISE_LEVELS
-
-            levels = f.noise_levels or DEFAULT_NOISE_LEVELS[self.sensor.modality]
-            if len(f.noise_weights) != len(levels):
-                raise ValueError(f"filter.noise_weights needs one weight per noise level of "
-                                 f"{self.sensor.modality} {tuple(levels)}")
+        try:
+            noise_prior(self.sensor.modality, self.filter.noise_levels, self.filter.noise_weights)
+        except ValueError as e:
+            raise ValueError(f"filter.{e}") from None
         try:
             self.zoom()  # its checks, with the field's side
         except ValueError as e:
