@@ -5,7 +5,8 @@ The service must stay engaged after each (after the clock restart, once the pilo
 GUIDED again if the gap disengaged it), find the emitter, and keep its memory flat.
 
 ``GAUNTLET_SIM_S`` simulated seconds (default 600, CI-sized; 1800 for the 30-minute soak) at
-``GAUNTLET_SPEEDUP`` (default 10: at 20x, 50 ms of a loaded machine's scheduling is already the
+``GAUNTLET_SPEEDUP`` (default 5: the simulated autopilot shares this process, and at 10x a
+tenth of a second in which its thread waits its turn on a loaded 2-core machine is already the
 second of vehicle time after which a position is stale).
 """
 
@@ -13,7 +14,8 @@ from __future__ import annotations
 
 import math
 import os
-import socket
+import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -31,10 +33,18 @@ from tests.replay.flight import (
 )
 
 SIM_S = float(os.environ.get("GAUNTLET_SIM_S", "600"))
-SPEEDUP = float(os.environ.get("GAUNTLET_SPEEDUP", "10"))
+SPEEDUP = float(os.environ.get("GAUNTLET_SPEEDUP", "5"))
 
 
 KEY = bytes(range(32))
+FLOOD = """
+import socket, sys
+port, now_ms = int(sys.argv[1]), int(sys.argv[2])
+s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+for k in range(5000):
+    body = f'{{"v": 1, "time_boot_ms": {now_ms - 500 + k // 5}, "bearing_deg": 90.0}}'
+    s.sendto(body.encode(), ("127.0.0.1", port))
+"""
 
 
 def test_gauntlet(tmp_path):
@@ -66,15 +76,14 @@ def test_gauntlet(tmp_path):
             assert bridge.now_s >= t_s
 
         fly_to(t0 + step)
-        # A flood: 5,000 valid-looking readings as fast as one socket sends them.
-        flood = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        # A flood: 5,000 valid-looking readings as fast as one socket sends them, from another
+        # process, as from another device (a sender in this one would also take turns with the
+        # simulated autopilot's thread, which a real autopilot does not share with the service).
         now_ms = int(bridge.now_s * 1000)
         applied_before = len(p.measurements)
         limited_before = p.rejects["reading.rate_limited"] + p.rejects["reading.duplicate"]
-        for k in range(5000):
-            body = f'{{"v": 1, "time_boot_ms": {now_ms - 500 + k // 5}, "bearing_deg": 90.0}}'
-            flood.sendto(body.encode(), ("127.0.0.1", radio_port))
-        flood.close()
+        subprocess.run([sys.executable, "-c", FLOOD, str(radio_port), str(now_ms)], check=True,
+                       timeout=60)
         fly_to(bridge.now_s + step / 2)
         assert engaged(), "after the flood"
         # The kernel's socket buffer takes some of the burst; of what arrives, one reading per
