@@ -92,7 +92,8 @@ class Estimate:
 
     ``mean_*``: the posterior mean over every located hypothesis (cells and outside points);
     ``map_*``: the field's most likely cell; ``radius90_m``: the radius of the disc around the
-    mean holding 90 % of all probability, or None when no disc does (too much is on "absent");
+    mean that holds the emitter with probability 0.9 if there is one (90 % of the located
+    hypotheses' probability), or None when none is left on them;
     ``p_outside``, ``p_absent``: the probabilities of those hypotheses; ``status``: ``located``
     (a 90 % disc, ``p_outside + p_absent`` at most ``fix_p``), ``outside`` or ``absent`` (either
     at least ``warn_p``), or ``unresolved``.
@@ -145,7 +146,7 @@ class Estimate:
             return f"no est: outside p{self.p_outside:.2f}"
         if self.status == "absent":
             return f"no est: no emitter p{self.p_absent:.2f}"
-        if self.radius90_m is None:
+        if not self.located:
             return f"no est yet N{self.mean_north_m:.0f} E{self.mean_east_m:.0f}"
         if origin is not None:
             return "est {:.7f} {:.7f} r90 {:.1f}m".format(*self.lat_lon(origin),
@@ -592,15 +593,20 @@ class HistogramFilter:
         north_c, east_c = self.grid.centres_ne_m
         p_outside = float(mass[self.cells:].sum())
 
+        # The disc is of where the emitter is if there is one: the located hypotheses'
+        # probability scaled to 1 (none left on them: no disc).
+        scale = located if located > 0 else 1.0
+        given = mass / scale
+
         def merged():  # the field's sub-cells summed to cells, the outside points as they are
             return (np.concatenate([north_c.ravel(), n[self.cells:]]),
                     np.concatenate([east_c.ravel(), e[self.cells:]]),
                     np.concatenate([np.full(cells.size, self.grid.cell_m),
                                     self.point_size_m[self.cells:]]),
-                    np.concatenate([cells.ravel(), mass[self.cells:]]))  # fmt: skip
+                    np.concatenate([cells.ravel(), mass[self.cells:]]) / scale)  # fmt: skip
 
         merge = merged if self.subdivision > 1 else None
-        radius = radius90(n, e, self.point_size_m, mass, (mn, me), merge=merge)
+        radius = radius90(n, e, self.point_size_m, given, (mn, me), merge=merge)
         everything = np.append(mass, p_absent)
         if p_outside >= self.warn_p:
             status = "outside"

@@ -368,6 +368,32 @@ def test_a_fix_waits_until_the_open_hypotheses_are_below_fix_p():
         assert e.radius90_m is not None and e.status == want, (p_absent, fix_p, e)
 
 
+def test_the_disc_is_of_the_emitter_if_there_is_one(rng):
+    """With probability on "no emitter" the disc still holds 90 % of the located hypotheses'
+    probability (a loop over their points, each spread finely over its square), so it says
+    where the emitter is if it is anywhere; the status says there is no estimate yet."""
+    grid = Grid(n=8)
+    for p_absent in (0.3, 0.7, 0.95):
+        f = HistogramFilter(grid, BearingSensor(), outside_prior=0.1, absent_prior=0.1,
+                            subdivision=1, fix_p=0.01)
+        joint = np.log(rng.dirichlet(np.full(f.shape[1], 0.05), size=f.shape[0])
+                       * (1 - p_absent) / f.shape[0])
+        f.set_state(joint, math.log(p_absent))
+        e = f.estimate()
+        assert e.status in ("unresolved", "absent") and e.p_absent == pytest.approx(p_absent)
+        mass = np.exp(joint).sum(axis=0)
+        mass /= mass.sum()
+        gn, ge = np.meshgrid(*2 * [(np.arange(32) + 0.5) / 32 - 0.5], indexing="ij")
+        size = f.point_size_m[:, None, None]
+        sn = f.points_north_m[:, None, None] + size * gn
+        se = f.points_east_m[:, None, None] + size * ge
+        d = np.hypot(sn - e.mean_north_m, se - e.mean_east_m).ravel()
+        m = np.repeat(mass / 1024, 1024)
+        order = np.argsort(d)
+        want = d[order][np.searchsorted(np.cumsum(m[order]), 0.9)]
+        assert abs(e.radius90_m - want) <= f.point_size_m.max() / 16, (p_absent, e)
+
+
 def test_an_emitter_beyond_the_edge_is_found_outside(rng):
     grid = Grid()
     sensor = BearingSensor()

@@ -37,7 +37,7 @@ def test_probabilities_and_no_radius_reach_the_ground_station():
     sent = run([estimate(0.2, 0.05), estimate(0.3, 0.15, status="unresolved", radius=None)])
     assert named(sent, "P_OUT") == [0.2, 0.3]
     assert named(sent, "P_ABS") == [0.05, 0.15]
-    assert named(sent, "R90")[1] == -1.0  # no disc holds 90 %
+    assert named(sent, "R90")[1] == -1.0  # no probability left on a place
 
 
 def test_the_estimate_reaches_the_ground_station_in_degrees_to_a_centimetre():
@@ -69,3 +69,11 @@ def test_absent_says_there_is_no_estimate():
     sent = run([estimate(0.0, 0.97, status="absent", radius=None)])
     assert warnings(sent) == ["no emitter as modelled? p 0.97"]
     assert "no est: no emitter p0.97" in [m.text for m in sent if m.get_type() == "STATUSTEXT"]
+
+
+def test_a_disc_without_a_fix_is_sent_but_not_called_an_estimate():
+    """While the open hypotheses are above ``fix_p`` the disc (where the emitter is if there is
+    one) reaches the ground station as R90, and the STATUSTEXT says there is no estimate yet."""
+    sent = run([estimate(0.0, 0.3, status="unresolved", radius=42.0)])
+    assert named(sent, "R90") == [42.0] and named(sent, "P_ABS") == [0.3]
+    assert [m.text for m in sent if m.get_type() == "STATUSTEXT"] == ["no est yet N120 E40"]
