@@ -93,7 +93,7 @@ class Estimate:
     ``mean_*``: the posterior mean over every located hypothesis (cells and outside points);
     ``map_*``: the field's most likely cell; ``radius90_m``: the radius of the disc around the
     mean that holds the emitter with probability 0.9 if there is one (90 % of the located
-    hypotheses' probability), or None when none is left on them;
+    hypotheses' probability), or None while the status is ``absent``;
     ``p_outside``, ``p_absent``: the probabilities of those hypotheses; ``status``: ``located``
     (a 90 % disc, ``p_outside + p_absent`` at most ``fix_p``), ``outside`` or ``absent`` (either
     at least ``warn_p``), or ``unresolved``.
@@ -593,29 +593,29 @@ class HistogramFilter:
         north_c, east_c = self.grid.centres_ne_m
         p_outside = float(mass[self.cells:].sum())
 
-        # The disc is of where the emitter is if there is one: the located hypotheses'
-        # probability scaled to 1 (none left on them: no disc).
-        scale = located if located > 0 else 1.0
-        given = mass / scale
+        if p_outside >= self.warn_p:
+            status = "outside"
+        elif p_absent >= self.warn_p:
+            status = "absent"
+        elif p_outside + p_absent > self.fix_p:
+            status = "unresolved"
+        else:
+            status = "located"
 
+        # The disc is of where the emitter is if there is one: the located hypotheses'
+        # probability scaled to 1. None while no emitter is the likelier (status absent).
         def merged():  # the field's sub-cells summed to cells, the outside points as they are
             return (np.concatenate([north_c.ravel(), n[self.cells:]]),
                     np.concatenate([east_c.ravel(), e[self.cells:]]),
                     np.concatenate([np.full(cells.size, self.grid.cell_m),
                                     self.point_size_m[self.cells:]]),
-                    np.concatenate([cells.ravel(), mass[self.cells:]]) / scale)  # fmt: skip
+                    np.concatenate([cells.ravel(), mass[self.cells:]]) / located)  # fmt: skip
 
-        merge = merged if self.subdivision > 1 else None
-        radius = radius90(n, e, self.point_size_m, given, (mn, me), merge=merge)
+        radius = None
+        if status != "absent":
+            radius = radius90(n, e, self.point_size_m, mass / located, (mn, me),
+                              merge=merged if self.subdivision > 1 else None)
         everything = np.append(mass, p_absent)
-        if p_outside >= self.warn_p:
-            status = "outside"
-        elif p_absent >= self.warn_p:
-            status = "absent"
-        elif radius is None or p_outside + p_absent > self.fix_p:
-            status = "unresolved"
-        else:
-            status = "located"
         return Estimate(
             mean_north_m=mn,
             mean_east_m=me,

@@ -371,16 +371,21 @@ def test_a_fix_waits_until_the_open_hypotheses_are_below_fix_p():
 def test_the_disc_is_of_the_emitter_if_there_is_one(rng):
     """With probability on "no emitter" the disc still holds 90 % of the located hypotheses'
     probability (a loop over their points, each spread finely over its square), so it says
-    where the emitter is if it is anywhere; the status says there is no estimate yet."""
+    where the emitter is if it is anywhere; the status says there is no estimate yet. Once no
+    emitter is the likelier (status absent) there is no disc."""
     grid = Grid(n=8)
-    for p_absent in (0.3, 0.7, 0.95):
+    for p_absent in (0.05, 0.3, 0.45, 0.7):
         f = HistogramFilter(grid, BearingSensor(), outside_prior=0.1, absent_prior=0.1,
                             subdivision=1, fix_p=0.01)
         joint = np.log(rng.dirichlet(np.full(f.shape[1], 0.05), size=f.shape[0])
                        * (1 - p_absent) / f.shape[0])
         f.set_state(joint, math.log(p_absent))
         e = f.estimate()
-        assert e.status in ("unresolved", "absent") and e.p_absent == pytest.approx(p_absent)
+        assert e.p_absent == pytest.approx(p_absent)
+        if p_absent >= f.warn_p:
+            assert e.status == "absent" and e.radius90_m is None, e
+            continue
+        assert e.status in ("unresolved", "outside"), e
         mass = np.exp(joint).sum(axis=0)
         mass /= mass.sum()
         gn, ge = np.meshgrid(*2 * [(np.arange(32) + 0.5) / 32 - 0.5], indexing="ij")

@@ -22,7 +22,8 @@ whatever the scenario.
 
 Each row then adds ``coverage90`` (the fraction of readings after the first 10 s at which the
 truth lies inside the reported 90 % disc, the disc of the emitter if there is one, whatever
-the status; a reading with no disc counts as a miss; null for ``absent``), ``p_outside_final_median``, ``p_absent_final_median``, ``outside_by_60s`` and
+the status; a reading with no disc (status absent) counts as a miss; null for ``absent``),
+``p_outside_final_median``, ``p_absent_final_median``, ``outside_by_60s`` and
 ``absent_by_60s`` (searches in which that probability reached 0.9 within 60 s) and
 ``false_fixes`` (searches that ever reported a located estimate in the field with a 90 % radius
 under 20 m while the emitter was outside or absent; null otherwise).

@@ -1,5 +1,5 @@
 """Progress for the ground station and the log: NAMED_VALUE_FLOAT ``EST_N``, ``EST_E``, ``R90``
-(the 90 % disc of the emitter if there is one; -1 when no probability is left on a place),
+(the 90 % disc of the emitter if there is one; -1 once no emitter is the likelier),
 ``ENTROPY``, ``P_OUT`` and ``P_ABS``, and NAMED_VALUE_INT
 ``EST_LAT``, ``EST_LON`` (the mean in 1e-7 degrees) at ``rates.feedback_hz``, and
 the estimate (or why there is none) as STATUSTEXT every ``rates.statustext_period_s``, both in

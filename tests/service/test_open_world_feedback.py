@@ -37,7 +37,7 @@ def test_probabilities_and_no_radius_reach_the_ground_station():
     sent = run([estimate(0.2, 0.05), estimate(0.3, 0.15, status="unresolved", radius=None)])
     assert named(sent, "P_OUT") == [0.2, 0.3]
     assert named(sent, "P_ABS") == [0.05, 0.15]
-    assert named(sent, "R90")[1] == -1.0  # no probability left on a place
+    assert named(sent, "R90")[1] == -1.0  # no disc
 
 
 def test_the_estimate_reaches_the_ground_station_in_degrees_to_a_centimetre():
