@@ -5,8 +5,8 @@ The service must stay engaged after each (after the clock restart, once the pilo
 GUIDED again if the gap disengaged it), find the emitter, and keep its memory flat.
 
 ``GAUNTLET_SIM_S`` simulated seconds (default 600, CI-sized; 1800 for the 30-minute soak) at
-``GAUNTLET_SPEEDUP`` (default 5: the simulated autopilot shares this process, and at 10x a
-tenth of a second in which its thread waits its turn on a loaded 2-core machine is already the
+``GAUNTLET_SPEEDUP`` (default 2.5: the simulated autopilot shares this process, and at 5x a
+fifth of a second in which its thread waits its turn on a loaded 2-core machine is already the
 second of vehicle time after which a position is stale).
 """
 
@@ -33,7 +33,7 @@ from tests.replay.flight import (
 )
 
 SIM_S = float(os.environ.get("GAUNTLET_SIM_S", "600"))
-SPEEDUP = float(os.environ.get("GAUNTLET_SPEEDUP", "5"))
+SPEEDUP = float(os.environ.get("GAUNTLET_SPEEDUP", "2.5"))
 
 
 KEY = bytes(range(32))
