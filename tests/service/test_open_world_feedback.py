@@ -34,10 +34,10 @@ def warnings(sent):
 
 
 def test_probabilities_and_no_radius_reach_the_ground_station():
-    sent = run([estimate(0.2, 0.05), estimate(0.3, 0.15, status="unresolved", radius=None)])
-    assert named(sent, "P_OUT") == [0.2, 0.3]
-    assert named(sent, "P_ABS") == [0.05, 0.15]
-    assert named(sent, "R90")[1] == -1.0  # no disc
+    sent = run([estimate(0.2, 0.05), estimate(0.1, 0.65, status="absent", radius=None)])
+    assert named(sent, "P_OUT") == [0.2, 0.1]
+    assert named(sent, "P_ABS") == [0.05, 0.65]
+    assert named(sent, "R90") == [3.2, -1.0]  # no disc once no emitter is the likelier
 
 
 def test_the_estimate_reaches_the_ground_station_in_degrees_to_a_centimetre():
