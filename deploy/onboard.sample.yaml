@@ -103,6 +103,7 @@ rates:
   feedback_hz: 1.0
   statustext_period_s: 10.0
   target_max_age_s: 0.3        # a target not sent within this (vehicle time) is dropped
+  radio_silence_s: 10.0        # no reading applied for this long: a WARNING to the GCS
 
 safety:
   geofence_margin_m: 5.0       # targets are clamped into the field minus this margin

@@ -259,9 +259,12 @@ class RatesConfig:
     # A position target not on the wire within this long (a stalled or reconnecting link) is
     # dropped, never sent late.
     target_max_age_s: float = 0.3
+    # No reading applied for this long: a WARNING to the ground station (docs/service.md).
+    radio_silence_s: float = 10.0
 
     def __post_init__(self):
-        _positive(self, "target_hz", "feedback_hz", "statustext_period_s", "target_max_age_s")
+        _positive(self, "target_hz", "feedback_hz", "statustext_period_s", "target_max_age_s",
+                  "radio_silence_s")
         if self.target_hz < 10.0:
             raise ValueError(f"target_hz must be >= 10 (PX4 needs > 2 Hz), got {self.target_hz!r}")
 

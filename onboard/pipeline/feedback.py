@@ -7,6 +7,11 @@ vehicle time. When ``p_outside`` or ``p_absent`` rises past ``filter.warn_p`` a 
 STATUSTEXT says so at once; it is said again only after the probability has fallen below half
 of that.
 
+When no reading has been applied to the belief for ``rates.radio_silence_s`` of vehicle time
+(a radio that stopped, never started, or whose readings are all refused), a WARNING
+STATUSTEXT says so once, and an INFO one when readings come again: without them the search
+flies on but learns nothing.
+
 With readings on more than one channel, or on a channel other than 0, NAMED_VALUE_INT
 ``CHANNEL`` says which one is searched (the values above are its), and every other channel's
 estimate follows the searched one's STATUSTEXT as ``ch<channel> <estimate>``."""
@@ -32,12 +37,16 @@ class Feedback:
         self._next_values_ms = 0
         self._next_text_ms = 0
         self._warned: set[str] = set()
+        self._readings: int | None = None  # the count at the last change
+        self._readings_ms = 0  # vehicle time of that change (or of the first tick)
+        self._silent = False
 
     def tick(self, now: int, estimate: Callable[[], Estimate], readings: int,
              rejects: Counter, channels: Callable[[], tuple[int, dict]] | None = None) -> None:
         """``channels()``: the channel searched and, by every other channel with readings, the
         function that gives its estimate."""
         rates = self.config.rates
+        self._watch_readings(now, readings, rejects)
         if now < self._next_values_ms and now < self._next_text_ms:
             return
         e = estimate()
@@ -67,6 +76,23 @@ class Feedback:
                 log.info("channel %d: %s", channel, other.describe(origin))
             log.info("estimate %s, entropy %.2f nats, %d readings, rejects %s", e.describe(origin),
                      e.entropy_nats, readings, dict(rejects) or "none")  # fmt: skip
+
+    def _watch_readings(self, now: int, readings: int, rejects: Counter) -> None:
+        if readings != self._readings or now < self._readings_ms:  # news, or a clock restart
+            if self._silent and readings != self._readings:
+                gap_s = (now - self._readings_ms) / 1000.0
+                self.out.statustext(f"radio readings again after {gap_s:.0f} s")
+                log.info("radio readings again after %.1f s", gap_s)
+                self._silent = False
+            self._readings, self._readings_ms = readings, now
+            return
+        quiet_s = self.config.rates.radio_silence_s
+        if not self._silent and now - self._readings_ms >= quiet_s * 1000:
+            self._silent = True
+            self.out.statustext(f"no radio readings for {quiet_s:.0f} s",
+                                codec.mavlink.MAV_SEVERITY_WARNING)
+            log.warning("no radio reading applied for %.1f s (%d so far; rejects %s)", quiet_s,
+                        readings, dict(rejects) or "none")
 
     @staticmethod
     def _channels(channels) -> tuple[int, dict]:

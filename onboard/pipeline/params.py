@@ -113,6 +113,8 @@ PARAMS: tuple[Param, ...] = (
     Param("RDF_FEEDBACK_HZ", "rates.feedback_hz", 0.1, 10, NOW, "NAMED_VALUE progress, Hz"),
     Param("RDF_TEXT_S", "rates.statustext_period_s", 1, 600, NOW,
           "seconds between estimate STATUSTEXTs"),
+    Param("RDF_QUIET_S", "rates.radio_silence_s", 1, 600, NOW,
+          "warn after this long with no radio reading, s"),
     Param("RDF_ALT_M", "safety.altitude_m", 2, 500, NOW_IDLE, "search altitude above home, m"),
     Param("RDF_ALT_MIN_M", "safety.min_altitude_m", 1, 500, NOW_IDLE,
           "lowest altitude commanded, m"),

@@ -20,7 +20,7 @@ def run(estimates) -> list:
     sent = []
     fb = Feedback(Config(), Output(1, lambda m, **kw: sent.append(m)))
     for k, e in enumerate(estimates):
-        fb.tick(1000 * k, lambda e=e: e, 10, Counter())
+        fb.tick(1000 * k, lambda e=e: e, k, Counter())  # a reading a second
     return sent
 
 
@@ -77,3 +77,36 @@ def test_a_disc_without_a_fix_is_sent_but_not_called_an_estimate():
     sent = run([estimate(0.0, 0.3, status="unresolved", radius=42.0)])
     assert named(sent, "R90") == [42.0] and named(sent, "P_ABS") == [0.3]
     assert [m.text for m in sent if m.get_type() == "STATUSTEXT"] == ["no est yet N120 E40"]
+
+
+def quiet_run(counts, period_ms=1000) -> list:
+    """Ticks ``period_ms`` apart, with ``counts[k]`` readings applied so far at tick ``k``."""
+    sent = []
+    fb = Feedback(Config(), Output(1, lambda m, **kw: sent.append(m)))
+    for k, n in enumerate(counts):
+        fb.tick(period_ms * k, estimate, n, Counter())
+    return sent
+
+
+def infos(sent):
+    return [m.text for m in sent if m.get_type() == "STATUSTEXT"
+            and m.severity == mavlink.MAV_SEVERITY_INFO]  # fmt: skip
+
+
+def test_a_radio_that_goes_quiet_is_a_warning_and_its_return_is_said():
+    # Readings for 5 s, then none for 25 s (the WARNING at 10 s of silence, once), then again.
+    counts = [*range(5), *[4] * 25, 5, 6, *[6] * 9, 7]
+    sent = quiet_run(counts)
+    assert warnings(sent) == ["no radio readings for 10 s"]
+    assert "radio readings again after 26 s" in infos(sent)
+    # Nine seconds of quiet (ticks 31 to 40) is no warning; ten after the last reading is.
+    assert warnings(quiet_run([*counts, *[7] * 10])) == ["no radio readings for 10 s"] * 2
+
+
+def test_a_radio_that_never_starts_is_a_warning_and_quiet_under_the_limit_is_none():
+    assert warnings(quiet_run([0] * 10)) == []  # 9 s of vehicle time: not yet
+    sent = quiet_run([0] * 40)
+    assert warnings(sent) == ["no radio readings for 10 s"]  # once, not every tick
+    # Ticks at 10 Hz count vehicle time, not ticks.
+    assert warnings(quiet_run([0] * 99, period_ms=100)) == []
+    assert warnings(quiet_run([0] * 101, period_ms=100)) == ["no radio readings for 10 s"]
