@@ -22,6 +22,7 @@ from sim_bridge.faults import (  # noqa: E402
     Interval,
     ModeChange,
     PilotFaultConfig,  # noqa: E402
+    RadioFaultConfig,
 )
 from tests.replay.flight import (  # noqa: E402
     EMITTER_NE,
@@ -147,6 +148,39 @@ def test_gps_loss_stops_commands_and_recovery_resumes_measurements(tmp_path):
     assert not any(loss.t1_s * 1000 + 1500 < t < loss.t2_s * 1000 for t in applied)
     assert sum(v for k, v in p.rejects.items() if k.startswith("pose.")) > 0
     assert p.engagement.state.value == "disengaged"  # the autopilot landed: the pilot re-engages
+
+
+def test_a_radio_gone_quiet_is_said_to_the_ground_station(tmp_path):
+    quiet = Interval(40.0, 55.0)
+    faults = FaultConfig(radio=RadioFaultConfig(outages=(quiet,)))
+    bridge, service = _start(tmp_path, speedup=5.0, bridge_overrides={"faults": faults})
+    run = Running(service)
+    try:
+        assert wait_until(lambda: service.pipeline.engagement.state.value == "engaged", 30)
+        assert bridge.now_s < quiet.t1_s
+        assert wait_until(lambda: bridge.now_s >= quiet.t2_s + 5.0, 40)
+    finally:
+        summary = run.stop()
+        bridge.stop()
+    # Our STATUSTEXTs, each at the newest autopilot time logged before it.
+    conn = mavutil.mavlink_connection(summary["tlog"])
+    said, latest_ms = [], 0
+    while (m := conn.recv_match()) is not None:
+        t = getattr(m, "time_boot_ms", None)
+        if m.get_srcComponent() == 1 and isinstance(t, int):
+            latest_ms = max(latest_ms, t)
+        if m.get_type() == "STATUSTEXT" and m.get_srcComponent() == 191:
+            said.append((latest_ms / 1000.0, m.severity, m.text))
+    quiet_texts = [x for x in said if "radio readings" in x[2]]
+    assert [(sev, text.split(" after ")[0]) for _, sev, text in quiet_texts] == [
+        (mavlink.MAV_SEVERITY_WARNING, "no radio readings for 10 s"),
+        (mavlink.MAV_SEVERITY_INFO, "radio readings again")], said
+    (warned_s, _, _), (back_s, _, back) = quiet_texts
+    # The last reading came within a second before the outage; the warning ten seconds later.
+    assert quiet.t1_s + 8.5 <= warned_s <= quiet.t1_s + 11.5, quiet_texts
+    assert quiet.t2_s <= back_s <= quiet.t2_s + 2.0, quiet_texts
+    assert 14 <= int(back.split(" after ")[1].split()[0]) <= 17, back
+    assert summary["engagement"] == "engaged"  # the search flew on
 
 
 def test_px4_offboard_is_kept_alive_by_the_stream(tmp_path):
