@@ -169,6 +169,7 @@ class Pipeline:
         self.ingest.pending.clear()
         log.warning("the autopilot's clock jumped (a reboot?): pose history reset")
         self.out.statustext("emitter search: autopilot clock reset", mavlink.MAV_SEVERITY_WARNING)
+        self.feedback.clock_reset()
 
     def on_datagram(self, data: bytes, local_s: float) -> None:
         """One datagram from the local radio source."""
@@ -199,7 +200,9 @@ class Pipeline:
         if transition is not None and transition.new == State.ENGAGED:
             self.commander.engaged(now)
         self.commander.tick(now, local_s, self.ingest.belief)
-        self.feedback.tick(now, self.estimate, self.applied, self.rejects, self.channels)
+        ingest = self.ingest
+        self.feedback.tick(now, self.estimate, self.applied, self.rejects, self.channels,
+                           (ingest.selected, ingest.applied_by_channel))
 
     def channels(self) -> tuple[int, dict[int, Callable[[], Estimate]]]:
         """The channel searched and, for every other channel with readings, its estimate (a

@@ -7,10 +7,10 @@ vehicle time. When ``p_outside`` or ``p_absent`` rises past ``filter.warn_p`` a 
 STATUSTEXT says so at once; it is said again only after the probability has fallen below half
 of that.
 
-When no reading has been applied to the belief for ``rates.radio_silence_s`` of vehicle time
-(a radio that stopped, never started, or whose readings are all refused), a WARNING
-STATUSTEXT says so once, and an INFO one when readings come again: without them the search
-flies on but learns nothing.
+When no reading of the searched channel has been applied to its belief for
+``rates.radio_silence_s`` of vehicle time (a radio that stopped, never started, or whose
+readings are all refused), a WARNING STATUSTEXT says so once, and an INFO one when readings
+come again: without them the search flies on but learns nothing.
 
 With readings on more than one channel, or on a channel other than 0, NAMED_VALUE_INT
 ``CHANNEL`` says which one is searched (the values above are its), and every other channel's
@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import logging
 from collections import Counter
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 
 from onboard.belief import Estimate
 from onboard.config import Config
@@ -37,16 +37,23 @@ class Feedback:
         self._next_values_ms = 0
         self._next_text_ms = 0
         self._warned: set[str] = set()
-        self._readings: int | None = None  # the count at the last change
-        self._readings_ms = 0  # vehicle time of that change (or of the first tick)
-        self._silent = False
+        # The readings watch: by channel, the count last seen and the vehicle time it changed.
+        self._counts: dict[int, int] = {}
+        self._news_ms: dict[int, int] = {}
+        self._started = False
+        self._start_ms = 0
+        self._silent: int | None = None  # the WARNING said: since when the search has had none
 
     def tick(self, now: int, estimate: Callable[[], Estimate], readings: int,
-             rejects: Counter, channels: Callable[[], tuple[int, dict]] | None = None) -> None:
-        """``channels()``: the channel searched and, by every other channel with readings, the
-        function that gives its estimate."""
+             rejects: Counter, channels: Callable[[], tuple[int, dict]] | None = None,
+             searched: tuple[int, Mapping[int, int]] | None = None) -> None:
+        """``readings``: applied so far, all channels; ``channels()``: the channel searched
+        and, by every other channel with readings, the function that gives its estimate;
+        ``searched``: the channel searched and the readings applied so far by channel (None:
+        one channel, 0, with ``readings``)."""
         rates = self.config.rates
-        self._watch_readings(now, readings, rejects)
+        selected, counts = (0, {0: readings}) if searched is None else searched
+        self._watch_readings(now, selected, counts, rejects)
         if now < self._next_values_ms and now < self._next_text_ms:
             return
         e = estimate()
@@ -77,22 +84,36 @@ class Feedback:
             log.info("estimate %s, entropy %.2f nats, %d readings, rejects %s", e.describe(origin),
                      e.entropy_nats, readings, dict(rejects) or "none")  # fmt: skip
 
-    def _watch_readings(self, now: int, readings: int, rejects: Counter) -> None:
-        if readings != self._readings or now < self._readings_ms:  # news, or a clock restart
-            if self._silent and readings != self._readings:
-                gap_s = (now - self._readings_ms) / 1000.0
+    def clock_reset(self) -> None:
+        """The vehicle clock started again: the readings watch counts from the next tick."""
+        self._started = False
+
+    def _watch_readings(self, now: int, selected: int, counts: Mapping[int, int],
+                        rejects: Counter) -> None:
+        """A WARNING once the searched channel has had no reading for
+        ``rates.radio_silence_s`` (counted from the first tick if it never had one), an INFO
+        when the search has readings again. ``counts``: readings applied so far, by channel."""
+        if not self._started:
+            self._started, self._start_ms, self._news_ms, self._silent = True, now, {}, None
+        for channel, n in counts.items():
+            if n != self._counts.get(channel, 0):
+                self._news_ms[channel] = now
+        self._counts = dict(counts)
+        since = self._news_ms.get(selected, self._start_ms)  # the searched channel's last news
+        if since == now and now != self._start_ms:
+            if self._silent is not None:
+                gap_s = max(now - self._silent, 0) / 1000.0
                 self.out.statustext(f"radio readings again after {gap_s:.0f} s")
                 log.info("radio readings again after %.1f s", gap_s)
-                self._silent = False
-            self._readings, self._readings_ms = readings, now
+            self._silent = None
             return
         quiet_s = self.config.rates.radio_silence_s
-        if not self._silent and now - self._readings_ms >= quiet_s * 1000:
-            self._silent = True
+        if self._silent is None and now - since >= quiet_s * 1000:
+            self._silent = since
             self.out.statustext(f"no radio readings for {quiet_s:.0f} s",
                                 codec.mavlink.MAV_SEVERITY_WARNING)
-            log.warning("no radio reading applied for %.1f s (%d so far; rejects %s)", quiet_s,
-                        readings, dict(rejects) or "none")
+            log.warning("no reading applied on channel %d for %.1f s (%d so far; rejects %s)",
+                        selected, quiet_s, counts.get(selected, 0), dict(rejects) or "none")
 
     @staticmethod
     def _channels(channels) -> tuple[int, dict]:

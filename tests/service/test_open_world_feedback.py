@@ -110,3 +110,40 @@ def test_a_radio_that_never_starts_is_a_warning_and_quiet_under_the_limit_is_non
     # Ticks at 10 Hz count vehicle time, not ticks.
     assert warnings(quiet_run([0] * 99, period_ms=100)) == []
     assert warnings(quiet_run([0] * 101, period_ms=100)) == ["no radio readings for 10 s"]
+
+
+def test_the_searched_channel_going_quiet_is_a_warning_while_another_talks():
+    sent = []
+    fb = Feedback(Config(), Output(1, lambda m, **kw: sent.append(m)))
+    for k in range(30):  # 433920 searched: quiet after 5 s; 434100 talks throughout
+        counts = {433920: min(k, 5), 434100: k}
+        fb.tick(1000 * k, estimate, sum(counts.values()), Counter(), None, (433920, counts))
+    assert warnings(sent) == ["no radio readings for 10 s"]
+    # Searching the other channel instead: it has news at once.
+    fb.tick(30_000, estimate, 40, Counter(), None, (434100, {433920: 5, 434100: 35}))
+    assert "radio readings again after 25 s" in infos(sent)
+
+
+def test_a_radio_that_starts_late_on_a_channel_of_its_own_is_said_to_have_started():
+    """The first channel heard becomes the searched one (``radio.channel`` -1)."""
+    sent = []
+    fb = Feedback(Config(), Output(1, lambda m, **kw: sent.append(m)))
+    for k in range(15):
+        fb.tick(1000 * k, estimate, 0, Counter(), None, (0, {}))
+    fb.tick(15_000, estimate, 1, Counter(), None, (433920, {433920: 1}))
+    assert warnings(sent) == ["no radio readings for 10 s"]
+    assert "radio readings again after 15 s" in infos(sent)
+
+
+def test_the_vehicle_clock_starting_again_starts_the_wait_again():
+    """A reboot 5 s into a quiet radio: the wait counts from the new clock's first tick."""
+    sent = []
+    fb = Feedback(Config(), Output(1, lambda m, **kw: sent.append(m)))
+    for t_ms in range(100_000, 105_001, 1000):
+        fb.tick(t_ms, estimate, 0, Counter())
+    fb.clock_reset()
+    for t_ms in range(0, 9001, 1000):
+        fb.tick(t_ms, estimate, 0, Counter())
+    assert warnings(sent) == []  # 5 s and then 9 s: neither is 10
+    fb.tick(10_000, estimate, 0, Counter())
+    assert warnings(sent) == ["no radio readings for 10 s"]
