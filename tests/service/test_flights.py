@@ -126,18 +126,25 @@ def test_pilot_mode_change_stops_commands_until_guided_again(tmp_path):
     assert len(resumed) > 10
 
 
-def test_gps_loss_stops_commands_and_recovery_resumes_measurements(tmp_path):
-    loss = Interval(35.0, 45.0)
-    faults = FaultConfig(gps=GpsFaultConfig(loss=(loss,)))
+def _fly_through(tmp_path, faults, fault: Interval, after_s: float):
+    """Engage before ``fault`` begins and fly until ``after_s`` past its end at 5x: the service
+    and its summary."""
     bridge, service = _start(tmp_path, speedup=5.0, bridge_overrides={"faults": faults})
     run = Running(service)
     try:
         assert wait_until(lambda: service.pipeline.engagement.state.value == "engaged", 30)
-        assert bridge.now_s < loss.t1_s
-        assert wait_until(lambda: bridge.now_s >= loss.t2_s + 10.0, 30)
+        assert bridge.now_s < fault.t1_s
+        assert wait_until(lambda: bridge.now_s >= fault.t2_s + after_s, 40)
     finally:
         summary = run.stop()
         bridge.stop()
+    return service, summary
+
+
+def test_gps_loss_stops_commands_and_recovery_resumes_measurements(tmp_path):
+    loss = Interval(35.0, 45.0)
+    service, summary = _fly_through(tmp_path, FaultConfig(gps=GpsFaultConfig(loss=(loss,))),
+                                    loss, 10.0)
     p = service.pipeline
     targets, _ = read_tlog(summary["tlog"])
     during = [t for t in targets if t >= loss.t1_s * 1000]
@@ -152,16 +159,8 @@ def test_gps_loss_stops_commands_and_recovery_resumes_measurements(tmp_path):
 
 def test_a_radio_gone_quiet_is_said_to_the_ground_station(tmp_path):
     quiet = Interval(40.0, 55.0)
-    faults = FaultConfig(radio=RadioFaultConfig(outages=(quiet,)))
-    bridge, service = _start(tmp_path, speedup=5.0, bridge_overrides={"faults": faults})
-    run = Running(service)
-    try:
-        assert wait_until(lambda: service.pipeline.engagement.state.value == "engaged", 30)
-        assert bridge.now_s < quiet.t1_s
-        assert wait_until(lambda: bridge.now_s >= quiet.t2_s + 5.0, 40)
-    finally:
-        summary = run.stop()
-        bridge.stop()
+    _, summary = _fly_through(tmp_path, FaultConfig(radio=RadioFaultConfig(outages=(quiet,))),
+                              quiet, 5.0)
     # Our STATUSTEXTs, each at the newest autopilot time logged before it.
     conn = mavutil.mavlink_connection(summary["tlog"])
     said, latest_ms = [], 0
