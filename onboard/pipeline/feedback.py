@@ -97,8 +97,7 @@ class Feedback:
             self._started, self._start_ms, self._news_ms, self._silent = True, now, {}, None
         for channel, n in counts.items():
             if n != self._counts.get(channel, 0):
-                self._news_ms[channel] = now
-        self._counts = dict(counts)
+                self._counts[channel], self._news_ms[channel] = n, now
         since = self._news_ms.get(selected, self._start_ms)  # the searched channel's last news
         if since == now and now != self._start_ms:
             if self._silent is not None:
