@@ -439,6 +439,7 @@ class Checkpointer:
         self._slot: tuple | None = None
         self._wake = threading.Condition()
         self._writer: threading.Thread | None = None
+        self._closing = False
 
     def maybe(self, now_s: float, pipeline, signing_timestamp: int | None = None) -> None:
         if now_s < self._next_s:
@@ -455,14 +456,21 @@ class Checkpointer:
     def _write_loop(self) -> None:
         while True:
             with self._wake:
-                while self._slot is None:
+                while self._slot is None and not self._closing:
                     self._wake.wait()
+                if self._slot is None:
+                    return
                 snapshot, self._slot = self._slot, None
             self._save(*snapshot)
 
     def write(self, pipeline, signing_timestamp: int | None = None) -> None:
+        """The final checkpoint, in the caller's thread; the writer thread ends."""
         with self._wake:
             self._slot = None
+            self._closing = True
+            self._wake.notify()
+        if self._writer is not None:
+            self._writer.join(timeout=5.0)  # a snapshot being written finishes first
         self._save(capture(pipeline, self.config), signing_timestamp)
 
     def _save(self, ck, signing_timestamp: int | None) -> None:

@@ -11,6 +11,7 @@ the same calls either way.
 
 from __future__ import annotations
 
+import logging
 import queue
 import threading
 import time
@@ -27,6 +28,10 @@ Event = tuple[str, object, float]
 MAX_EVENTS_PER_TICK = 200
 TICK_BUDGET_S = 0.03
 IDLE_WAIT_S = 0.002
+# A gap between two ticks this long is said in the log: the computer stalled the loop.
+PAUSE_WARN_S = 1.0
+
+log = logging.getLogger("onboard.service")
 
 
 class LiveEvents:
@@ -45,6 +50,7 @@ class LiveEvents:
         self._dropped_lock = threading.Lock()  # the link and radio threads both put
         self.dropped = 0
         self.max_tick_gap_ms = 0.0  # longest local time between two ticks
+        self.pauses = 0  # ticks at least PAUSE_WARN_S after the one before
 
     def put(self, event: Event) -> None:
         try:
@@ -77,7 +83,12 @@ class LiveEvents:
                 self._ready.wait(IDLE_WAIT_S)
             t = time.time()
             if last_tick is not None:
-                self.max_tick_gap_ms = max(self.max_tick_gap_ms, (t - last_tick) * 1e3)
+                gap_s = t - last_tick
+                self.max_tick_gap_ms = max(self.max_tick_gap_ms, gap_s * 1e3)
+                if gap_s >= PAUSE_WARN_S:
+                    self.pauses += 1
+                    log.warning("the service's loop did not run for %.1f s (this computer "
+                                "stalled); %d such pauses", gap_s, self.pauses)  # fmt: skip
             last_tick = t
             yield ("tick", None, t)
 

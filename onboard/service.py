@@ -392,6 +392,7 @@ class Service:
             "rejects": dict(p.rejects),
             "dropped_events": self.dropped_events,
             "max_tick_gap_ms": self.max_tick_gap_ms,
+            "loop_pauses": self._queue.pauses,
             "rss_mb": {"service": _max_rss_mb(), "planner": getattr(self, "worker_rss_mb", None)},
             "plan_ms_median": float(np.median(p.plan_times_ms)) if p.plan_times_ms else None,
             "resumed": self.resumed,

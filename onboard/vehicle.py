@@ -98,9 +98,14 @@ class VehicleClock:
     """
 
     JUMP_TOLERANCE_MS = 3000
+    # A gap between two runs of the service's loop longer than this is a pause of this computer
+    # (a stalled SD card, a frozen virtual machine): nothing was read, whatever the link did.
+    LOOP_PAUSE_S = 0.25
 
     def __init__(self):
         self._anchor: tuple[float, int] | None = None
+        self._last_tick_s: float | None = None
+        self._pause: tuple[float, float] | None = None  # the loop's latest pause, local s
         self._first: tuple[float, int] | None = None
         self._candidate: tuple[float, int] | None = None
         self.rate = 1.0
@@ -148,9 +153,30 @@ class VehicleClock:
         """The newest vehicle time seen in any message."""
         return None if self._anchor is None else self._anchor[1]
 
+    def note_tick(self, local_s: float) -> float:
+        """The service's loop runs at ``local_s``; returns the pause before it (0 if none)."""
+        last, self._last_tick_s = self._last_tick_s, local_s
+        if last is None or local_s - last <= self.LOOP_PAUSE_S:
+            return 0.0
+        self._pause = (last, local_s)
+        return local_s - last
+
     def silence_s(self, local_s: float) -> float:
-        """Local seconds since the newest timed message arrived."""
-        return math.inf if self._anchor is None else max(local_s - self._anchor[0], 0.0)
+        """Local seconds the service has listened since the newest timed message arrived.
+
+        The loop's latest pause is not counted: after the computer stalls, the first run of the
+        loop comes before its link thread has read what queued meanwhile, and that silence is
+        this computer's, not the link's. A dead link is still judged dead once the loop has
+        listened to nothing for the stale time, one pause later at most.
+        """
+        if self._anchor is None:
+            return math.inf
+        heard = self._anchor[0]
+        silence = max(local_s - heard, 0.0)
+        if self._pause is not None:
+            start, end = self._pause
+            silence -= max(min(end, local_s) - max(start, heard), 0.0)
+        return silence
 
     def now_ms(self, local_s: float) -> int | None:
         if self._anchor is None:

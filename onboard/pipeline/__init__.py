@@ -188,6 +188,7 @@ class Pipeline:
     def tick(self, local_s: float) -> None:
         """Telemetry requests, engagement, planning, targets, feedback; call often (>= 50 Hz
         local)."""
+        self.vehicle.clock.note_tick(local_s)
         # Before any vehicle clock: on a silent port only asking starts the telemetry.
         self.telemetry.tick(local_s)
         now = self.vehicle.clock.now_ms(local_s)

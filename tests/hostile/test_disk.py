@@ -50,3 +50,4 @@ def test_a_full_disk_in_flight_is_said_and_the_search_goes_on(tmp_path):
     assert "emitter search: log: No space left on device" in said, said
     assert "emitter search: checkpoint not written" in said, said
     assert not list(tmp_path.rglob("*.tmp"))
+    assert not service.checkpointer._writer.is_alive()  # the writer thread ends with the service

@@ -5,8 +5,10 @@ threads and planning process) at a simulator speed-up; every wait is bounded in 
 What the service sent is read back from its own .tlog.
 """
 
+import logging
 import math
 import os
+import subprocess
 from dataclasses import replace
 
 import pytest
@@ -180,6 +182,34 @@ def test_a_radio_gone_quiet_is_said_to_the_ground_station(tmp_path):
     assert quiet.t2_s <= back_s <= quiet.t2_s + 2.0, quiet_texts
     assert 14 <= int(back.split(" after ")[1].split()[0]) <= 17, back
     assert summary["engagement"] == "engaged"  # the search flew on
+
+
+def test_a_stall_of_this_computer_does_not_disengage(tmp_path, caplog):
+    """The whole process stops for 1.5 s (SIGSTOP, as a stalled SD card or a frozen virtual
+    machine stops a companion computer), the simulated autopilot with it: at 2.5x that is
+    more than the stale time of vehicle and local time both. The loop's first run after the
+    stall comes before its link thread has read anything; that silence is the computer's,
+    not the link's, and the search flies on."""
+    bridge, service = _start(tmp_path, speedup=2.5)
+    run = Running(service)
+    engaged = lambda: service.pipeline.engagement.state.value == "engaged"  # noqa: E731
+    try:
+        assert wait_until(engaged, 60)
+        t0 = bridge.now_s
+        assert wait_until(lambda: bridge.now_s >= t0 + 5.0, 30)
+        with caplog.at_level(logging.WARNING, logger="onboard.service"):
+            pid = os.getpid()
+            subprocess.run(["sh", "-c", f"kill -STOP {pid}; sleep 1.5; kill -CONT {pid}"],
+                           check=True, timeout=30)  # fmt: skip
+            t1 = bridge.now_s
+            assert wait_until(lambda: bridge.now_s >= t1 + 10.0, 30)
+            assert engaged(), service.pipeline.authority._last_reason
+    finally:
+        summary = run.stop()
+        bridge.stop()
+    assert summary["loop_pauses"] >= 1 and summary["max_tick_gap_ms"] >= 1400
+    assert "the service's loop did not run for 1." in caplog.text
+    assert summary["engagement"] == "engaged"
 
 
 def test_px4_offboard_is_kept_alive_by_the_stream(tmp_path):

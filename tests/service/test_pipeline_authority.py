@@ -137,6 +137,26 @@ def test_heartbeat_loss_is_reported_while_disengaged(caplog):
     assert "emitter search: autopilot heartbeat lost" in texts(v.sent)
 
 
+def test_a_stall_of_this_computer_does_not_disengage_and_a_dead_link_still_does():
+    p, v = make()
+    v.engage()
+    # The computer stalls 2 s: the loop's first run after it comes before the link thread
+    # has read what the autopilot sent meanwhile (a real autopilot's clock went on).
+    v.t_ms += 2000
+    p.tick(v.t_ms / 1000.0)
+    assert p.engagement.state.value == "engaged"
+    for _ in range(10):
+        v.step()
+    assert p.engagement.state.value == "engaged"
+    # The link dies while the loop runs: stale after a second of listening to nothing.
+    steps = 0
+    while p.engagement.state.value == "engaged" and steps < 20:
+        v.step(telemetry=False)
+        steps += 1
+    assert p.engagement.state.value == "disengaged" and steps == 11, steps
+    assert "stale position" in p.authority._last_reason
+
+
 def reading(v: Vehicle, bearing_deg: float = 45.0) -> None:
     data = f'{{"v": 1, "time_boot_ms": {v.t_ms}, "bearing_deg": {bearing_deg}}}'.encode()
     v.p.on_datagram(data, v.t_ms / 1000.0)

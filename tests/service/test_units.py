@@ -158,6 +158,42 @@ def test_staleness_uses_vehicle_time_and_link_silence():
     assert np.isinf(VehicleTracker(GeoOrigin()).position_age_ms(0.0))
 
 
+def test_a_pause_of_this_computer_is_not_the_links_silence():
+    tr = _tracker_with_track()  # the newest message arrived at local 2.0 s
+    for k in range(11):  # the loop runs every 10 ms and hears nothing
+        tr.clock.note_tick(2.0 + 0.01 * k)
+    assert tr.position_age_ms(2.1) == pytest.approx(100.0)
+    # The computer stalls 3 s; the first tick after it comes before the link thread has read.
+    assert tr.clock.note_tick(5.1) == pytest.approx(3.0)
+    assert tr.position_age_ms(5.1) == pytest.approx(100.0)
+    # Nothing comes after it either: the link is judged on the time the loop has listened.
+    for k in range(1, 101):
+        tr.clock.note_tick(5.1 + 0.01 * k)
+    assert tr.position_age_ms(6.1) == pytest.approx(1100.0)
+    assert tr.heartbeat_age_ms(6.1) >= 1100.0
+
+
+def test_pauses_over_and_over_delay_a_dead_links_verdict_by_one_pause_at_most():
+    tr = _tracker_with_track()
+    tr.clock.note_tick(2.0)
+    for k in range(1, 6):  # every run of the loop 0.6 s after the last, nothing heard
+        tr.clock.note_tick(2.0 + 0.6 * k)
+        assert tr.position_age_ms(2.0 + 0.6 * k) == pytest.approx(600.0 * (k - 1))
+    # A brute-force count of the same: listened time is the local time minus the last pause.
+    c = VehicleTracker(GeoOrigin()).clock
+    rng = np.random.default_rng()
+    c.observe(0.0, 0)
+    c.note_tick(0.0)
+    ticks = np.cumsum(rng.choice([0.01, 0.02, 0.4, 1.5], size=200, p=[0.6, 0.3, 0.07, 0.03]))
+    pause = None
+    for prev, t in zip(np.concatenate([[0.0], ticks[:-1]]), ticks, strict=True):
+        c.note_tick(float(t))
+        if t - prev > c.LOOP_PAUSE_S:
+            pause = (prev, t)
+        expected = t - (0.0 if pause is None else pause[1] - max(pause[0], 0.0))
+        assert c.silence_s(float(t)) == pytest.approx(expected)
+
+
 def test_vehicle_clock_at_a_speed_up_judges_no_jump_while_it_learns_the_rate():
     from onboard.vehicle import VehicleClock
 
