@@ -93,10 +93,10 @@ class Estimate:
     ``mean_*``: the posterior mean over every located hypothesis (cells and outside points);
     ``map_*``: the field's most likely cell; ``radius90_m``: the radius of the disc around the
     mean that holds the emitter with probability 0.9 if there is one (90 % of the located
-    hypotheses' probability), or None while the status is ``absent``;
-    ``p_outside``, ``p_absent``: the probabilities of those hypotheses; ``status``: ``located``
-    (a 90 % disc, ``p_outside + p_absent`` at most ``fix_p``), ``outside`` or ``absent`` (either
-    at least ``warn_p``), or ``unresolved``.
+    hypotheses' probability, the vehicle's position error ``position_sigma_m`` included), or
+    None while the status is ``absent``; ``p_outside``, ``p_absent``: the probabilities of
+    those hypotheses; ``status``: ``located`` (a 90 % disc, ``p_outside + p_absent`` at most
+    ``fix_p``), ``outside`` or ``absent`` (either at least ``warn_p``), or ``unresolved``.
     """
 
     mean_north_m: float
@@ -109,6 +109,7 @@ class Estimate:
     p_outside: float = 0.0
     p_absent: float = 0.0
     status: str = "located"
+    position_sigma_m: float = 0.0  # the vehicle's position error the disc includes
 
     @property
     def located(self) -> bool:
@@ -190,7 +191,7 @@ def entropy_nats(belief: np.ndarray) -> float:
 
 
 def radius90(north, east, size_m, mass, centre, level: float = 0.9,
-             merge=None) -> float | None:
+             merge=None, sigma_m: float = 0.0) -> float | None:
     """Radius of the disc around ``centre`` that holds ``level`` of the probability, each
     point's ``mass`` spread evenly over its square of side ``size_m`` (``radius_subdivision``
     sub-points a side, so exact to within ``size_m / 8``, and to ``size_m / 32`` for a belief on
@@ -201,6 +202,11 @@ def radius90(north, east, size_m, mass, centre, level: float = 0.9,
     returns ``(north, east, size, mass)`` coarser, used when more than ``MERGE_ABOVE`` points
     carry the probability; a diffuse belief's radius is then measured on its cells, which
     moves it by less than a cell.
+
+    ``sigma_m``: the standard deviation, in each horizontal axis, of an error common to every
+    place (the vehicle's own position error: the whole belief sits where the vehicle thinks
+    it measured from); the probability is then that of the belief blurred by it
+    (``blurred_radius``).
     """
     mass = np.asarray(mass, dtype=float).ravel()
     if mass.sum() < level - 1e-12:
@@ -209,10 +215,17 @@ def radius90(north, east, size_m, mass, centre, level: float = 0.9,
     left = mass.sum() - np.cumsum(mass[order])
     keep = order[: int(np.searchsorted(-left, -1e-12)) + 1]
     if merge is not None and keep.size > MERGE_ABOVE:
-        return radius90(*merge(), centre, level)
+        return radius90(*merge(), centre, level, sigma_m=sigma_m)
     north, east = np.ravel(north)[keep], np.ravel(east)[keep]
     size = np.broadcast_to(np.asarray(size_m, dtype=float), mass.shape)[keep]
     k = radius_subdivision(keep.size)
+    if sigma_m * k > size.max():  # a blur finer than that is below the sub-points' own spacing
+        # Sub-points no finer than the blur, each a Gaussian of its own square's spread and
+        # the blur together (the sum of a uniform square's and a wider Gaussian's errors is
+        # Gaussian to within a per cent of the radius; tests/test_belief.py).
+        k = min(k, math.ceil(size.max() / sigma_m))
+    else:
+        sigma_m = 0.0
     offsets = (np.arange(k) + 0.5) / k - 0.5  # fractions of a side
     sub_n, sub_e, sub_mass = np.broadcast_arrays(
         north[:, None, None] + size[:, None, None] * offsets[None, :, None],
@@ -223,7 +236,48 @@ def radius90(north, east, size_m, mass, centre, level: float = 0.9,
     by = np.argsort(dist, kind="stable")
     cum = np.cumsum(sub_mass[by])
     i = min(int(np.searchsorted(cum, level - 1e-12)), dist.size - 1)
-    return float(dist[by[i]])
+    if sigma_m == 0:
+        return float(dist[by[i]])
+    spread = np.broadcast_to(np.sqrt(sigma_m**2 + (size / k) ** 2 / 12.0)[:, None, None],
+                             sub_n.shape).ravel()  # fmt: skip
+    return blurred_radius(dist, sub_mass, spread, level, guess=float(dist[by[i]]))
+
+
+def blurred_radius(dist, mass, sigma, level: float = 0.9, guess: float | None = None) -> float:
+    """The radius ``r`` at which points at distances ``dist`` from the centre, each moved by
+    its own isotropic Gaussian error of deviation ``sigma`` (per axis), lie within ``r`` with
+    probability ``level``: ``sum_i mass_i P(|d_i + e_i| <= r) = level``. Each term is the
+    non-central chi-square distribution (2 degrees of freedom, non-centrality
+    ``(d_i / sigma_i)^2``) at ``(r / sigma_i)^2``, the Rice distribution's; solved to 0.1 %
+    of the smallest deviation."""
+    from scipy.optimize import brentq
+    from scipy.special import chndtr, ndtr
+
+    dist, mass, sigma = (np.asarray(a, dtype=float).ravel() for a in (dist, mass, sigma))
+
+    def held(r: float) -> float:
+        # More than 8 sigma inside or outside the circle a point is in or out to 1e-14; the
+        # distribution is evaluated only between. Beyond 20 sigma from the centre it is the
+        # normal one of the radial error, shifted by the tangential error's mean (to 2e-4:
+        # the non-central one is slow there).
+        near = np.abs(dist - r) <= 8.0 * sigma
+        inside = float(mass[(dist < r) & ~near].sum())
+        x, d, m = r / sigma[near], dist[near] / sigma[near], mass[near]
+        far = d >= 20.0
+        p = np.empty_like(d)
+        p[far] = ndtr(x[far] - np.sqrt(d[far] ** 2 + 1.0))
+        p[~far] = chndtr(x[~far] ** 2, 2.0, d[~far] ** 2)
+        return inside + float(m @ p) - level
+
+    top = float(dist.max() + 8.0 * sigma.max())  # beyond it, less than 1e-13 of each point
+    lo, hi = 0.0, top
+    if guess is not None:  # the radius without the blur: the answer is usually a few sigma off
+        a, b = max(guess - 3.0 * sigma.max(), 0.0), min(guess + 3.0 * sigma.max(), top)
+        lo = a if held(a) < 0 else 0.0
+        hi = b if held(b) > 0 else top
+    if held(hi) <= 0:  # the points hold no more than ``level``: all of it, as far as it goes
+        return top
+    return float(brentq(held, lo, hi, xtol=1e-3 * float(sigma.min())))
 
 
 def radius_subdivision(squares: int) -> int:
@@ -272,7 +326,8 @@ def outside_points(grid: Grid, band_m: float) -> tuple[np.ndarray, np.ndarray, f
 
 def check_parameters(*, floor, diffusion, outside_prior, absent_prior, outlier_weight,
                      noise_levels, outside_band_m, warn_p, subdivision,
-                     squares=False, noise_weights=None, fix_p=1.0) -> None:
+                     squares=False, noise_weights=None, fix_p=1.0,
+                     position_sigma_m=0.0) -> None:
     """Raise ValueError naming the first filter parameter out of its range."""
     if not 0.0 <= floor < 1.0:
         raise ValueError(f"floor must be in [0, 1), got {floor!r}")
@@ -300,6 +355,9 @@ def check_parameters(*, floor, diffusion, outside_prior, absent_prior, outlier_w
         raise ValueError(f"subdivision must be an integer in [1, 8], got {subdivision!r}")
     if not isinstance(squares, bool):
         raise ValueError(f"squares must be true or false, got {squares!r}")
+    if position_sigma_m is not None and not (
+            isinstance(position_sigma_m, (int, float)) and 0.0 <= position_sigma_m <= 1000.0):
+        raise ValueError(f"position_sigma_m must be in [0, 1000] m, got {position_sigma_m!r}")
 
 
 def noise_prior(modality: str, levels, weights) -> tuple[tuple[float, ...], tuple[float, ...]]:
@@ -366,12 +424,14 @@ class HistogramFilter:
         squares: bool = False,
         noise_weights: tuple[float, ...] | None = None,
         fix_p: float = 1.0,
+        position_sigma_m: float = 0.0,
     ):
         check_parameters(floor=floor, diffusion=diffusion, outside_prior=outside_prior,
                          absent_prior=absent_prior, outlier_weight=outlier_weight,
                          noise_levels=noise_levels, outside_band_m=outside_band_m,
                          warn_p=warn_p, subdivision=subdivision, squares=squares,
-                         noise_weights=noise_weights, fix_p=fix_p)  # fmt: skip
+                         noise_weights=noise_weights, fix_p=fix_p,
+                         position_sigma_m=position_sigma_m)  # fmt: skip
         self.grid = grid
         self.sensor = sensor
         self.settings = dict(floor=floor, diffusion=diffusion, outside_prior=outside_prior,
@@ -384,6 +444,9 @@ class HistogramFilter:
         self.outlier_weight = outlier_weight
         self.warn_p = warn_p
         self.fix_p = fix_p
+        # The vehicle's horizontal position error (1 sigma an axis), which the disc includes;
+        # the service keeps it at the autopilot's own figure as it changes in flight.
+        self.position_sigma_m = position_sigma_m
         self.levels, noise_weights = noise_prior(sensor.modality, noise_levels, noise_weights)
         weights = np.asarray(noise_weights, dtype=np.float64)
         self.hypotheses = len(sensor.hypotheses())
@@ -418,7 +481,8 @@ class HistogramFilter:
                    outlier_weight=config.outlier_weight, noise_levels=config.noise_levels,
                    outside_band_m=config.outside_band_m, warn_p=config.warn_p,
                    subdivision=config.subdivision, squares=config.squares,
-                   noise_weights=config.noise_weights, fix_p=config.fix_p)  # fmt: skip
+                   noise_weights=config.noise_weights, fix_p=config.fix_p,
+                   position_sigma_m=config.position_sigma_m or 0.0)  # fmt: skip
 
     # -- state ----------------------------------------------------------------------------------
 
@@ -482,6 +546,7 @@ class HistogramFilter:
         new._log_prior, new._log_prior_absent = _normalised(carried(self._log_prior),
                                                             self._log_prior_absent)
         new.updates = self.updates
+        new.position_sigma_m = self.position_sigma_m
         return new
 
     # -- what it believes -----------------------------------------------------------------------
@@ -614,7 +679,8 @@ class HistogramFilter:
         radius = None
         if status != "absent":
             radius = radius90(n, e, self.point_size_m, mass / located, (mn, me),
-                              merge=merged if self.subdivision > 1 else None)
+                              merge=merged if self.subdivision > 1 else None,
+                              sigma_m=self.position_sigma_m)  # fmt: skip
         everything = np.append(mass, p_absent)
         return Estimate(
             mean_north_m=mn,
@@ -627,4 +693,5 @@ class HistogramFilter:
             p_outside=p_outside,
             p_absent=p_absent,
             status=status,
+            position_sigma_m=self.position_sigma_m,
         )

@@ -89,6 +89,9 @@ class FilterConfig:
     fix_p: float = 0.01  # an estimate needs p_outside + p_absent at most this
     subdivision: int = 3  # the belief's squares per cell side
     squares: bool = True  # each hypothesis's readings as from its whole square, not its centre
+    # The vehicle's horizontal position error, m (1 sigma an axis), included in the 90 % disc;
+    # None: the autopilot's own figure (GPS_RAW_INT h_acc), 0 where it reports none.
+    position_sigma_m: float | None = None
 
     def __post_init__(self):
         check_filter_parameters(**dataclasses.asdict(self))

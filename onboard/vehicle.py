@@ -84,6 +84,7 @@ class VehicleStatus:
     estimator_ms: int | None = None  # vehicle time when last heard
     gps_fix: int | None = None
     gps_ms: int | None = None
+    h_acc_m: float | None = None  # GPS_RAW_INT's horizontal accuracy at the last 3-D fix
     home: tuple[float, float, float] | None = None
 
 
@@ -278,6 +279,9 @@ class VehicleTracker:
         elif kind == "GPS_RAW_INT":
             self.status.gps_fix = msg.fix_type
             self.status.gps_ms = self.clock.latest_ms
+            if msg.fix_type >= mavlink.GPS_FIX_TYPE_3D_FIX:  # without a fix its accuracy is moot
+                h_acc_mm = getattr(msg, "h_acc", 0) or 0  # a MAVLink 2 extension; 0: none given
+                self.status.h_acc_m = h_acc_mm / 1000.0 if 0 < h_acc_mm <= 1_000_000 else None
         elif kind in ("HOME_POSITION", "GPS_GLOBAL_ORIGIN"):
             self.status.home = codec.decode_home(msg)
         else:

@@ -353,6 +353,57 @@ def test_radius90_is_within_a_32nd_of_a_square_of_the_continuous_one(rng):
         assert abs(radius90(north, east, 10.0, mass, centre) - fine) <= 10.0 / 32
 
 
+def test_blurred_radius_matches_the_rice_integral(rng):
+    """Each point's probability within r integrated straight from the Rice density, and r by
+    bisection."""
+    from scipy.integrate import quad
+    from scipy.special import i0e
+
+    from onboard.belief import blurred_radius
+
+    def within(r, d, s):  # P(|d + e| <= r), e ~ N(0, s^2 I): the Rice density from 0 to r
+        pdf = lambda x: x / s**2 * math.exp(-((x - d) ** 2) / (2 * s**2)) * i0e(x * d / s**2)  # noqa: E731
+        return quad(pdf, 0.0, r, points=[d] if 0 < d < r else None, limit=200)[0]
+
+    for _ in range(4):
+        k = int(rng.integers(1, 8))
+        dist = rng.uniform(0.0, 60.0, k) * rng.choice([0.05, 1.0], k)  # near and far (> 20 sigma)
+        sigma = rng.uniform(0.3, 3.0, k)
+        mass = rng.dirichlet(np.ones(k))
+        lo, hi = 0.0, float(dist.max() + 10 * sigma.max())
+        for _ in range(50):
+            mid = (lo + hi) / 2
+            held = sum(m * within(mid, d, s) for d, s, m in zip(dist, sigma, mass, strict=True))
+            lo, hi = (mid, hi) if held < 0.9 else (lo, mid)
+        assert blurred_radius(dist, mass, sigma) == pytest.approx(lo, abs=2e-3 * sigma.min())
+
+
+@pytest.mark.parametrize("sigma_m", [0.15, 0.6, 2.5])
+def test_the_disc_with_the_vehicles_position_error_holds_90_percent(rng, sigma_m):
+    """Places drawn from the belief (uniformly within their squares of 0.5 m) moved by the
+    position error: 90 % of them within the radius, whether the error is finer than the
+    squares (sub-points) or wider (each square a Gaussian)."""
+    k = int(rng.integers(1, 12))
+    north, east = rng.normal(0.0, 0.8, k), rng.normal(0.0, 0.8, k)
+    mass = rng.dirichlet(np.ones(k))
+    centre = (float((mass * north).sum()), float((mass * east).sum()))
+    r = radius90(north, east, 0.5, mass, centre, sigma_m=sigma_m)
+    count = 400_000
+    i = rng.choice(k, size=count, p=mass)
+    sn = north[i] + rng.uniform(-0.25, 0.25, count) + rng.normal(0.0, sigma_m, count)
+    se = east[i] + rng.uniform(-0.25, 0.25, count) + rng.normal(0.0, sigma_m, count)
+    held = float(np.mean(np.hypot(sn - centre[0], se - centre[1]) <= r))
+    assert held == pytest.approx(0.9, abs=0.006), (r, held)  # 0.0005 of sampling, 1 % of r
+    assert r > radius90(north, east, 0.5, mass, centre)
+
+
+def test_a_position_error_below_the_sub_points_spacing_leaves_the_disc_as_it_is(rng):
+    north, east = rng.normal(0.0, 3.0, 40), rng.normal(0.0, 3.0, 40)
+    mass = rng.dirichlet(np.ones(40))
+    plain = radius90(north, east, 0.5, mass, (0.0, 0.0))
+    assert radius90(north, east, 0.5, mass, (0.0, 0.0), sigma_m=0.01) == plain
+
+
 def test_a_fix_waits_until_the_open_hypotheses_are_below_fix_p():
     """A 90 % disc with 5 % still on no emitter is no estimate under fix_p 0.01; with the
     open mass below fix_p (or fix_p 1) it is."""

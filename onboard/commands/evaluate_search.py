@@ -15,6 +15,11 @@ planning time per replan (map coefficients included).
 - ``fov-mismatch``: FOV sectors 0.8 / 0.5 / 0.2 where 0.9 / 0.5 / 0.1 are modelled (FOV only);
 - ``outside``: the emitter 30 to 80 m beyond a random edge of the field;
 - ``absent``: no emitter, every reading uniform.
+- ``gnss``: the vehicle's reported position off by a GNSS error of ``GNSS_SIGMA_M`` an axis
+  that wanders with a time constant of ``GNSS_TAU_S`` (a Gauss-Markov process, drawn from its
+  stationary law at the start): the vehicle flies and the filter reckons on the reported
+  positions, the readings come from the true ones. The filter is told the error's size, as the
+  autopilot's ``h_acc`` tells the service, unless ``filter.position_sigma_m`` is configured.
 
 With the RSSI sensor the emitter's transmit power is drawn per search uniformly over the
 prior's range ``[p0_min_dbm, p0_max_dbm]`` (between the filter's levels, as a real one is),
@@ -46,7 +51,9 @@ log = logging.getLogger(__name__)
 
 RADIUS_TARGET_M = 10.0
 FALSE_FIX_RADIUS_M = 20.0
-SCENARIOS = ("nominal", "sigma20", "outliers10", "fov-mismatch", "outside", "absent")
+SCENARIOS = ("nominal", "sigma20", "outliers10", "fov-mismatch", "outside", "absent", "gnss")
+GNSS_SIGMA_M = 1.5  # a standalone receiver's horizontal error, m, an axis
+GNSS_TAU_S = 300.0
 # Scenarios that only one modality has.
 ONLY_FOR = {"sigma20": "bearing", "fov-mismatch": "fov"}
 
@@ -223,9 +230,33 @@ def world(name: str, grid, sensor, seed: int, index: int):
     if name == "outliers10":
         return target, start, lambda pose, r: (uniform(r) if r.random() < 0.1
                                                else truth.sample(pose, target, r))
+    if name == "gnss":
+        return target, start, gnss_error(truth, target, np.random.default_rng([seed, index, 4]))
     if truth is sensor:
         return target, start, None
     return target, start, lambda pose, r: truth.sample(pose, target, r)
+
+
+def gnss_error(truth, target, rng, sigma_m: float = GNSS_SIGMA_M, tau_s: float = GNSS_TAU_S,
+               step_s: float = 1.0):
+    """``measure(pose, r)`` for positions reported off by a first-order Gauss-Markov error:
+    each step ``b <- a b + sigma sqrt(1 - a^2) w`` with ``a = exp(-step / tau)``, ``b`` drawn
+    from N(0, sigma^2) an axis at the start; the reading is taken at ``pose - b``."""
+    import math
+
+    from onboard.sensors import Pose
+
+    a = math.exp(-step_s / tau_s)
+    bias = rng.normal(0.0, sigma_m, 2)
+
+    def measure(pose, r):
+        nonlocal bias
+        z = truth.sample(Pose(pose.north_m - bias[0], pose.east_m - bias[1], pose.yaw_deg),
+                         target, r)  # fmt: skip
+        bias = a * bias + sigma_m * math.sqrt(1.0 - a * a) * rng.normal(0.0, 1.0, 2)
+        return z
+
+    return measure
 
 
 def search_metrics(res, name: str, grid, steps: int) -> dict:
@@ -270,6 +301,8 @@ def search_metrics(res, name: str, grid, steps: int) -> dict:
 
 def run_one(task):
     """Fly one search; returns summary numbers (and the trajectory when asked)."""
+    import dataclasses
+
     import numpy as np
 
     from onboard.simulate import simulate_search
@@ -284,6 +317,8 @@ def run_one(task):
         start = type(start)(grid.size_m / 2, grid.size_m / 2, 0.0)
     noise = np.random.default_rng([seed, index, 1])
     filter_config = _CACHE[key + ("filter",)]
+    if name == "gnss" and filter_config.position_sigma_m is None:  # as h_acc would say
+        filter_config = dataclasses.replace(filter_config, position_sigma_m=GNSS_SIGMA_M)
     if area_m is None:
         if hasattr(planner, "reset"):
             planner.reset()

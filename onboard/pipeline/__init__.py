@@ -145,6 +145,8 @@ class Pipeline:
         self.telemetry.observe(msg, local_s)
         if understood == "GLOBAL_POSITION_INT":
             self.ingest.retry_pending()
+        elif understood == "GPS_RAW_INT":
+            self.ingest.autopilot_accuracy(self.vehicle.status.h_acc_m)
 
     def _for_us(self, msg, any_component: bool = False) -> bool:
         """Addressed to this component (or to every component, where ``any_component``)."""

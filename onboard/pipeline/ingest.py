@@ -68,6 +68,7 @@ class Ingest:
         # (``area.follow``); ``selected`` is searched. With no channel configured the first
         # one heard is selected (until then the belief waits under channel 0).
         self.beliefs: dict[int, WindowedFilter] = {}
+        self._autopilot_sigma_m = 0.0  # GPS_RAW_INT h_acc, m; 0 until one is given
         self.selected = config.radio.channel or 0
         self._auto_select = config.radio.channel is None
         self.belief  # noqa: B018 (the selected channel's belief exists from the start)
@@ -86,8 +87,23 @@ class Ingest:
         self.clock_sigma_ms: deque[float] = deque(maxlen=1000)  # of the newest epoch stamps
 
     def _new_belief(self) -> WindowedFilter:
-        return WindowedFilter(HistogramFilter.from_config(
+        belief = WindowedFilter(HistogramFilter.from_config(
             self.config.filter, self.config.grid_geometry, self.sensor), self.config.zoom())
+        belief.filter.position_sigma_m = self.position_sigma_m
+        return belief
+
+    @property
+    def position_sigma_m(self) -> float:
+        """The vehicle's horizontal position error every disc includes, m (1 sigma an axis):
+        ``filter.position_sigma_m``, or the autopilot's own figure."""
+        fixed = self.config.filter.position_sigma_m
+        return fixed if fixed is not None else self._autopilot_sigma_m
+
+    def autopilot_accuracy(self, h_acc_m: float | None) -> None:
+        """The autopilot's horizontal accuracy (GPS_RAW_INT ``h_acc``; None: it gives none)."""
+        self._autopilot_sigma_m = h_acc_m or 0.0
+        for belief in self.beliefs.values():
+            belief.filter.position_sigma_m = self.position_sigma_m
 
     @property
     def belief(self) -> WindowedFilter:

@@ -49,10 +49,13 @@ def test_json_shape_both_modalities(capsys):
 
 def test_scenarios_rows_and_their_figures(capsys):
     tables = run_json(capsys, "--modality", "fov", "--rows", "lawnmower/none", "--scenario",
-                      "sigma20", "--scenario", "outside", "--scenario", "absent")
+                      "sigma20", "--scenario", "outside", "--scenario", "absent", "--scenario",
+                      "gnss")  # fmt: skip
     # sigma20 is a bearing scenario: the FOV run skips it.
-    assert [(t["scenario"], len(t["rows"])) for t in tables] == [("outside", 1), ("absent", 1)]
-    outside, absent = (t["rows"][0] for t in tables)
+    assert [(t["scenario"], len(t["rows"])) for t in tables] == [("outside", 1), ("absent", 1),
+                                                                 ("gnss", 1)]  # fmt: skip
+    outside, absent, gnss = (t["rows"][0] for t in tables)
+    assert isinstance(gnss["error_m_median"], float) and gnss["false_fixes"] is None
     assert isinstance(outside["error_m_median"], float) and outside["false_fixes"] in (0, 1, 2)
     assert absent["error_m_median"] is None and absent["coverage90"] is None
     assert absent["false_fixes"] in (0, 1, 2)
@@ -82,6 +85,39 @@ def test_worlds_unlike_the_model():
     pose = Pose(target[0] - 50.0, target[1])  # the emitter due north
     z = np.array([measure(pose, rng) for _ in range(2000)])
     assert np.std((z + 180) % 360 - 180) == pytest.approx(20.0, rel=0.1)
+
+
+def test_the_gnss_world_measures_from_where_the_vehicle_really_is():
+    """Readings from the reported pose less a Gauss-Markov error, against a loop over the
+    recursion written out; the recursion keeps a spread of GNSS_SIGMA_M an axis and a
+    step-to-step correlation of exp(-1 / GNSS_TAU_S)."""
+    import math
+
+    import numpy as np
+
+    from onboard.sensors import BearingSensor, Pose
+
+    class Where(BearingSensor):  # "reads" the pose it is read from
+        def sample(self, pose, target, rng):
+            return pose.north_m, pose.east_m
+
+    measure = es.gnss_error(Where(), (0.0, 0.0), np.random.default_rng(11))
+    seen = [np.subtract((10.0, 20.0), measure(Pose(10.0, 20.0), None)) for _ in range(3000)]
+    a = math.exp(-1.0 / es.GNSS_TAU_S)
+    r = np.random.default_rng(11)
+    bias, want = r.normal(0.0, es.GNSS_SIGMA_M, 2), []
+    for _ in range(3000):
+        want.append(bias)
+        bias = a * bias + es.GNSS_SIGMA_M * math.sqrt(1 - a * a) * r.normal(0.0, 1.0, 2)
+    assert np.allclose(seen, want, atol=1e-9)
+    walk = np.random.default_rng(0)
+    b, chain = walk.normal(), []
+    for _ in range(100_000):
+        b = a * b + math.sqrt(1 - a * a) * walk.normal()
+        chain.append(b)
+    chain = np.array(chain)
+    assert np.std(chain) == pytest.approx(1.0, abs=0.15)  # in sigmas (a slow chain: few draws)
+    assert np.corrcoef(chain[:-1], chain[1:])[0, 1] == pytest.approx(a, abs=1e-3)
 
 
 def test_deterministic_from_seed(capsys):

@@ -201,3 +201,29 @@ def test_a_reboot_resets_the_pose_history_and_measurement_resumes(caplog):
     assert p.engagement.state.value == "disengaged"  # its positions went with the old clock
     assert len(p.measurements) >= before + 20  # and readings match the new clock's poses
     assert p.measurements[-1].time_boot_ms < 5_000
+
+
+def test_the_disc_includes_the_autopilots_own_position_accuracy():
+    """GPS_RAW_INT's h_acc widens every channel's disc (the whole belief sits where the
+    vehicle thinks it measured from); a fix without it, or filter.position_sigma_m, does not."""
+    from dataclasses import replace
+
+    from onboard.config import FilterConfig
+
+    def flown(h_acc_mm: int, position_sigma_m=None):
+        config = replace(Config(), filter=FilterConfig(position_sigma_m=position_sigma_m))
+        p = Pipeline(config, planner=None, send=lambda msg, **kw: None)
+        v = Vehicle(p)
+        v.engage()
+        for k in range(40):  # readings from one spot: a wide belief along a bearing
+            v.step()
+            reading(v, 45.0 + (k % 3))
+        v.feed("GPS_RAW_INT", 0, 3, 0, 0, 0, 0, 0, 0, 0, 10, 0, h_acc_mm, 0, 0, 0, 0)
+        return p.estimate()
+
+    plain, given = flown(0), flown(4000)
+    assert plain.position_sigma_m == 0.0 and given.position_sigma_m == 4.0
+    assert given.radius90_m > plain.radius90_m
+    assert (given.mean_north_m, given.mean_east_m) == (plain.mean_north_m, plain.mean_east_m)
+    assert flown(4000, position_sigma_m=0.0) == plain  # the configured figure wins
+    assert flown(0, position_sigma_m=4.0).radius90_m == given.radius90_m
