@@ -49,6 +49,8 @@ filter:                        # docs/belief.md
   fix_p: 0.01                  # an estimate needs p_outside + p_absent at most this
   subdivision: 3               # squares per cell side
   squares: true                # readings as from each whole square, not its centre
+  position_sigma_m: null       # the vehicle's position error in the 90 % disc, m an axis
+                               # (null: the autopilot's GPS_RAW_INT h_acc; 0: none)
 
 fourier: {r2_order: 5, se2_order: 17}
 

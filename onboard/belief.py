@@ -134,6 +134,8 @@ class Estimate:
             return (f"no estimate: the readings look like no emitter the sensor model "
                     f"describes (p {self.p_absent:.2f})")
         radius = "none" if self.radius90_m is None else f"{self.radius90_m:.1f} m"
+        if self.radius90_m is not None and self.position_sigma_m > 0:
+            radius += f" with the vehicle's {self.position_sigma_m:.1f} m position error"
         text = (f"north {self.mean_north_m:.1f} m east {self.mean_east_m:.1f} m{where}, 90 % "
                 f"radius {radius}")
         if self.status == "unresolved":

@@ -378,6 +378,7 @@ class Service:
                                       if p.ingest.clock_sigma_ms else None),
             "window": asdict(p.ingest.belief.window),
             "radius90_m": e.radius90_m,
+            "position_sigma_m": e.position_sigma_m,
             "p_outside": e.p_outside,
             "p_absent": e.p_absent,
             "status": e.status,

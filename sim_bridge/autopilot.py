@@ -150,6 +150,9 @@ class Autopilot:
         self.armed = False
         self.gps_lost = False
         self._gps_lost_since: float | None = None
+        # The receiver's horizontal error (north, east, 0), m, and the accuracy it claims.
+        self._gps_error_ned = np.zeros(3)
+        self._h_acc_m = 0.0
         self._fix_announced = False
         self._idle_since = 0.0
         self._landed_since: float | None = 0.0
@@ -355,15 +358,15 @@ class Autopilot:
                     d = -alt  # flat terrain at home altitude
                 else:
                     return False
-                p = np.array([float(n), float(e), float(d)])
+                p = np.array([float(n), float(e), float(d)]) - self._gps_error_ned  # true
             if vel_used:
                 v = np.array(vel, dtype=float)
         else:
             yaw = math.radians(self.vehicle.yaw_deg)
             rot = np.array([[math.cos(yaw), -math.sin(yaw), 0], [math.sin(yaw), math.cos(yaw), 0],
                             [0, 0, 1]])
-            if frame == mavlink.MAV_FRAME_LOCAL_NED:
-                p = np.array(pos, float) if pos_used else None
+            if frame == mavlink.MAV_FRAME_LOCAL_NED:  # the EKF's frame, off by the GPS error
+                p = np.array(pos, float) - self._gps_error_ned if pos_used else None
                 v = np.array(vel, float) if vel_used else None
             elif frame == mavlink.MAV_FRAME_LOCAL_OFFSET_NED:
                 p = here + np.array(pos, float) if pos_used else None
@@ -393,6 +396,11 @@ class Autopilot:
         return True
 
     # -- GPS ------------------------------------------------------------------------------------
+
+    def set_gps_error(self, error_ne_m, h_acc_m: float) -> None:
+        """The receiver's position error now (north, east), m, and its claimed accuracy."""
+        self._gps_error_ned = np.array([float(error_ne_m[0]), float(error_ne_m[1]), 0.0])
+        self._h_acc_m = float(h_acc_m)
 
     def set_gps_lost(self, lost: bool) -> None:
         if lost == self.gps_lost:
@@ -553,7 +561,8 @@ class Autopilot:
         mav, veh, home = self._mav, self.vehicle, self.home
         t_ms = self.time_boot_ms
         t_us = int(round((self.t_s - self.boot_s) * 1e6))
-        lat, lon, alt = home.ned_to_geodetic(*veh.position_ned_m)
+        estimated_ned = veh.position_ned_m + self._gps_error_ned  # where the EKF thinks it is
+        lat, lon, alt = home.ned_to_geodetic(*estimated_ned)
         vn, ve, vd = veh.velocity_ned_mps
         if name == "HEARTBEAT":
             return mav.heartbeat_encode(self.flavour.mav_type, self.flavour.autopilot,
@@ -587,7 +596,7 @@ class Autopilot:
                 int(round(float(lon) * 1e7)) if good else 0, int(round(float(alt) * 1000)) if good
                 else 0, 121 if good else 9999, 200 if good else 9999,
                 int(round(veh.ground_speed_mps * 100)), cog if veh.ground_speed_mps > 0.2 else 0,
-                sats)
+                sats, 0, int(round(self._h_acc_m * 1000)) if good else 0)
         if name == "GLOBAL_POSITION_INT":
             if not self.position_ok:
                 return None
@@ -599,7 +608,7 @@ class Autopilot:
         if name == "LOCAL_POSITION_NED":
             if not self.position_ok:
                 return None
-            x, y, z = (float(a) for a in veh.position_ned_m)
+            x, y, z = (float(a) for a in estimated_ned)
             return mav.local_position_ned_encode(t_ms, x, y, z, float(vn), float(ve), float(vd))
         if name == "ATTITUDE":
             roll, pitch, yaw = veh.attitude_rad()

@@ -122,10 +122,12 @@ class Bridge:
 
     def __init__(self, config: BridgeConfig):
         self.config = config
-        # A fifth stream for the KrakenSDR emulator leaves the first four as they were.
-        seeds = np.random.SeedSequence(config.seed).spawn(5)
-        rng_emitter, rng_radio, rng_link, rng_radio_faults, rng_kraken = (
+        # Streams added later (the KrakenSDR emulator's, the GPS error's) leave the first ones
+        # as they were.
+        seeds = np.random.SeedSequence(config.seed).spawn(6)
+        rng_emitter, rng_radio, rng_link, rng_radio_faults, rng_kraken, rng_gps = (
             np.random.default_rng(s) for s in seeds)
+        self._rng_gps = rng_gps
         ap_cfg = config.autopilot
         self.clock = SimClock(config.clock)
         self.encoder = Encoder(ap_cfg.system_id, ap_cfg.component_id)
@@ -174,6 +176,7 @@ class Bridge:
         if isinstance(self.radio_out, MavlinkRadioOutput):
             self._self_ids.add((ap_cfg.system_id, self.radio_out.encoder.component_id))
         self._gps_lost = False
+        self._gps_error: np.ndarray | None = None  # the receiver's (north, east) error, m
         self._mode_changes = sorted(config.faults.pilot.mode_changes, key=lambda m: m.t_s)
         self._clock_restarts = sorted(config.faults.autopilot.clock_restarts)
         self._forgeries = sorted(config.faults.link.forgeries)
@@ -205,7 +208,15 @@ class Bridge:
     # -- simulation step ------------------------------------------------------------------------
 
     def _faults_step(self, t: float) -> None:
-        lost = any(iv.contains(t) for iv in self.config.faults.gps.loss)
+        gps = self.config.faults.gps
+        if gps.error_m > 0:  # first-order Gauss-Markov, one step of the clock
+            if self._gps_error is None:
+                self._gps_error = self._rng_gps.normal(0.0, gps.error_m, 2)
+            a = math.exp(-self.clock.config.step_s / gps.error_tau_s)
+            self._gps_error = a * self._gps_error + gps.error_m * math.sqrt(1.0 - a * a) * (
+                self._rng_gps.normal(0.0, 1.0, 2))
+            self.autopilot.set_gps_error(self._gps_error, gps.error_m)
+        lost = any(iv.contains(t) for iv in gps.loss)
         if lost != self._gps_lost:
             self._gps_lost = lost
             self.autopilot.set_gps_lost(lost)

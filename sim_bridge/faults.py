@@ -13,6 +13,8 @@ with their path)::
       forgeries: [200]    # a stranger's frames in the autopilot's name (see LinkFaultConfig)
     gps:
       loss: [[60, 75]]    # no fix: position messages stop, EKF/GPS health flags go bad
+      error_m: 0          # horizontal position error, m an axis (reported as h_acc)
+      error_tau_s: 300    # its time constant (Gauss-Markov)
     pilot:
       mode_changes:       # an RC mode switch at t_s, whatever the GCS/companion wants
         - {t_s: 90, mode: LOITER}
@@ -88,7 +90,20 @@ class LinkFaultConfig:
 
 @dataclass(frozen=True)
 class GpsFaultConfig:
+    """``loss``: intervals without a fix. ``error_m``: the receiver's horizontal position error,
+    m, 1 sigma an axis, a first-order Gauss-Markov process of time constant ``error_tau_s``
+    (drawn from its stationary law at boot): the EKF, and so every position message and the
+    guided targets, are off by it, the radio sees the true position; GPS_RAW_INT's ``h_acc``
+    then says ``error_m``."""
+
     loss: tuple[Interval, ...] = ()
+    error_m: float = 0.0
+    error_tau_s: float = 300.0
+
+    def __post_init__(self):
+        _check_prob("error_m", self.error_m, 100.0)
+        if not (isinstance(self.error_tau_s, (int, float)) and 0 < self.error_tau_s < math.inf):
+            raise ValueError(f"error_tau_s must be > 0 s, got {self.error_tau_s!r}")
 
 
 @dataclass(frozen=True)

@@ -29,6 +29,7 @@ from sim_bridge.faults import (  # noqa: E402
 from tests.replay.flight import (  # noqa: E402
     EMITTER_NE,
     Running,
+    fly,
     make_bridge,
     start_flight,
     tcp_url,
@@ -210,6 +211,20 @@ def test_a_stall_of_this_computer_does_not_disengage(tmp_path, caplog):
     assert summary["loop_pauses"] >= 1 and summary["max_tick_gap_ms"] >= 1400
     assert "the service's loop did not run for 1." in caplog.text
     assert summary["engagement"] == "engaged"
+
+
+def test_the_disc_holds_the_emitter_whatever_the_gps_error(tmp_path):
+    """A receiver off by metres (3 m an axis, nearly constant over the flight): the belief is
+    sharp where the vehicle thinks it measured from, so the estimate misses by the GPS error;
+    the 90 % disc includes the autopilot's own h_acc and holds the emitter."""
+    gps = GpsFaultConfig(error_m=3.0, error_tau_s=10_000.0)
+    bridge, service = _start(tmp_path, bridge_overrides={"faults": FaultConfig(gps=gps)})
+    summary = fly(bridge, service, search_sim_s=100.0)
+    n, e = summary["estimate_ned"]
+    miss = math.hypot(n - EMITTER_NE[0], e - EMITTER_NE[1])
+    assert summary["position_sigma_m"] == 3.0
+    assert miss > 0.8  # the offset of the GPS error's draw (1.7 m) shows in the estimate
+    assert miss <= summary["radius90_m"] <= 15.0, (miss, summary["radius90_m"])
 
 
 def test_px4_offboard_is_kept_alive_by_the_stream(tmp_path):

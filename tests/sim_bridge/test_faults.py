@@ -122,6 +122,43 @@ def test_gps_loss_stops_position_flags_bad_and_failsafe_lands(make_bridge, clien
     assert any("EKF Failsafe" in t for t in c.texts)
 
 
+def test_gps_error_moves_what_the_autopilot_reports_and_says_its_size(make_bridge, client_of):
+    """The EKF is off by the receiver's error: positions (and the guided target) are in its
+    frame, the vehicle itself where the error leaves it; GPS_RAW_INT claims h_acc."""
+    bridge = make_bridge(faults=FaultConfig(gps=GpsFaultConfig(error_m=3.0, error_tau_s=1e4)))
+    c = client_of(bridge)
+    wait_sim(bridge, 1.5)
+    msgs = c.collect(["GLOBAL_POSITION_INT", "LOCAL_POSITION_NED", "GPS_RAW_INT"],
+                     1.0, bridge)  # fmt: skip
+    n, e, _ = bridge.autopilot.true_pose()  # on the ground at home: it does not move
+    local = [m for m in msgs if m.get_type() == "LOCAL_POSITION_NED"][-1]
+    off = bridge._gps_error
+    assert math.hypot(off[0], off[1]) > 0.05  # a draw of N(0, 3^2) an axis, fixed by the seed
+    assert (local.x - n, local.y - e) == pytest.approx(tuple(off), abs=0.05)
+    gpi = [m for m in msgs if m.get_type() == "GLOBAL_POSITION_INT"][-1]
+    gn, ge, _ = bridge.autopilot.home.geodetic_to_ned(gpi.lat / 1e7, gpi.lon / 1e7)
+    assert (float(gn) - n, float(ge) - e) == pytest.approx(tuple(off), abs=0.05)
+    assert {m.h_acc for m in msgs if m.get_type() == "GPS_RAW_INT" and m.fix_type == 3} == {3000}
+    # A guided target in the EKF's frame: the vehicle goes to where that is, really.
+    assert c.command(mavlink.MAV_CMD_DO_SET_MODE, 1, 4).result == OK
+    assert c.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == OK
+    assert c.command(mavlink.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 10).result == OK
+    wait_sim(bridge, bridge.now_s + 8.0)
+    c.mav.set_position_target_local_ned_send(0, 1, 1, mavlink.MAV_FRAME_LOCAL_NED, 0b110111111000,
+                                             20.0, 10.0, -10.0, 0, 0, 0, 0, 0, 0, 0, 0)
+    wait_sim(bridge, bridge.now_s + 15.0)
+    n, e, _ = bridge.autopilot.true_pose()
+    off = bridge._gps_error
+    assert (n, e) == pytest.approx((20.0 - off[0], 10.0 - off[1]), abs=0.5)
+
+
+def test_gps_error_is_checked():
+    with pytest.raises(ValueError, match="error_tau_s"):
+        GpsFaultConfig(error_m=1.0, error_tau_s=0.0)
+    with pytest.raises(ValueError, match="error_m"):
+        GpsFaultConfig(error_m=-1.0)
+
+
 def test_pilot_mode_change(make_bridge, client_of):
     bridge = make_bridge(faults=FaultConfig(pilot=PilotFaultConfig((ModeChange(3.0, "LOITER"),))))
     c = client_of(bridge)
