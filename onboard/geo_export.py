@@ -12,8 +12,9 @@ same ``GeoOrigin`` the service flies with.
   posterior density set, cells taken most probable first), outlined by ``contourpy`` at half
   height of the set's indicator sampled twice per cell, so that the outline follows the cells'
   edges with each corner cut by a quarter cell; one Polygon ring per connected piece
-  (``"role": "credible_region"``, ``"level"``). The hypotheses outside the grid and "absent"
-  are not drawn; their probabilities are the estimate's properties.
+  (``"role": "credible_region"``, ``"level"``). The belief is first blurred by the vehicle's
+  position error (``blurred``), as the estimate's disc is. The hypotheses outside the grid
+  and "absent" are not drawn; their probabilities are the estimate's properties.
 - **track**: the measurement poses as a LineString (``"role": "track"``).
 """
 
@@ -34,6 +35,18 @@ from onboard.window import Window
 
 LEVELS = (0.5, 0.9)
 KML_NS = "http://www.opengis.net/kml/2.2"
+
+
+def blurred(belief: np.ndarray, sigma_cells: float) -> np.ndarray:
+    """The belief's cells moved by a position error common to all of them: each cell's mass
+    spread over the grid by a Gaussian of ``sigma_cells`` cells an axis sampled at the cells'
+    centres (what leaves the grid is lost: the regions are given the emitter in the grid)."""
+    if sigma_cells <= 0:
+        return belief
+    from scipy.ndimage import gaussian_filter
+
+    return gaussian_filter(np.asarray(belief, dtype=float), sigma_cells, mode="constant",
+                           truncate=6.0)  # fmt: skip
 
 
 def credible_cells(belief: np.ndarray, level: float) -> np.ndarray:
@@ -94,8 +107,11 @@ class MissionView:
 
     @functools.cached_property
     def regions(self) -> dict[float, list[np.ndarray]]:
-        """The outline rings of each credible region, by level (made once for both files)."""
-        return {level: region_rings(credible_cells(self.belief, level), self.window)
+        """The outline rings of each credible region, by level (made once for both files), the
+        vehicle's position error included as in the estimate's disc."""
+        cell_m = self.window.size_m / self.belief.shape[0]
+        belief = blurred(self.belief, self.estimate.position_sigma_m / cell_m)
+        return {level: region_rings(credible_cells(belief, level), self.window)
                 for level in LEVELS}  # fmt: skip
 
     def lon_lat(self, north, east) -> np.ndarray:

@@ -12,6 +12,7 @@ from onboard.belief import Estimate
 from onboard.geo_export import (
     KML_NS,
     MissionView,
+    blurred,
     credible_cells,
     export,
     geojson,
@@ -46,6 +47,33 @@ def test_credible_cells_are_the_fewest_most_probable(rng):
         # Brute force: drop the least probable cell of the set and it no longer holds enough.
         assert b[mask].sum() - b[mask].min() < level
         assert b[mask].min() >= b[~mask].max()
+
+
+def test_the_blur_is_the_gaussian_sum_over_cells(rng):
+    """Against a loop over every pair of cells with the Gaussian weight of their offset."""
+    b = rng.random((9, 9)) ** 4
+    sigma = float(rng.uniform(0.4, 2.0))
+    weight = lambda d: math.exp(-d * d / (2 * sigma**2))  # noqa: E731
+    norm = sum(weight(k) for k in range(-60, 61))  # the sampled kernel's sum, an axis
+    want = np.zeros_like(b)
+    for i in range(9):
+        for j in range(9):
+            for a in range(9):
+                for c in range(9):
+                    want[i, j] += b[a, c] * weight(i - a) * weight(j - c) / norm**2
+    assert np.allclose(blurred(b, sigma), want, rtol=1e-6, atol=1e-12)
+    assert blurred(b, 0.0) is b
+
+
+def test_the_regions_widen_with_the_vehicles_position_error():
+    b = np.zeros((20, 20))
+    b[10, 10] = 1.0  # sure of one 10 m cell
+    sharp = MissionView(ORIGIN, estimate(105.0, 105.0), 0, b, FIELD, np.zeros((0, 2)), {})
+    e = Estimate(105.0, 105.0, (10, 10), 105.0, 105.0, 30.0, 1.0, position_sigma_m=12.0)
+    wide = MissionView(ORIGIN, e, 0, b, FIELD, np.zeros((0, 2)), {})
+    area = lambda rings: sum(abs(np.sum(r[:-1, 0] * r[1:, 1] - r[1:, 0] * r[:-1, 1])) / 2  # noqa: E731
+                             for r in rings)
+    assert area(wide.regions[0.9]) > 9 * area(sharp.regions[0.9])
 
 
 def inside(ring: np.ndarray, point) -> bool:
