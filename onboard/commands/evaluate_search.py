@@ -15,6 +15,9 @@ planning time per replan (map coefficients included).
 - ``fov-mismatch``: FOV sectors 0.8 / 0.5 / 0.2 where 0.9 / 0.5 / 0.1 are modelled (FOV only);
 - ``outside``: the emitter 30 to 80 m beyond a random edge of the field;
 - ``absent``: no emitter, every reading uniform.
+- ``heading5``: the vehicle's heading off by 5 degrees (a compass bias): a bearing made
+  absolute with the reported heading is 5 degrees off, a FOV comparison is made along the true
+  heading (the received strength does not depend on the heading: no RSSI run);
 - ``gnss``: the vehicle's reported position off by a GNSS error of ``GNSS_SIGMA_M`` an axis
   that wanders with a time constant of ``GNSS_TAU_S`` (a Gauss-Markov process, drawn from its
   stationary law at the start): the vehicle flies and the filter reckons on the reported
@@ -51,11 +54,14 @@ log = logging.getLogger(__name__)
 
 RADIUS_TARGET_M = 10.0
 FALSE_FIX_RADIUS_M = 20.0
-SCENARIOS = ("nominal", "sigma20", "outliers10", "fov-mismatch", "outside", "absent", "gnss")
+SCENARIOS = ("nominal", "sigma20", "outliers10", "fov-mismatch", "outside", "absent",
+             "heading5", "gnss")
+HEADING_BIAS_DEG = 5.0
 GNSS_SIGMA_M = 1.5  # a standalone receiver's horizontal error, m, an axis
 GNSS_TAU_S = 300.0
 # Scenarios that only one modality has.
 ONLY_FOR = {"sigma20": "bearing", "fov-mismatch": "fov"}
+NOT_FOR = {"heading5": "rssi"}
 
 # (planner, maps) rows in the order they are reported.
 ROWS = (("lawnmower", "none"), ("greedy", "exact"), ("ergodic", "exact"), ("ergodic", "network"))
@@ -232,6 +238,12 @@ def world(name: str, grid, sensor, seed: int, index: int):
                                                else truth.sample(pose, target, r))
     if name == "gnss":
         return target, start, gnss_error(truth, target, np.random.default_rng([seed, index, 4]))
+    if name == "heading5" and sensor.modality == "bearing":
+        return target, start, lambda pose, r: float(
+            np.mod(truth.sample(pose, target, r) + HEADING_BIAS_DEG, 360.0))
+    if name == "heading5":  # the antennas point along the true heading
+        return target, start, lambda pose, r: truth.sample(
+            dataclasses.replace(pose, yaw_deg=pose.yaw_deg - HEADING_BIAS_DEG), target, r)
     if truth is sensor:
         return target, start, None
     return target, start, lambda pose, r: truth.sample(pose, target, r)
@@ -564,6 +576,10 @@ def run(args) -> int:
                 for modality in modalities:
                     if ONLY_FOR.get(name, modality) != modality:
                         log.info("scenario %s is for the %s sensor only", name, ONLY_FOR[name])
+                        continue
+                    if NOT_FOR.get(name) == modality:
+                        log.info("scenario %s does not change a %s sensor's readings", name,
+                                 modality)  # fmt: skip
                         continue
                     table, extra = evaluate_modality(args, modality, options, pool, name)
                     tables.append((table, extra))

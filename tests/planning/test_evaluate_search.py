@@ -68,7 +68,7 @@ def test_worlds_unlike_the_model():
     import numpy as np
 
     from onboard.geometry import Grid
-    from onboard.sensors import BearingSensor, Pose
+    from onboard.sensors import BearingSensor, FovSensor, Pose
 
     g = Grid()
     sensor = BearingSensor()
@@ -85,6 +85,17 @@ def test_worlds_unlike_the_model():
     pose = Pose(target[0] - 50.0, target[1])  # the emitter due north
     z = np.array([measure(pose, rng) for _ in range(2000)])
     assert np.std((z + 180) % 360 - 180) == pytest.approx(20.0, rel=0.1)
+    # heading5: a bearing 5 degrees clockwise of the truth; FOV readings along the true heading.
+    target, _, measure = es.world("heading5", g, sensor, 0, 0)
+    z = np.array([measure(pose, rng) for _ in range(2000)])
+    assert np.mean((z + 180) % 360 - 180) == pytest.approx(es.HEADING_BIAS_DEG, abs=1.0)
+    fov = FovSensor()
+    target, _, measure = es.world("heading5", g, fov, 0, 0)
+    # The emitter due north, just inside the front sector as the vehicle really heads, just
+    # outside it as it reports.
+    edge = Pose(target[0] - 50.0, target[1], fov.front_deg - 2.0 + es.HEADING_BIAS_DEG)
+    hits = np.mean([measure(edge, rng) for _ in range(4000)])
+    assert hits == pytest.approx(fov.p_front, abs=0.03)
 
 
 def test_the_gnss_world_measures_from_where_the_vehicle_really_is():
