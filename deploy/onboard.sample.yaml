@@ -19,7 +19,12 @@ grid: {n: 28, headings: 36}    # belief cells per side; FOV headings (10 deg apa
 sensor:
   modality: fov                # fov (forward/aft antennas), bearing (beam-steered) or rssi
                                # (an omnidirectional antenna's received strength)
-  bearing: {sigma_deg: 10.0, bins: 36}
+  bearing:
+    sigma_deg: 10.0
+    bins: 36
+    offset_deg: 0.0              # a known heading error: a reading is the true bearing + this
+    heading_offsets_deg: [0.0]   # the heading's possible further errors, each carried by the
+                                 # filter (e.g. [-10, -5, 0, 5, 10] for an uncalibrated compass)
   fov: {p_front: 0.9, p_side: 0.5, p_back: 0.1, front_deg: 60.0, back_deg: 120.0}
   rssi:                        # z = P0 - 10 n log10(max(d, d_min_m)) + N(0, sigma_db^2), dBm
     sigma_db: 4.0

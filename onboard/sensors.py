@@ -15,8 +15,9 @@ parameters from these objects, never from copies.
 
 ``hypotheses()`` gives the variants of a sensor that the filter carries side by side for the
 whole search: an unknown shared by every reading (RSSI's ``P0``, one variant per level of its
-prior) must be a persistent hypothesis, not marginalised afresh at each reading. The bearing
-and FOV sensors have none: ``(self,)``.
+prior; a bearing sensor's heading error, one per ``heading_offsets_deg``, none by default)
+must be a persistent hypothesis, not marginalised afresh at each reading. The FOV sensor has
+none: ``(self,)``.
 
 At zero offset (sensor on the target) the bearing is undefined: the bearing model is uniform and
 the FOV model gives ``p_side``.
@@ -68,17 +69,30 @@ def _offset_bearings(grid: Grid) -> tuple[np.ndarray, np.ndarray]:
 
 @dataclass(frozen=True)
 class BearingSensor:
-    """Beam-steered bearing sensor; ``sigma_deg`` is the noise standard deviation in degrees."""
+    """Beam-steered bearing sensor; ``sigma_deg`` is the noise standard deviation in degrees.
+
+    ``heading_offsets_deg``: the vehicle heading's possible errors (a compass bias shifts every
+    bearing made absolute with it alike), each a persistent hypothesis of the filter; ``(0,)``
+    trusts the heading. ``offset_deg``: a known error (a reading is the true bearing plus it,
+    plus noise), to which each hypothesis adds its own.
+    """
 
     sigma_deg: float = 10.0
     bins: int = 36
     modality: Literal["bearing"] = "bearing"
+    heading_offsets_deg: tuple[float, ...] = (0.0,)
+    offset_deg: float = 0.0
 
     def __post_init__(self):
         if not (math.isfinite(self.sigma_deg) and 0.0 < self.sigma_deg <= 90.0):
             raise ValueError(f"bearing sigma_deg must be in (0, 90], got {self.sigma_deg!r}")
         if int(self.bins) != self.bins or self.bins < 4:
             raise ValueError(f"bearing bins must be an integer >= 4, got {self.bins!r}")
+        offsets = self.heading_offsets_deg
+        if not offsets or any(not (isinstance(o, (int, float)) and math.isfinite(o)
+                                   and abs(o) <= 45.0) for o in (*offsets, self.offset_deg)):
+            raise ValueError("bearing heading_offsets_deg must be a list of angles within 45 "
+                             f"degrees, got {offsets!r}")
 
     @property
     def sigma_rad(self) -> float:
@@ -119,7 +133,7 @@ class BearingSensor:
 
     def log_likelihood_at(self, z_deg: float, pose: Pose, north, east) -> np.ndarray:
         """``log p(z | pose, target at (north, east))`` for arrays of target positions."""
-        z = self.validate(z_deg)
+        z = self.validate(z_deg) - self.offset_deg
         beta, colocated = _bearings_to(pose, north, east)
         return np.log(self.density(z, beta, colocated))
 
@@ -141,7 +155,7 @@ class BearingSensor:
         return beta, colocated | (d < 0.5 * size), spread
 
     def log_likelihood_view(self, z_deg: float, view: tuple) -> np.ndarray:
-        z = self.validate(z_deg)
+        z = self.validate(z_deg) - self.offset_deg
         beta, uniform, spread = view
         sigma = np.minimum(np.hypot(self.sigma_deg, spread), 120.0)
         return np.log(self.density(z, beta, uniform, sigma))
@@ -155,8 +169,11 @@ class BearingSensor:
         return replace(self, sigma_deg=min(self.sigma_deg * level, 90.0))
 
     def hypotheses(self) -> tuple[BearingSensor, ...]:
-        """The persistent variants the filter carries: none beyond the sensor itself."""
-        return (self,)
+        """The persistent variants the filter carries: one per heading offset."""
+        if self.heading_offsets_deg == (0.0,):
+            return (self,)
+        return tuple(replace(self, offset_deg=self.offset_deg + float(o),
+                             heading_offsets_deg=(0.0,)) for o in self.heading_offsets_deg)
 
     # -- discretised measurement (mutual information) -----------------------------------------
 
@@ -190,7 +207,7 @@ class BearingSensor:
         """Draw a bearing measurement in [0, 360) degrees from the pose to the target."""
         if math.hypot(target_ne_m[0] - pose.north_m, target_ne_m[1] - pose.east_m) < COLOCATED_M:
             return float(rng.uniform(0.0, 360.0))
-        beta = bearing_deg(pose.north_m, pose.east_m, *target_ne_m)
+        beta = bearing_deg(pose.north_m, pose.east_m, *target_ne_m) + self.offset_deg
         return float(np.mod(beta + rng.normal(0.0, self.sigma_deg), 360.0))
 
     @staticmethod

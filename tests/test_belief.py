@@ -608,6 +608,36 @@ def test_bearing_and_fov_carry_one_row_per_noise_level():
         assert f.power_posterior().tolist() == [1.0]
 
 
+def test_heading_offsets_are_persistent_bearing_hypotheses(rng):
+    """Each offset a variant whose likelihood is the wrapped Gaussian of the reading less the
+    offset (against the density written out), and a compass bias is found by the filter."""
+    sensor = BearingSensor(heading_offsets_deg=(-6.0, 0.0, 6.0))
+    f = HistogramFilter(Grid(n=6), sensor, noise_levels=(1.0, 2.0))
+    assert f.shape == (6, 36) and [v.offset_deg for v in f.variants] == [-6.0, 0.0, 6.0] * 2
+    assert [v.offset_deg for v in BearingSensor(offset_deg=2.0, heading_offsets_deg=(
+        -6.0, 0.0, 6.0)).hypotheses()] == [-4.0, 2.0, 8.0]  # added to a known offset
+    assert [v.sigma_deg for v in f.variants] == [10.0] * 3 + [20.0] * 3
+    pose, north, east = Pose(3.0, 4.0), rng.uniform(0, 100, 20), rng.uniform(0, 100, 20)
+    z = float(rng.uniform(0, 360))
+    for v in f.variants:
+        beta = np.degrees(np.arctan2(east - pose.east_m, north - pose.north_m))
+        d = (z - v.offset_deg - beta + 180.0) % 360.0 - 180.0
+        want = sum(np.exp(-0.5 * ((d + 360.0 * k) / v.sigma_deg) ** 2) for k in range(-3, 4))
+        want /= v.sigma_deg * math.sqrt(2 * math.pi)
+        assert np.allclose(v.log_likelihood_at(z, pose, north, east), np.log(want), atol=1e-12)
+    biased = BearingSensor(offset_deg=6.0)
+    draws = np.array([biased.sample(Pose(0.0, 0.0), (100.0, 0.0), rng) for _ in range(4000)])
+    assert np.mean((draws + 180) % 360 - 180) == pytest.approx(6.0, abs=0.5)
+    circling = HistogramFilter(Grid(), sensor, noise_levels=(1.0, 2.0), squares=True)
+    for k in range(150):
+        a = 0.1 * k
+        here = Pose(100 + 60 * math.cos(a), 100 + 60 * math.sin(a))
+        circling.update(biased.sample(here, (120.0, 70.0), rng), here)
+    assert circling.power_posterior()[2] > 0.99
+    with pytest.raises(ValueError, match="heading_offsets_deg"):
+        BearingSensor(heading_offsets_deg=(0.0, 50.0))
+
+
 def test_rssi_variants_are_noise_levels_times_powers():
     sensor = RssiSensor(p0_levels=5)
     f = HistogramFilter(Grid(n=6), sensor, noise_levels=(1.0, 1.5))
