@@ -599,8 +599,8 @@ class HistogramFilter:
 
     def power_posterior(self) -> np.ndarray:
         """P(sensor hypothesis | readings, emitter present), shape (hypotheses,): for RSSI the
-        posterior over the levels of the transmit power ``sensor.p0_grid_dbm`` (bearing, FOV
-        and a known power: ``[1.0]``)."""
+        posterior over the levels of the transmit power ``sensor.p0_grid_dbm``, for a bearing
+        sensor with ``heading_offsets_deg`` over those offsets (otherwise ``[1.0]``)."""
         log_h = logsumexp(self._variant_log_mass(), axis=0)
         return np.exp(log_h - logsumexp(log_h))
 
