@@ -47,7 +47,7 @@ log = logging.getLogger("onboard.service")
 FORMAT = 2
 # Estimate fields in the measurement table: radius NaN when None, status as its index.
 STATUSES = ("located", "outside", "absent", "unresolved")
-EST_COLUMNS = 12  # a table of 11 (no position error column) reads as an error of 0
+EST_COLUMNS = 12
 NAME = "checkpoint.npz"
 
 
@@ -127,7 +127,7 @@ def _est_from_row(r) -> Estimate:
     radius = None if math.isnan(r[6]) else float(r[6])
     return Estimate(float(r[0]), float(r[1]), (int(r[2]), int(r[3])), float(r[4]), float(r[5]),
                     radius, float(r[7]), float(r[8]), float(r[9]),
-                    STATUSES[int(r[10])], float(r[11]) if len(r) > 11 else 0.0)  # fmt: skip
+                    STATUSES[int(r[10])], float(r[11]))  # fmt: skip
 
 
 def capture(pipeline, config: Config) -> Checkpoint:
@@ -296,7 +296,7 @@ def load(path: str | Path) -> Checkpoint:
         and abs(float(np.logaddexp(np.logaddexp.reduce(lj.ravel()), la))) < 1e-6
         and arrays["meas_pose"].shape == (m, 3)
         and arrays["meas_z"].shape == (m,)
-        and arrays["meas_est"].shape in ((m, EST_COLUMNS), (m, EST_COLUMNS - 1))
+        and arrays["meas_est"].shape == (m, EST_COLUMNS)
     )
     if not ok:
         raise CheckpointError("corrupt", f"{path}: arrays fail their checks")
