@@ -91,8 +91,8 @@ class BearingSensor:
         offsets = self.heading_offsets_deg
         if not offsets or any(not (isinstance(o, (int, float)) and math.isfinite(o)
                                    and abs(o) <= 45.0) for o in (*offsets, self.offset_deg)):
-            raise ValueError("bearing heading_offsets_deg must be a list of angles within 45 "
-                             f"degrees, got {offsets!r}")
+            raise ValueError("bearing heading_offsets_deg and offset_deg must be angles within "
+                             f"45 degrees, got {offsets!r} and {self.offset_deg!r}")
 
     @property
     def sigma_rad(self) -> float:

@@ -53,6 +53,23 @@ class SearchResult:
         )
 
 
+class GaussMarkov:
+    """A first-order Gauss-Markov process, one per axis (a GNSS receiver's slowly wandering
+    error): each ``step(dt)`` is ``x <- a x + sigma sqrt(1 - a^2) w`` with
+    ``a = exp(-dt / tau_s)`` and ``w`` standard normal, from ``x`` drawn from the stationary law
+    N(0, sigma^2), so the spread stays ``sigma`` and the correlation over ``dt`` is ``a``."""
+
+    def __init__(self, sigma: float, tau_s: float, rng: np.random.Generator, axes: int = 2):
+        self.sigma, self.tau_s, self._rng = sigma, tau_s, rng
+        self.value = rng.normal(0.0, sigma, axes)
+
+    def step(self, dt_s: float) -> np.ndarray:
+        a = math.exp(-dt_s / self.tau_s)
+        self.value = a * self.value + self.sigma * math.sqrt(1.0 - a * a) * self._rng.normal(
+            0.0, 1.0, self.value.shape)
+        return self.value
+
+
 def move_toward(pose: Pose, wp: Waypoint, grid: Grid | Window, kin: Kinematics) -> Pose:
     """One step toward a waypoint within the speed and yaw-rate limits, clipped to the field
     (a ``Grid``, from the origin) or to a ``Window`` of the search area."""

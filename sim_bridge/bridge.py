@@ -21,6 +21,7 @@ import numpy as np
 from onboard.geometry import GeoOrigin
 from onboard.mavlink import signing
 from onboard.sensors import BearingSensor, FovSensor, RssiSensor
+from onboard.simulate import GaussMarkov
 from sim_bridge.autopilot import Autopilot, AutopilotConfig
 from sim_bridge.clock import ClockConfig, SimClock, sim_utc_ms
 from sim_bridge.commands import CommandHandler
@@ -127,7 +128,6 @@ class Bridge:
         seeds = np.random.SeedSequence(config.seed).spawn(6)
         rng_emitter, rng_radio, rng_link, rng_radio_faults, rng_kraken, rng_gps = (
             np.random.default_rng(s) for s in seeds)
-        self._rng_gps = rng_gps
         ap_cfg = config.autopilot
         self.clock = SimClock(config.clock)
         self.encoder = Encoder(ap_cfg.system_id, ap_cfg.component_id)
@@ -176,7 +176,9 @@ class Bridge:
         if isinstance(self.radio_out, MavlinkRadioOutput):
             self._self_ids.add((ap_cfg.system_id, self.radio_out.encoder.component_id))
         self._gps_lost = False
-        self._gps_error: np.ndarray | None = None  # the receiver's (north, east) error, m
+        gps = config.faults.gps  # the receiver's (north, east) error, m
+        self._gps_error = (GaussMarkov(gps.error_m, gps.error_tau_s, rng_gps)
+                           if gps.error_m > 0 else None)  # fmt: skip
         self._mode_changes = sorted(config.faults.pilot.mode_changes, key=lambda m: m.t_s)
         self._clock_restarts = sorted(config.faults.autopilot.clock_restarts)
         self._forgeries = sorted(config.faults.link.forgeries)
@@ -209,13 +211,9 @@ class Bridge:
 
     def _faults_step(self, t: float) -> None:
         gps = self.config.faults.gps
-        if gps.error_m > 0:  # first-order Gauss-Markov, one step of the clock
-            if self._gps_error is None:
-                self._gps_error = self._rng_gps.normal(0.0, gps.error_m, 2)
-            a = math.exp(-self.clock.config.step_s / gps.error_tau_s)
-            self._gps_error = a * self._gps_error + gps.error_m * math.sqrt(1.0 - a * a) * (
-                self._rng_gps.normal(0.0, 1.0, 2))
-            self.autopilot.set_gps_error(self._gps_error, gps.error_m)
+        if self._gps_error is not None:
+            self.autopilot.set_gps_error(self._gps_error.step(self.clock.config.step_s),
+                                         gps.error_m)  # fmt: skip
         lost = any(iv.contains(t) for iv in gps.loss)
         if lost != self._gps_lost:
             self._gps_lost = lost

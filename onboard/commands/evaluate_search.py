@@ -238,10 +238,9 @@ def world(name: str, grid, sensor, seed: int, index: int):
                                                else truth.sample(pose, target, r))
     if name == "gnss":
         return target, start, gnss_error(truth, target, np.random.default_rng([seed, index, 4]))
-    if name == "heading5" and sensor.modality == "bearing":
-        return target, start, lambda pose, r: float(
-            np.mod(truth.sample(pose, target, r) + HEADING_BIAS_DEG, 360.0))
-    if name == "heading5":  # the antennas point along the true heading
+    if name == "heading5" and sensor.modality == "bearing":  # made absolute with a wrong heading
+        truth = dataclasses.replace(truth, offset_deg=truth.offset_deg + HEADING_BIAS_DEG)
+    elif name == "heading5":  # the antennas point along the true heading
         return target, start, lambda pose, r: truth.sample(
             dataclasses.replace(pose, yaw_deg=pose.yaw_deg - HEADING_BIAS_DEG), target, r)
     if truth is sensor:
@@ -251,21 +250,17 @@ def world(name: str, grid, sensor, seed: int, index: int):
 
 def gnss_error(truth, target, rng, sigma_m: float = GNSS_SIGMA_M, tau_s: float = GNSS_TAU_S,
                step_s: float = 1.0):
-    """``measure(pose, r)`` for positions reported off by a first-order Gauss-Markov error:
-    each step ``b <- a b + sigma sqrt(1 - a^2) w`` with ``a = exp(-step / tau)``, ``b`` drawn
-    from N(0, sigma^2) an axis at the start; the reading is taken at ``pose - b``."""
-    import math
-
+    """``measure(pose, r)`` for positions reported off by a ``GaussMarkov`` error ``b``, one
+    step of it a reading: the reading is taken at ``pose - b``."""
     from onboard.sensors import Pose
+    from onboard.simulate import GaussMarkov
 
-    a = math.exp(-step_s / tau_s)
-    bias = rng.normal(0.0, sigma_m, 2)
+    error = GaussMarkov(sigma_m, tau_s, rng)
 
     def measure(pose, r):
-        nonlocal bias
-        z = truth.sample(Pose(pose.north_m - bias[0], pose.east_m - bias[1], pose.yaw_deg),
-                         target, r)  # fmt: skip
-        bias = a * bias + sigma_m * math.sqrt(1.0 - a * a) * rng.normal(0.0, 1.0, 2)
+        b = error.value
+        z = truth.sample(Pose(pose.north_m - b[0], pose.east_m - b[1], pose.yaw_deg), target, r)
+        error.step(step_s)
         return z
 
     return measure

@@ -100,8 +100,7 @@ def test_worlds_unlike_the_model():
 
 def test_the_gnss_world_measures_from_where_the_vehicle_really_is():
     """Readings from the reported pose less a Gauss-Markov error, against a loop over the
-    recursion written out; the recursion keeps a spread of GNSS_SIGMA_M an axis and a
-    step-to-step correlation of exp(-1 / GNSS_TAU_S)."""
+    recursion written out."""
     import math
 
     import numpy as np
@@ -121,14 +120,23 @@ def test_the_gnss_world_measures_from_where_the_vehicle_really_is():
         want.append(bias)
         bias = a * bias + es.GNSS_SIGMA_M * math.sqrt(1 - a * a) * r.normal(0.0, 1.0, 2)
     assert np.allclose(seen, want, atol=1e-9)
-    walk = np.random.default_rng(0)
-    b, chain = walk.normal(), []
-    for _ in range(100_000):
-        b = a * b + math.sqrt(1 - a * a) * walk.normal()
-        chain.append(b)
-    chain = np.array(chain)
-    assert np.std(chain) == pytest.approx(1.0, abs=0.15)  # in sigmas (a slow chain: few draws)
-    assert np.corrcoef(chain[:-1], chain[1:])[0, 1] == pytest.approx(a, abs=1e-3)
+
+
+def test_a_gauss_markov_error_keeps_its_spread_and_correlation():
+    """The process the GNSS world and the simulated autopilot's GPS share, run for 100,000
+    steps: spread sigma an axis, correlation exp(-dt / tau) from one step to the next."""
+    import math
+
+    import numpy as np
+
+    from onboard.simulate import GaussMarkov
+
+    g = GaussMarkov(2.0, 5.0, np.random.default_rng(0))
+    x = np.array([g.step(0.5).copy() for _ in range(100_000)])
+    assert np.std(x, axis=0) == pytest.approx([2.0, 2.0], rel=0.03)
+    for axis in range(2):
+        r = np.corrcoef(x[:-1, axis], x[1:, axis])[0, 1]
+        assert r == pytest.approx(math.exp(-0.5 / 5.0), abs=0.005)
 
 
 def test_deterministic_from_seed(capsys):

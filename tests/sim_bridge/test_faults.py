@@ -132,7 +132,7 @@ def test_gps_error_moves_what_the_autopilot_reports_and_says_its_size(make_bridg
                      1.0, bridge)  # fmt: skip
     n, e, _ = bridge.autopilot.true_pose()  # on the ground at home: it does not move
     local = [m for m in msgs if m.get_type() == "LOCAL_POSITION_NED"][-1]
-    off = bridge._gps_error
+    off = bridge._gps_error.value
     assert math.hypot(off[0], off[1]) > 0.05  # a draw of N(0, 3^2) an axis, fixed by the seed
     assert (local.x - n, local.y - e) == pytest.approx(tuple(off), abs=0.05)
     gpi = [m for m in msgs if m.get_type() == "GLOBAL_POSITION_INT"][-1]
@@ -148,7 +148,7 @@ def test_gps_error_moves_what_the_autopilot_reports_and_says_its_size(make_bridg
                                              20.0, 10.0, -10.0, 0, 0, 0, 0, 0, 0, 0, 0)
     wait_sim(bridge, bridge.now_s + 15.0)
     n, e, _ = bridge.autopilot.true_pose()
-    off = bridge._gps_error
+    off = bridge._gps_error.value
     assert (n, e) == pytest.approx((20.0 - off[0], 10.0 - off[1]), abs=0.5)
 
 
