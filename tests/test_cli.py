@@ -107,7 +107,8 @@ def test_bench_json_shape():
     assert r.returncode == 0, r.stderr
     out = json.loads(r.stdout)
     assert set(out) >= {"stages", "threads", "machine"}
-    assert set(out["stages"]) == {"filter.bearing", "filter.fov", "filter.rssi", "coef.r2"}
+    assert set(out["stages"]) == {"filter.bearing", "filter.fov", "filter.rssi", "coef.r2",
+                                  "filter.bearing.gps", "filter.fov.gps"}  # fmt: skip
     for s in out["stages"].values():
         assert 0 < s["median_ms"] <= s["p90_ms"]
 

@@ -71,9 +71,11 @@ def core_stages(config):
     bearing, fov = config.sensor_for("bearing"), config.sensor_for("fov")
     rssi = config.sensor_for("rssi")
 
-    def filter_setup(sensor, z):
+    def filter_setup(sensor, z, position_sigma_m: float = 0.0):
         def setup():
             f = HistogramFilter.from_config(config.filter, grid, sensor)
+            if position_sigma_m:
+                f.position_sigma_m = position_sigma_m
             return f, z, Pose(0.3 * grid.size_m, 0.6 * grid.size_m, 40.0)
 
         return setup
@@ -121,6 +123,9 @@ def core_stages(config):
 
     return {
         "filter.bearing": (filter_setup(bearing, 123.0), filter_step),
+        # The disc with a GPS's 1.5 m error in it, as an autopilot's h_acc puts it there.
+        "filter.bearing.gps": (filter_setup(bearing, 123.0, 1.5), filter_step),
+        "filter.fov.gps": (filter_setup(fov, 1, 1.5), filter_step),
         "filter.fov": (filter_setup(fov, 1), filter_step),
         "filter.rssi": (filter_setup(rssi, -70.0), filter_step),
         "map.bearing.mutual.exact": (map_setup(bearing, "mutual"), map_step),
